@@ -1,0 +1,11 @@
+"""Riemannian manifolds: one file per space, behind the protocol of ``base.Manifold``."""
+
+from .base import Manifold as Manifold
+from .euclidean import SE2 as SE2
+from .euclidean import Euclidean as Euclidean
+from .hyperbolic import Hyperbolic as Hyperbolic
+from .product import Product as Product
+from .so3 import SO3 as SO3
+from .sphere import Sphere as Sphere
+
+__all__ = ["Manifold", "Euclidean", "SE2", "Sphere", "SO3", "Hyperbolic", "Product"]

@@ -1,0 +1,103 @@
+"""Numerically safe building blocks shared by the manifolds.
+
+Every closed-form map on a curved space contains a ratio such as ``sin(t) / t`` or
+``atan2(s, c) / s`` that is 0/0 at the origin. Evaluating it naively gives NaN values, and,
+even when the value is patched with ``jnp.where``, NaN *gradients*: reverse mode
+differentiates both branches of a ``where`` and multiplies the unselected branch's
+infinite derivative by zero. The cure (jaxlie's) is the double ``where``: the argument fed
+to the exact formula is replaced by a harmless constant wherever the series branch is
+taken, so neither branch ever sees a singular input.
+
+All ratios here are written as functions of the *squared* norm ``t2 = t**2``. They are
+smooth in ``t2``, so first and second derivatives are exact at ``t = 0`` (the Hessian of
+``exp`` at ``v = 0`` is what a Newton pull-back needs), and no ``sqrt`` is ever taken of 0.
+
+Threshold. A series truncated after the ``t2**3`` term has a relative error of order
+``t2**4``; switching at ``t2 < eps**(1/4)`` makes that error ``O(eps)``, while the exact
+formula above the threshold loses at most ``eps / t2 <= eps**(3/4)`` in its first
+derivative (float64: 2e-12; float32: 6e-6). Each dtype gets its own threshold.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def series_threshold(dtype) -> float:
+    """Squared-argument threshold below which the Taylor branch is used."""
+    return float(jnp.finfo(dtype).eps) ** 0.25
+
+
+def tiny_threshold(dtype) -> float:
+    """Squared length below which a vector is numerically zero (rounding noise)."""
+    return (10.0 * float(jnp.finfo(dtype).eps)) ** 2
+
+
+def float_dtype(*xs):
+    """The floating dtype computations on ``xs`` run in (float32 for integer input)."""
+    dtype = jnp.result_type(*xs)
+    return dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float)
+
+
+def _poly(t2, coeffs):
+    """Horner evaluation of sum_k coeffs[k] * t2**k."""
+    out = jnp.zeros_like(t2) + coeffs[-1]
+    for c in coeffs[-2::-1]:
+        out = out * t2 + c
+    return out
+
+
+def guarded(t2, exact, coeffs, threshold=None):
+    """``exact(t2)`` away from 0 and its Taylor series ``coeffs`` (in powers of t2) near 0.
+
+    ``exact`` is only ever called on arguments ``>= threshold``, so it may divide by
+    ``sqrt(t2)`` freely; values and derivatives of all orders stay finite.
+    """
+    if threshold is None:
+        threshold = series_threshold(t2.dtype)
+    small = t2 < threshold
+    safe = jnp.where(small, jnp.ones_like(t2), t2)
+    return jnp.where(small, _poly(t2, coeffs), exact(safe))
+
+
+# Series of the ratios used by the manifolds, in powers of t2 = t**2.
+SIN_OVER_T = (1.0, -1.0 / 6, 1.0 / 120, -1.0 / 5040)  # sin(t) / t
+COS = (1.0, -1.0 / 2, 1.0 / 24, -1.0 / 720)  # cos(t)
+ONE_MINUS_COS_OVER_T2 = (1.0 / 2, -1.0 / 24, 1.0 / 720, -1.0 / 40320)  # (1 - cos t) / t^2
+SINH_OVER_T = (1.0, 1.0 / 6, 1.0 / 120, 1.0 / 5040)  # sinh(t) / t
+COSH = (1.0, 1.0 / 2, 1.0 / 24, 1.0 / 720)  # cosh(t)
+COSH_MINUS_ONE_OVER_T2 = (1.0 / 2, 1.0 / 24, 1.0 / 720, 1.0 / 40320)  # (cosh t - 1) / t^2
+ASIN_OVER_S = (1.0, 1.0 / 6, 3.0 / 40, 5.0 / 112)  # asin(s) / s
+ASINH_OVER_S = (1.0, -1.0 / 6, 3.0 / 40, -5.0 / 112)  # asinh(s) / s
+ATAN_OVER_Z = (1.0, -1.0 / 3, 1.0 / 5, -1.0 / 7)  # atan(z) / z, in powers of z^2
+
+
+def sin_over_t(t2):
+    return guarded(t2, lambda a: jnp.sin(jnp.sqrt(a)) / jnp.sqrt(a), SIN_OVER_T)
+
+
+def cos_sqrt(t2):
+    return guarded(t2, lambda a: jnp.cos(jnp.sqrt(a)), COS)
+
+
+def one_minus_cos_over_t2(t2):
+    # 2 sin^2(t/2) / t^2 avoids the cancellation of 1 - cos t for moderate t.
+    return guarded(t2, lambda a: 2.0 * jnp.sin(0.5 * jnp.sqrt(a)) ** 2 / a, ONE_MINUS_COS_OVER_T2)
+
+
+def sinh_over_t(t2):
+    return guarded(t2, lambda a: jnp.sinh(jnp.sqrt(a)) / jnp.sqrt(a), SINH_OVER_T)
+
+
+def cosh_sqrt(t2):
+    return guarded(t2, lambda a: jnp.cosh(jnp.sqrt(a)), COSH)
+
+
+def cosh_minus_one_over_t2(t2):
+    return guarded(t2, lambda a: 2.0 * jnp.sinh(0.5 * jnp.sqrt(a)) ** 2 / a, COSH_MINUS_ONE_OVER_T2)
+
+
+def safe_norm(v2):
+    """sqrt of a squared norm with a zero (not NaN) gradient at 0."""
+    zero = v2 <= 0
+    return jnp.where(zero, jnp.zeros_like(v2), jnp.sqrt(jnp.where(zero, jnp.ones_like(v2), v2)))

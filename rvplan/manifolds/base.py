@@ -1,0 +1,136 @@
+"""The manifold protocol every space of rvplan implements.
+
+Conventions (DESIGN.md §1):
+
+* every method acts on *one* point; batch with ``jax.vmap``;
+* tangent vectors are stored in the manifold's ambient representation (``point_shape``);
+* ``curvature(x, u, v, w)`` is ``R(u, v) w`` with
+  ``R(X, Y) Z = ∇_X ∇_Y Z − ∇_Y ∇_X Z − ∇_[X,Y] Z``, so that the sectional curvature is
+  ``⟨R(u, v) v, u⟩ / (|u|²|v|² − ⟨u, v⟩²)`` (``+1`` on the unit sphere);
+* no method returns NaN, or a NaN gradient, for valid input: coincident points, tiny
+  separations and cut-locus inputs (antipodes, rotations by π) included.
+
+Manifolds are immutable and hashable. They are registered as pytrees *without leaves*, so
+they pass through ``jit`` as static structure: a new manifold parameter (SE(2)'s mass, say)
+compiles a new program, new point values never do.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import jax
+import jax.numpy as jnp
+
+from ._numerics import safe_norm
+
+
+class Manifold(abc.ABC):
+    """Abstract Riemannian manifold (single-point API)."""
+
+    #: intrinsic dimension m
+    dim: int
+    #: shape of one point (and of one tangent vector) in its ambient representation
+    point_shape: tuple
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        jax.tree_util.register_pytree_node(cls, lambda m: ((), m), lambda m, _: m)
+
+    # -- parameters, equality and hashing -------------------------------------------------
+    def _params(self) -> tuple:
+        """The values that define the manifold (used for ``==`` and ``hash``)."""
+        return ()
+
+    def __eq__(self, other):
+        return type(self) is type(other) and self._params() == other._params()
+
+    def __hash__(self):
+        return hash((type(self).__name__, self._params()))
+
+    def __repr__(self):
+        args = ", ".join(repr(p) for p in self._params())
+        return f"{type(self).__name__}({args})"
+
+    # -- the maps --------------------------------------------------------------------------
+    @abc.abstractmethod
+    def exp(self, x, v):
+        """Riemannian exponential: the point reached at time 1 by the geodesic x, v."""
+
+    @abc.abstractmethod
+    def log(self, x, y):
+        """Inverse of ``exp``: the initial velocity of the minimising geodesic from x to y.
+
+        At the cut locus (where several minimisers exist) a deterministic one is chosen.
+        """
+
+    @abc.abstractmethod
+    def inner(self, x, u, v):
+        """Metric ``g_x(u, v)`` of two tangent vectors at x."""
+
+    @abc.abstractmethod
+    def proj(self, x, w):
+        """Orthogonal projection of an ambient vector w onto T_x M."""
+
+    @abc.abstractmethod
+    def transport(self, x, y, v):
+        """Parallel transport of v ∈ T_x M to T_y M along the minimising geodesic."""
+
+    @abc.abstractmethod
+    def curvature(self, x, u, v, w):
+        """Riemann tensor ``R(u, v) w`` at x (convention in the module docstring)."""
+
+    @abc.abstractmethod
+    def egrad_to_rgrad(self, x, g):
+        """Riemannian gradient from the Euclidean (ambient) gradient g of an extension."""
+
+    @abc.abstractmethod
+    def tangent_basis(self, x):
+        """Orthonormal basis of T_x M, stacked: array of shape ``(dim, *point_shape)``."""
+
+    @abc.abstractmethod
+    def random_point(self, key):
+        """A random point (not necessarily uniform; well spread)."""
+
+    @abc.abstractmethod
+    def belongs(self, x, atol=1e-8):
+        """Whether x is a point of M up to ``atol``."""
+
+    # -- derived operations ---------------------------------------------------------------
+    def norm(self, x, v):
+        """‖v‖_x, with a zero gradient (never NaN) at v = 0."""
+        return safe_norm(self.inner(x, v, v))
+
+    def sqdist(self, x, y):
+        """Squared geodesic distance, smooth at x = y (use it inside energies)."""
+        v = self.log(x, y)
+        return self.inner(x, v, v)
+
+    def dist(self, x, y):
+        """Geodesic distance ``‖log_x y‖``."""
+        return self.norm(x, self.log(x, y))
+
+    def random_tangent(self, key, x):
+        """A random tangent vector at x (Gaussian ambient vector, projected)."""
+        w = jax.random.normal(key, self.point_shape, dtype=jnp.asarray(x).dtype)
+        return self.proj(x, w)
+
+    def is_tangent(self, x, v, atol=1e-8):
+        """Whether v is a tangent vector at x up to ``atol``."""
+        return jnp.max(jnp.abs(jnp.asarray(v) - self.proj(x, v))) <= atol
+
+    def to_coords(self, x, v):
+        """Coordinates of v ∈ T_x M in ``tangent_basis(x)``: array (dim,)."""
+        basis = self.tangent_basis(x)
+        return jax.vmap(lambda b: self.inner(x, b, v))(basis)
+
+    def from_coords(self, x, xi):
+        """The tangent vector with coordinates xi in ``tangent_basis(x)``."""
+        basis = self.tangent_basis(x)
+        return jax.tree.map(lambda b: jnp.tensordot(xi, b, axes=1), basis)
+
+    def sectional_curvature(self, x, u, v):
+        """Sectional curvature of the plane spanned by u, v at x."""
+        num = self.inner(x, self.curvature(x, u, v, v), u)
+        den = self.inner(x, u, u) * self.inner(x, v, v) - self.inner(x, u, v) ** 2
+        return num / den

@@ -1,0 +1,88 @@
+"""Flat spaces: ℝ^d with a constant diagonal metric."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .base import Manifold
+
+
+class _Flat(Manifold):
+    """ℝ^d with the metric ``diag(weights)``; geodesics are straight lines."""
+
+    def __init__(self, weights):
+        self._weights = tuple(float(w) for w in weights)
+        if any(not w > 0 for w in self._weights):
+            raise ValueError(f"{type(self).__name__}: metric weights must be > 0, got {self._weights}")
+        self.dim = len(self._weights)
+        self.point_shape = (self.dim,)
+
+    def _w(self, x):
+        return jnp.asarray(self._weights, dtype=jnp.asarray(x).dtype)
+
+    def exp(self, x, v):
+        return x + v
+
+    def log(self, x, y):
+        return y - x
+
+    def inner(self, x, u, v):
+        return jnp.sum(self._w(u) * u * v)
+
+    def proj(self, x, w):
+        return w
+
+    def transport(self, x, y, v):
+        return v
+
+    def curvature(self, x, u, v, w):
+        return jnp.zeros_like(w)
+
+    def egrad_to_rgrad(self, x, g):
+        return g / self._w(g)
+
+    def tangent_basis(self, x):
+        dtype = jnp.asarray(x).dtype
+        return jnp.diag(1.0 / jnp.sqrt(self._w(x))).astype(dtype)
+
+    def random_point(self, key):
+        return jax.random.normal(key, self.point_shape)
+
+    def belongs(self, x, atol=1e-8):
+        x = jnp.asarray(x)
+        return (x.shape == self.point_shape) & jnp.all(jnp.isfinite(x))
+
+
+class Euclidean(_Flat):
+    """Euclidean space ℝ^d with the standard metric."""
+
+    def __init__(self, d: int):
+        if int(d) != d or d < 1:
+            raise ValueError(f"Euclidean: dimension d must be a positive integer, got {d!r}")
+        super().__init__((1.0,) * int(d))
+
+    def _params(self):
+        return (self.dim,)
+
+
+class SE2(_Flat):
+    """Planar rigid body (x, y, θ) with kinetic-energy metric diag(m, m, J).
+
+    As in the paper, the configuration space is treated as flat ℝ² × ℝ with θ *unwrapped*:
+    ``log`` is the plain difference, so a body that turns by 3π has turned by 3π. Obstacles
+    and collisions act on the position (x, y) only.
+    """
+
+    def __init__(self, mass: float = 1.0, inertia: float = 1.0):
+        if not (mass > 0 and inertia > 0):
+            raise ValueError(f"SE2: mass and inertia must be > 0, got mass={mass}, inertia={inertia}")
+        super().__init__((mass, mass, inertia))
+        self.mass = float(mass)
+        self.inertia = float(inertia)
+
+    def _params(self):
+        return (self.mass, self.inertia)
+
+    def __repr__(self):
+        return f"SE2(mass={self.mass!r}, inertia={self.inertia!r})"
