@@ -9,3 +9,16 @@ from .manifolds import Product as Product
 from .manifolds import Sphere as Sphere
 
 __version__ = "0.1.0"
+from .energy import energy as energy
+from .potentials import Cap as Cap
+from .potentials import Collision as Collision
+from .potentials import Disk as Disk
+from .potentials import Obstacle as Obstacle
+from .problem import Agent as Agent
+from .problem import Problem as Problem
+from .sets import Circle as Circle
+from .sets import Latitude as Latitude
+from .sets import LevelSet as LevelSet
+from .sets import Point as Point
+from .solve import Solution as Solution
+from .solve import solve as solve

@@ -1,0 +1,150 @@
+"""Artificial potentials: obstacle barriers and agent–agent collision (DESIGN.md §3).
+
+All potentials are one-sided barriers: +∞ where the point is infeasible (inside an obstacle,
+agents overlapping), finite and smooth in the free space. Their gradients come from autodiff
+only (the paper's hand gradients drop a power; DESIGN.md erratum 3). The infinite branch is
+built with a double ``where`` so that gradients stay finite wherever the value is finite.
+
+Obstacles and collision terms act on the *position* of an agent: the first two coordinates
+on SE(2) (as in the paper), the point itself elsewhere.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._pytree import pytree_dataclass as _pytree
+from .manifolds import SE2, Euclidean, Manifold, Sphere
+
+
+def barrier_potential(weight, b):
+    """weight / b for b > 0, +∞ otherwise (finite gradients on the feasible side)."""
+    ok = b > 0
+    return jnp.where(ok, weight / jnp.where(ok, b, 1.0), jnp.inf)
+
+
+def position(M: Manifold, x):
+    """The part of a point that obstacles and collisions see."""
+    return x[:2] if isinstance(M, SE2) else x
+
+
+def c2_cutoff(f, rho, rho0):
+    """f(ρ) − its 2nd-order Taylor polynomial at ρ0, for ρ < ρ0; 0 beyond: C² at ρ0.
+
+    Near contact it equals f up to a bounded smooth correction, so the barrier is unchanged;
+    beyond the influence distance ρ0 it is exactly zero (Khatib's FIRAS idea, smoothed).
+    """
+    f0, f1 = jax.jvp(f, (rho0,), (jnp.ones_like(rho0),))
+    f2 = jax.jvp(lambda r: jax.jvp(f, (r,), (jnp.ones_like(r),))[1], (rho0,), (jnp.ones_like(rho0),))[1]
+    d = rho - rho0
+    inside = rho < rho0
+    safe = jnp.where(inside, rho, rho0 - 1.0)
+    return jnp.where(inside, f(safe) - f0 - f1 * d - 0.5 * f2 * d**2, 0.0)
+
+
+class _Obstacle:
+    """Shared behaviour of obstacles: value = barrier potential of the clearance."""
+
+    def value(self, M, x):
+        return barrier_potential(self.tau, self.clearance(M, x))
+
+    def check_manifold(self, M):
+        pass
+
+
+class Obstacle(_Obstacle):
+    """A general obstacle {B ≤ 0}: potential τ / B(x), +∞ where B(x) ≤ 0 (paper form)."""
+
+    tau: jax.Array
+    barrier: object
+
+    def clearance(self, M, x):
+        """The barrier value (> 0 in free space)."""
+        return self.barrier(x)
+
+
+Obstacle = _pytree(Obstacle, ["tau"], ["barrier"])
+
+
+class Disk(_Obstacle):
+    """Disk of radius r at c in the plane; agents of radius d: B = ‖q − c‖² − (d + r)²."""
+
+    center: jax.Array
+    radius: jax.Array
+    tau: jax.Array
+    agent_radius: jax.Array = 0.0
+
+    def clearance(self, M, x):
+        q = position(M, x) - self.center
+        return jnp.dot(q, q) - (self.agent_radius + self.radius) ** 2
+
+    def check_manifold(self, M):
+        if not (isinstance(M, SE2) or (isinstance(M, Euclidean) and M.dim == jnp.size(self.center))):
+            raise ValueError(f"obstacles: Disk needs SE2 or Euclidean({jnp.size(self.center)}), got {M!r}")
+
+
+Disk = _pytree(Disk, ["center", "radius", "tau", "agent_radius"])
+
+
+class Cap(_Obstacle):
+    """Geodesic cap {θ ≤ r}, θ = d(x, centre), on a sphere: paper's V = τ / (θ − r)².
+
+    The paper's formula is finite inside the cap; rvplan makes it +∞ for θ ≤ r.
+    """
+
+    center: jax.Array
+    radius: jax.Array
+    tau: jax.Array
+
+    def clearance(self, M, x):
+        return M.dist(self.center, x) - self.radius
+
+    def value(self, M, x):
+        gap = self.clearance(M, x)
+        return barrier_potential(self.tau, jnp.where(gap > 0, gap, 0.0) ** 2)
+
+    def check_manifold(self, M):
+        if not isinstance(M, Sphere):
+            raise ValueError(f"obstacles: Cap needs a Sphere, got {M!r}")
+
+
+Cap = _pytree(Cap, ["center", "radius", "tau"])
+
+
+class Collision:
+    """Pairwise V = σ / (d_ij² − (2d)²)^p; geodesic d_ij (plane distance of positions on SE(2)).
+
+    With ``cutoff=ρ0`` the C² cut-off version (exactly 0 for d_ij ≥ ρ0) is used instead.
+    """
+
+    sigma: jax.Array
+    radius: jax.Array = 0.0
+    power: float = 1.0
+    cutoff: object = None
+
+    def sqdist(self, M, x, y):
+        if isinstance(M, SE2):
+            q = x[:2] - y[:2]
+            return jnp.dot(q, q)
+        return M.sqdist(x, y)
+
+    def gap(self, M, x, y):
+        """d_ij² − (2d)²: positive when the pair is apart."""
+        return self.sqdist(M, x, y) - (2.0 * self.radius) ** 2
+
+    def _profile(self, s):
+        ok = s > 0
+        return jnp.where(ok, self.sigma / jnp.where(ok, s, 1.0) ** self.power, jnp.inf)
+
+    def value(self, M, x, y):
+        s = self.gap(M, x, y)
+        if self.cutoff is None:
+            return self._profile(s)
+        s0 = jnp.asarray(self.cutoff, dtype=s.dtype) ** 2 - (2.0 * self.radius) ** 2
+        return jnp.where(s > 0, c2_cutoff(self._profile, s, s0), jnp.inf)
+
+
+Collision = _pytree(Collision, ["sigma", "radius"], ["power", "cutoff"])
+
+__all__ = ["Obstacle", "Disk", "Cap", "Collision", "barrier_potential", "position", "c2_cutoff"]

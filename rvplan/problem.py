@@ -1,0 +1,301 @@
+"""Problem data: agents, boundary cases, potentials, validated on construction.
+
+Boundary cases (DESIGN.md §1), decided per agent from what is given:
+
+=====  ==============================  ===========================================
+case   given                           unknown at T
+=====  ==============================  ===========================================
+2      ``end`` and ``end_velocity``     nothing
+1      ``end`` and ``end_set``          ẋ(T) ∈ T S
+3      ``end_set``                      x(T) ∈ S and ẋ(T) ∈ T S
+4      ``end_set``, ``free_end_velocity=True`` (or ``end`` alone, S = {end})
+                                        x(T) ∈ S, ẋ(T) free (no a_N term)
+=====  ==============================  ===========================================
+
+All agents of one problem share the case and the kind of end set (their data may differ),
+so that the planner vectorises over agents.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .manifolds import Manifold, Product
+from .potentials import Cap, Collision, Disk, Obstacle
+from .sets import EndSet, LevelSet, Point
+
+
+@dataclasses.dataclass
+class Agent:
+    """Boundary data of one agent (see the module docstring for the cases)."""
+
+    start: object
+    start_velocity: object
+    end: object = None
+    end_velocity: object = None
+    end_set: EndSet | None = None
+    free_end_velocity: bool = False
+
+    @property
+    def case(self) -> int:
+        has_end, has_vel, has_set = self.end is not None, self.end_velocity is not None, self.end_set is not None
+        if has_end and has_vel and not has_set:
+            return 2
+        if has_end and has_set and not has_vel:
+            if self.free_end_velocity:
+                raise ValueError("agents: free_end_velocity with a fixed end: give end alone (case 4, S = {end})")
+            return 1
+        if has_set and not has_end and not has_vel:
+            return 4 if self.free_end_velocity else 3
+        if has_end and not has_vel and not has_set:
+            return 4
+        raise ValueError(
+            "agents: give end + end_velocity (case 2), end + end_set (case 1), end_set (case 3), "
+            "end_set + free_end_velocity=True (case 4) or end alone (case 4 with S = {end}); "
+            f"got end={'set' if has_end else None}, end_velocity={'set' if has_vel else None}, "
+            f"end_set={type(self.end_set).__name__ if has_set else None}"
+        )
+
+
+def _is_concrete(tree) -> bool:
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
+
+
+class Problem:
+    """The discrete planning problem of DESIGN.md §2.
+
+    Args:
+      manifold: the configuration manifold M of every agent.
+      agents: list of ``Agent``.
+      horizon: final time T > 0.
+      steps: number of time steps N ≥ 4 (N + 1 nodes).
+      kappa: weight κ ≥ 0 of the velocity term.
+      obstacles: list of ``Obstacle``, ``Disk``, ``Cap``.
+      collision: ``Collision`` or None.
+      potential: optional user potential ``V(X)``, X of shape (n_agents, *point_shape).
+
+    Agent data are stacked on construction: ``start``, ``start_velocity``, ``end``,
+    ``end_velocity`` have shape (n_agents, *point_shape) (zeros where a case leaves them
+    unused) and ``end_set`` is the agents' sets stacked leaf by leaf.
+    """
+
+    manifold: Manifold
+    start: jax.Array
+    start_velocity: jax.Array
+    end: jax.Array
+    end_velocity: jax.Array
+    end_set: object
+    horizon: jax.Array
+    kappa: jax.Array
+    obstacles: tuple
+    collision: object
+    steps: int
+    case: int
+    potential: object
+
+    def __init__(
+        self,
+        manifold,
+        agents,
+        horizon,
+        steps,
+        kappa=0.0,
+        obstacles=(),
+        collision=None,
+        potential=None,
+        *,
+        _validate=True,
+    ):
+        M = manifold
+        if not isinstance(M, Manifold):
+            raise ValueError(f"manifold: expected an rvplan manifold, got {type(M).__name__}")
+        if isinstance(M, Product):
+            raise ValueError("manifold: the planner does not support Product manifolds yet")
+        agents = list(agents)
+        if not agents or not all(isinstance(a, Agent) for a in agents):
+            raise ValueError("agents: expected a non-empty list of rv.Agent")
+        if int(steps) != steps or steps < 4:
+            raise ValueError(f"steps: need an integer N >= 4, got {steps!r}")
+        cases = {a.case for a in agents}
+        if len(cases) > 1:
+            raise ValueError(f"agents: all agents must share one boundary case, got cases {sorted(cases)}")
+        case = cases.pop()
+        dtype = jnp.result_type(float)
+
+        def stack(name, values, required=True):
+            arrs = []
+            for i, v in enumerate(values):
+                if v is None:
+                    arrs.append(jnp.zeros(M.point_shape, dtype))
+                    continue
+                a = jnp.asarray(v, dtype=jnp.result_type(v, dtype) if _is_concrete(v) else None)
+                if a.shape != tuple(M.point_shape):
+                    raise ValueError(f"agents[{i}].{name}: expected shape {tuple(M.point_shape)}, got {a.shape}")
+                arrs.append(a)
+            return jnp.stack(arrs)
+
+        sets = []
+        for i, a in enumerate(agents):
+            s = a.end_set
+            if case == 4 and s is None:
+                s = Point(jnp.asarray(a.end))
+            if s is not None and not isinstance(s, EndSet):
+                raise ValueError(f"agents[{i}].end_set: expected an rvplan end set, got {type(s).__name__}")
+            sets.append(s)
+        if case != 2:
+            structures = {jax.tree.structure(s) for s in sets}
+            if len(structures) > 1:
+                raise ValueError("agents: all agents must use the same kind of end_set")
+            sets[0].check_manifold(M)
+            end_set = jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(v) for v in leaves]), *sets)
+        else:
+            end_set = None
+
+        self.manifold = M
+        self.start = stack("start", [a.start for a in agents])
+        self.start_velocity = stack("start_velocity", [a.start_velocity for a in agents])
+        self.end = stack("end", [a.end if case in (1, 2) else None for a in agents])
+        self.end_velocity = stack("end_velocity", [a.end_velocity for a in agents])
+        self.end_set = end_set
+        self.horizon = jnp.asarray(horizon, dtype=jnp.result_type(horizon, dtype))
+        self.kappa = jnp.asarray(kappa, dtype=jnp.result_type(kappa, dtype))
+        self.obstacles = tuple(obstacles)
+        self.collision = collision
+        self.steps = int(steps)
+        self.case = case
+        self.potential = potential
+        if _validate and _is_concrete((self.start, self.end, self.horizon, self.kappa, self.obstacles, collision)):
+            self._validate(agents)
+
+    # -- pytree ---------------------------------------------------------------------------
+    _leaves = (
+        "start",
+        "start_velocity",
+        "end",
+        "end_velocity",
+        "end_set",
+        "horizon",
+        "kappa",
+        "obstacles",
+        "collision",
+    )
+    _static = ("manifold", "steps", "case", "potential")
+
+    def tree_flatten(self):
+        return tuple(getattr(self, f) for f in self._leaves), tuple(getattr(self, f) for f in self._static)
+
+    @classmethod
+    def tree_unflatten(cls, static, leaves):
+        obj = object.__new__(cls)
+        for f, v in zip(cls._leaves, leaves):
+            object.__setattr__(obj, f, v)
+        for f, v in zip(cls._static, static):
+            object.__setattr__(obj, f, v)
+        return obj
+
+    def replace(self, **changes):
+        """A copy with some array fields replaced (no re-validation)."""
+        leaves, static = self.tree_flatten()
+        obj = Problem.tree_unflatten(static, leaves)
+        for k, v in changes.items():
+            if k not in self._leaves:
+                raise ValueError(f"replace: {k!r} is not an array field of Problem")
+            object.__setattr__(obj, k, v)
+        return obj
+
+    # -- derived quantities ---------------------------------------------------------------
+    @property
+    def n_agents(self) -> int:
+        return self.start.shape[0]
+
+    @property
+    def h(self):
+        return self.horizon / self.steps
+
+    @property
+    def times(self):
+        return jnp.linspace(0.0, 1.0, self.steps + 1, dtype=self.horizon.dtype) * self.horizon
+
+    @property
+    def end_dim(self) -> int:
+        """Dimension of S (0 in case 2)."""
+        return 0 if self.case == 2 else self.end_set_one().dim(self.manifold)
+
+    def end_set_one(self, i=0):
+        """The end set of agent i (unstacked)."""
+        return jax.tree.map(lambda leaf: leaf[i], self.end_set)
+
+    # -- validation -----------------------------------------------------------------------
+    def _validate(self, agents):
+        M = self.manifold
+        if not bool(jnp.all(jnp.isfinite(self.horizon))) or not float(self.horizon) > 0:
+            raise ValueError(f"horizon: must be a finite number > 0, got {float(self.horizon)}")
+        if not np.isfinite(float(self.kappa)) or float(self.kappa) < 0:
+            raise ValueError(f"kappa: must be finite and >= 0, got {float(self.kappa)}")
+        for i, a in enumerate(agents):
+            for name in ("start", "start_velocity", "end", "end_velocity"):
+                v = getattr(a, name)
+                if v is not None and not bool(jnp.all(jnp.isfinite(jnp.asarray(v)))):
+                    raise ValueError(f"agents[{i}].{name}: contains NaN or inf")
+            if not bool(M.belongs(self.start[i], atol=1e-6)):
+                raise ValueError(f"agents[{i}].start: not a point of {M!r}")
+            if not bool(M.is_tangent(self.start[i], self.start_velocity[i], atol=1e-6)):
+                raise ValueError(f"agents[{i}].start_velocity: not tangent to {M!r} at start")
+            if self.case in (1, 2) and not bool(M.belongs(self.end[i], atol=1e-6)):
+                raise ValueError(f"agents[{i}].end: not a point of {M!r}")
+            if self.case == 2 and not bool(M.is_tangent(self.end[i], self.end_velocity[i], atol=1e-6)):
+                raise ValueError(f"agents[{i}].end_velocity: not tangent to {M!r} at end")
+            if self.case == 1:
+                viol = float(self.end_set_one(i).violation(M, self.end[i]))
+                if not viol <= 1e-6:
+                    raise ValueError(f"agents[{i}].end: not on its end_set (constraint violation {viol:.3g})")
+            if self.case in (1, 3, 4) and isinstance(self.end_set_one(i), LevelSet | EndSet):
+                s = self.end_set_one(i)
+                for leaf in jax.tree.leaves(s):
+                    if not bool(jnp.all(jnp.isfinite(leaf))):
+                        raise ValueError(f"agents[{i}].end_set: contains NaN or inf")
+        for j, ob in enumerate(self.obstacles):
+            if not isinstance(ob, Obstacle | Disk | Cap):
+                raise ValueError(f"obstacles[{j}]: expected rv.Obstacle, rv.Disk or rv.Cap, got {type(ob).__name__}")
+            ob.check_manifold(M)
+            for leaf in jax.tree.leaves(ob):
+                if not bool(jnp.all(jnp.isfinite(leaf))):
+                    raise ValueError(f"obstacles[{j}]: contains NaN or inf")
+            if not float(ob.tau) > 0:
+                raise ValueError(f"obstacles[{j}].tau: must be > 0, got {float(ob.tau)}")
+            if isinstance(ob, Disk | Cap) and not float(ob.radius) >= 0:
+                raise ValueError(f"obstacles[{j}].radius: must be >= 0, got {float(ob.radius)}")
+            if isinstance(ob, Cap) and not bool(M.belongs(ob.center, atol=1e-6)):
+                raise ValueError(f"obstacles[{j}].center: not a point of {M!r}")
+            fixed = [("start", self.start)] + ([("end", self.end)] if self.case in (1, 2) else [])
+            for name, pts in fixed:
+                for i in range(self.n_agents):
+                    if not float(ob.clearance(M, pts[i])) > 0:
+                        raise ValueError(f"agents[{i}].{name}: inside obstacles[{j}]")
+        col = self.collision
+        if col is not None:
+            if not isinstance(col, Collision):
+                raise ValueError(f"collision: expected rv.Collision, got {type(col).__name__}")
+            if not float(col.sigma) > 0:
+                raise ValueError(f"collision.sigma: must be > 0, got {float(col.sigma)}")
+            if not float(col.radius) >= 0:
+                raise ValueError(f"collision.radius: must be >= 0, got {float(col.radius)}")
+            if not float(col.power) > 0:
+                raise ValueError(f"collision.power: must be > 0, got {col.power}")
+            if col.cutoff is not None and not float(col.cutoff) > 2 * float(col.radius):
+                raise ValueError(f"collision.cutoff: must exceed 2 * radius, got {col.cutoff}")
+            fixed = [("start", self.start)] + ([("end", self.end)] if self.case in (1, 2) else [])
+            for name, pts in fixed:
+                for i in range(self.n_agents):
+                    for k in range(i + 1, self.n_agents):
+                        if not float(col.gap(M, pts[i], pts[k])) > 0:
+                            raise ValueError(f"agents[{i}].{name} and agents[{k}].{name}: in collision")
+
+
+jax.tree_util.register_pytree_node(Problem, Problem.tree_flatten, Problem.tree_unflatten)
+
+__all__ = ["Agent", "Problem"]

@@ -1,0 +1,193 @@
+"""End sets S ⊂ M for the boundary conditions at T (DESIGN.md §1).
+
+A set gives what the planner and the checks need: a projection onto S, an orthonormal basis
+of T_x S, the tangent projector onto T_x S, a retraction ``η ↦ S.retract(M, x, η)`` (the
+coordinates in which a free end node is optimised) and membership. Sets are pytrees: their
+array data are leaves, so sets of several agents stack and problems can be vmapped.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._pytree import pytree_dataclass as _pytree
+from .manifolds import SE2, Euclidean, Manifold, Sphere
+
+
+class EndSet:
+    """Base class of end sets. Subclasses define ``constraint`` (c(x) = 0 on S) or override."""
+
+    #: number of constraints k (dim S = dim M − k)
+    def codim(self, M: Manifold) -> int:
+        raise NotImplementedError
+
+    def dim(self, M: Manifold) -> int:
+        return M.dim - self.codim(M)
+
+    def check_manifold(self, M: Manifold) -> None:
+        """Raise ValueError if S cannot live on M."""
+
+    def constraint(self, M, x):
+        raise NotImplementedError
+
+    # -- generic level-set machinery ------------------------------------------------------
+    def normals(self, M, x):
+        """Riemannian gradients of the constraints at x: (k, *point_shape)."""
+        jac = jax.jacrev(lambda p: jnp.atleast_1d(self.constraint(M, p)))(x)
+        return jax.vmap(lambda g: M.egrad_to_rgrad(x, g))(jac)
+
+    def _gram(self, M, x, normals):
+        return jax.vmap(lambda a: jax.vmap(lambda b: M.inner(x, a, b))(normals))(normals)
+
+    def tangent_proj(self, M, x, v):
+        """Orthogonal projection of v onto T_x S (v is first projected onto T_x M)."""
+        v = M.proj(x, v)
+        nrm = self.normals(M, x)
+        coef = jnp.linalg.solve(self._gram(M, x, nrm), jax.vmap(lambda a: M.inner(x, a, v))(nrm))
+        return v - jnp.tensordot(coef, nrm, axes=1)
+
+    def tangent_basis(self, M, x):
+        """Orthonormal basis of T_x S: (dim S, *point_shape), the null space of the Jacobian."""
+        basis = M.tangent_basis(x)
+        nrm = self.normals(M, x)
+        jac = jax.vmap(lambda a: jax.vmap(lambda b: M.inner(x, a, b))(basis))(nrm)  # (k, m)
+        _, _, vt = jnp.linalg.svd(jac, full_matrices=True)
+        return jnp.tensordot(vt[self.codim(M) :], basis, axes=1)
+
+    def project(self, M, x, iterations=12):
+        """A point of S near x: Gauss–Newton on c composed with exp (minimum-norm steps)."""
+
+        def step(_, y):
+            nrm = self.normals(M, y)
+            c = jnp.atleast_1d(self.constraint(M, y))
+            coef = jnp.linalg.solve(self._gram(M, y, nrm), c)
+            return M.exp(y, -jnp.tensordot(coef, nrm, axes=1))
+
+        return jax.lax.fori_loop(0, iterations, step, x)
+
+    def retract(self, M, x, eta):
+        """Point of S with tangent coordinates η ∈ ℝ^{dim S} around x ∈ S."""
+        v = jnp.tensordot(eta, self.tangent_basis(M, x), axes=1)
+        return self.project(M, M.exp(x, v))
+
+    def violation(self, M, x):
+        """|c(x)|: how far x is from S."""
+        return jnp.max(jnp.abs(jnp.atleast_1d(self.constraint(M, x))))
+
+
+class Point(EndSet):
+    """S = {p}: a fixed end position."""
+
+    p: jax.Array
+
+    def codim(self, M):
+        return M.dim
+
+    def constraint(self, M, x):
+        return M.log(self.p, x)
+
+    def tangent_proj(self, M, x, v):
+        return jnp.zeros_like(v)
+
+    def tangent_basis(self, M, x):
+        return jnp.zeros((0,) + tuple(M.point_shape), dtype=jnp.asarray(x).dtype)
+
+    def project(self, M, x, iterations=0):
+        return jnp.broadcast_to(self.p, jnp.shape(x)).astype(jnp.asarray(x).dtype)
+
+    def violation(self, M, x):
+        return M.dist(self.p, x)
+
+
+Point = _pytree(Point, ["p"])
+
+
+class LevelSet(EndSet):
+    """S = {x ∈ M : fn(x) = 0} for fn: point → ℝ^k with a surjective differential on S.
+
+    ``fn`` is evaluated on ambient points; it may be any smooth extension.
+    """
+
+    manifold: Manifold
+    fn: object
+
+    def codim(self, M):
+        shape = jax.eval_shape(lambda p: jnp.atleast_1d(self.fn(p)), jnp.zeros(M.point_shape))
+        if len(shape.shape) != 1:
+            raise ValueError(f"LevelSet: fn must return a scalar or a vector, got shape {shape.shape}")
+        return shape.shape[0]
+
+    def check_manifold(self, M):
+        if self.manifold != M:
+            raise ValueError(f"end_set: LevelSet was built on {self.manifold!r}, the problem is on {M!r}")
+
+    def constraint(self, M, x):
+        return self.fn(x)
+
+
+LevelSet = _pytree(LevelSet, [], ["manifold", "fn"])
+
+
+def _planar(M):
+    if isinstance(M, SE2):
+        return True
+    if isinstance(M, Euclidean) and M.dim == 2:
+        return False
+    raise ValueError(f"end_set: Circle needs SE2 or Euclidean(2), got {M!r}")
+
+
+class Circle(EndSet):
+    """Positions on a circle in the plane; on SE(2) the angle is free (the paper's S¹ × circle)."""
+
+    center: jax.Array
+    radius: jax.Array
+
+    def codim(self, M):
+        return 1
+
+    def check_manifold(self, M):
+        _planar(M)
+
+    def constraint(self, M, x):
+        q = x[:2] - self.center
+        return (jnp.dot(q, q) - self.radius**2) / (2.0 * self.radius)
+
+    def project(self, M, x, iterations=0):
+        q = x[:2] - self.center
+        r2 = jnp.dot(q, q)
+        safe = jnp.where(r2 > 0, r2, 1.0)
+        unit = jnp.where(r2 > 0, q / jnp.sqrt(safe), jnp.array([1.0, 0.0], dtype=q.dtype))
+        return x.at[:2].set(self.center + self.radius * unit)
+
+
+Circle = _pytree(Circle, ["center", "radius"])
+
+
+class Latitude(EndSet):
+    """The circle of colatitude φ on S² (angle from the north pole e_z)."""
+
+    colatitude: jax.Array
+
+    def codim(self, M):
+        return 1
+
+    def check_manifold(self, M):
+        if not (isinstance(M, Sphere) and M.n == 2):
+            raise ValueError(f"end_set: Latitude needs Sphere(2), got {M!r}")
+
+    def constraint(self, M, x):
+        return x[2] - jnp.cos(self.colatitude)
+
+    def project(self, M, x, iterations=0):
+        h2 = x[0] ** 2 + x[1] ** 2
+        safe = jnp.where(h2 > 0, h2, 1.0)
+        hx = jnp.where(h2 > 0, x[0] / jnp.sqrt(safe), 1.0)
+        hy = jnp.where(h2 > 0, x[1] / jnp.sqrt(safe), 0.0)
+        s, c = jnp.sin(self.colatitude), jnp.cos(self.colatitude)
+        return jnp.stack([s * hx, s * hy, c * jnp.ones_like(hx)]).astype(x.dtype)
+
+
+Latitude = _pytree(Latitude, ["colatitude"])
+
+__all__ = ["EndSet", "Point", "LevelSet", "Circle", "Latitude"]

@@ -1,0 +1,133 @@
+"""Riemannian Newton with Levenberg–Marquardt damping on the banded Hessian.
+
+Each iteration pulls J_h back to tangent coordinates at the current iterate, forms the
+exact gradient and block-pentadiagonal Hessian (``tangent.gradient_and_hessian``) and
+solves ``(H + λ s I) p = −g`` by banded Cholesky (s: the mean Hessian diagonal). A failed
+factorisation (H not positive definite) or a trial point with any infinite potential or
+non-finite energy is rejected and λ raised; accepted iterates therefore stay feasible.
+λ starts at 0 (pure Newton) and is updated from the ratio ρ of actual to predicted
+decrease (Nielsen's rule), so that near the solution full Newton steps are taken and
+convergence is quadratic. The whole loop is one ``lax.while_loop``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import tangent as tg
+from .linalg import banded_matvec, banded_solve
+
+# status codes (see rvplan.solve.STATUS)
+RUNNING, CONVERGED, MAX_ITER, STEP_FAILED, NON_FINITE = 0, 1, 2, 3, 4
+
+
+class State(NamedTuple):
+    it: tg.Iterate
+    energy: jax.Array
+    grad: jax.Array
+    hess: tuple
+    gnorm: jax.Array
+    lam: jax.Array
+    nu: jax.Array
+    iteration: jax.Array
+    status: jax.Array
+    history: jax.Array  # (max_iter + 1, 3): energy, gradient measure, step length
+    fresh: jax.Array  # the iterate changed: gradient and Hessian must be formed again
+
+
+def _linearise(prob, it):
+    fr = tg.frame(prob, it)
+    g, H, _ = tg.gradient_and_hessian(prob, it, fr)
+    return fr, g, H
+
+
+def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
+    """Run damped Newton from a feasible iterate. Returns the final ``State``."""
+    dtype = it0.path.dtype
+    n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
+    eps = jnp.finfo(dtype).eps
+    K, b = N + 1, n * m
+    J0 = tg.energy_at(prob, it0)
+    zero_hess = (jnp.zeros((K, b, b), dtype),) * 3
+    history = jnp.full((max_iter + 1, 3), jnp.nan, dtype)
+    status0 = jnp.where(jnp.isfinite(J0), RUNNING, NON_FINITE)
+    state = State(
+        it0,
+        J0,
+        jnp.zeros((K, b), dtype),
+        zero_hess,
+        jnp.asarray(jnp.inf, dtype),
+        jnp.zeros((), dtype),
+        jnp.asarray(2.0, dtype),
+        jnp.asarray(0),
+        status0,
+        history,
+        jnp.asarray(True),
+    )
+
+    def cond(s):
+        return s.status == RUNNING
+
+    def linearise(s):
+        # One place in the program where the Hessian is formed: only after an accepted step.
+        def new(_):
+            _, g, H = _linearise(prob, s.it)
+            return g, H
+
+        g, H = jax.lax.cond(s.fresh, new, lambda _: (s.grad, s.hess), None)
+        gn = tg.node_gradient_norm(prob, g)
+        history = s.history.at[s.iteration, 1].set(gn).at[s.iteration, 0].set(s.energy)
+        return s._replace(grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
+
+    def body(s):
+        s = linearise(s)
+        done = s.gnorm <= tol
+        diag, sub1, sub2 = s.hess
+        scale = jnp.mean(jnp.abs(jnp.diagonal(diag, axis1=1, axis2=2)))
+        damped = diag + (s.lam * scale) * jnp.eye(diag.shape[-1], dtype=dtype)
+        p, ok = banded_solve(damped, sub1, sub2, -s.grad)
+        p = jnp.where(ok, p, 0.0)
+        if max_step is not None:
+            node = jnp.max(jnp.linalg.norm(p.reshape(N + 1, n, m), axis=-1))
+            p = p * jnp.minimum(1.0, max_step / jnp.maximum(node, 1e-300))
+        pred = -(jnp.sum(s.grad * p) + 0.5 * jnp.sum(p * banded_matvec(diag, sub1, sub2, p)))
+        fr = tg.frame(prob, s.it)
+        trial = tg.retract(prob, s.it, fr, p.reshape(N + 1, n, m))
+        J_t = tg.energy_at(prob, trial)
+        actual = s.energy - J_t
+        rho = actual / jnp.where(pred > 0, pred, 1.0)
+        # At the rounding floor ρ is noise: accept steps that do not increase J beyond it.
+        floor = 100.0 * eps * jnp.maximum(jnp.abs(s.energy), 1.0)
+        accept = ~done & ok & jnp.isfinite(J_t) & (((pred > 0) & (rho > 1e-4)) | ((pred <= floor) & (actual >= -floor)))
+
+        lam_up = jnp.maximum(s.lam * s.nu, 1e-8)
+        lam_down = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
+        lam = jnp.where(accept, jnp.where(lam_down < 1e-12, 0.0, lam_down), lam_up)
+        nu = jnp.where(accept, 2.0, s.nu * 2.0)
+        it = jax.tree.map(lambda a, c: jnp.where(accept, a, c), trial, s.it)
+        J = jnp.where(accept, J_t, s.energy)
+        k = jnp.where(done, s.iteration, s.iteration + 1)
+        status = jnp.where(done, CONVERGED, RUNNING)
+        status = jnp.where(~jnp.isfinite(s.gnorm), NON_FINITE, status)
+        status = jnp.where((status == RUNNING) & (lam > 1e12), STEP_FAILED, status)
+        status = jnp.where((status == RUNNING) & (k >= max_iter), MAX_ITER, status)
+        step_len = jnp.where(accept, jnp.sqrt(jnp.sum(p * p)), 0.0)
+        history = jnp.where(done, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
+        return State(it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept)
+
+    state = jax.lax.while_loop(cond, body, state)
+    # Where the loop stopped on a limit the last accepted step was not measured: do it
+    # with a (cheap) reverse-mode gradient.
+    g = jax.lax.cond(
+        state.status == CONVERGED,
+        lambda _: state.grad,
+        lambda _: tg.gradient(prob, state.it, tg.frame(prob, state.it)),
+        None,
+    )
+    state = state._replace(grad=g, gnorm=tg.node_gradient_norm(prob, g))
+    final = jnp.where(state.gnorm <= tol, CONVERGED, state.status)
+    final = jnp.where(~(jnp.isfinite(state.energy) & jnp.isfinite(state.gnorm)), NON_FINITE, final)
+    return state._replace(status=final)

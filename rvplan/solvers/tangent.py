@@ -1,0 +1,203 @@
+"""Tangent coordinates around an iterate, and J_h's gradient and banded Hessian in them.
+
+The unknowns are arranged time-major in K = N + 1 blocks of size b = n · m
+(``Z``: (K, n, m)):
+
+* block j − 1 for 1 ≤ j ≤ N − 1: interior node j, x_j = exp(x̄_j, B_j ξ);
+* block N − 1: the end node, x_N = proj_S(exp(x̄_N, B^S η)) where it is free on S (cases 3,
+  4), otherwise padding;
+* block N: the end velocity, v_N = P_{T S}(v̄_N + B^S ζ) where it is free (cases 1, 3),
+  otherwise padding.
+
+Only the first dim S coordinates of the end blocks are used; the others carry an identity
+Hessian and a zero gradient. At Z = 0 the pulled-back gradient and Hessian are the
+Riemannian ones (up to the retraction's second-order term, which vanishes at critical
+points), so Newton on them converges quadratically.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..energy import end_window, energy_of_path, interior_window, start_term
+
+
+class Iterate(NamedTuple):
+    """A point of the search space: the full path and the end velocities."""
+
+    path: jax.Array  # (n, N + 1, *ps)
+    v_end: jax.Array  # (n, *ps)
+
+
+class Frame(NamedTuple):
+    """Orthonormal tangent bases at an iterate."""
+
+    nodes: jax.Array  # (N + 1, n, m, *ps), time-major
+    end: jax.Array  # (n, dim S, *ps)
+
+
+def frame(prob, it: Iterate) -> Frame:
+    M = prob.manifold
+    nodes = jnp.moveaxis(it.path, 1, 0)
+    B = jax.vmap(jax.vmap(M.tangent_basis))(nodes)
+    if prob.case == 2:
+        Bs = jnp.zeros((prob.n_agents, 0, *M.point_shape), it.path.dtype)
+    else:
+        Bs = jax.vmap(lambda s, x: s.tangent_basis(M, x))(prob.end_set, nodes[-1])
+    return Frame(B, Bs)
+
+
+def _free(M, xbar, B, z):
+    return jax.vmap(lambda x, b, zz: M.exp(x, jnp.tensordot(zz, b, axes=1)))(xbar, B, z)
+
+
+def _end_node(prob, xbar, Bs, z):
+    if prob.case not in (3, 4):
+        return xbar
+    M, ms = prob.manifold, Bs.shape[1]
+    return jax.vmap(lambda s, x, b, zz: s.project(M, M.exp(x, jnp.tensordot(zz[:ms], b, axes=1))))(
+        prob.end_set, xbar, Bs, z
+    )
+
+
+def _end_velocity(prob, X, vbar, Bs, z):
+    if prob.case == 2:
+        return prob.end_velocity
+    if prob.case == 4:
+        return jnp.zeros_like(vbar)
+    M, ms = prob.manifold, Bs.shape[1]
+    return jax.vmap(lambda s, x, v, b, zz: s.tangent_proj(M, x, v + jnp.tensordot(zz[:ms], b, axes=1)))(
+        prob.end_set, X, vbar, Bs, z
+    )
+
+
+def retract(prob, it: Iterate, fr: Frame, Z) -> Iterate:
+    """The iterate with tangent coordinates Z (K, n, m) around ``it``."""
+    M, N = prob.manifold, prob.steps
+    nodes = jnp.moveaxis(it.path, 1, 0)
+    interior = jax.vmap(lambda x, b, z: _free(M, x, b, z))(nodes[1:N], fr.nodes[1:N], Z[: N - 1])
+    end = _end_node(prob, nodes[N], fr.end, Z[N - 1])
+    v = _end_velocity(prob, end, it.v_end, fr.end, Z[N])
+    path = jnp.concatenate([nodes[:1], interior, end[None]])
+    return Iterate(jnp.moveaxis(path, 0, 1), v)
+
+
+def _window_data(prob, it: Iterate, fr: Frame):
+    """Per-window data of the windows c = 1 … N − 1 (blocks c − 1, c, c + 1).
+
+    All of them share one code path (so one Hessian is compiled): a node that is fixed
+    (the start in window 1, a fixed end in window N − 1) gets a zero mask on its
+    coordinates, a free end on S gets projected, and a_0 is switched on in window 1 only.
+    """
+    N = prob.steps
+    nodes = jnp.moveaxis(it.path, 1, 0)
+    c = jnp.arange(1, N)
+    xs = jnp.stack([nodes[c - 1], nodes[c], nodes[c + 1]], axis=1)  # (N − 1, 3, n, *ps)
+    bs = jnp.stack([fr.nodes[c - 1], fr.nodes[c], fr.nodes[c + 1]], axis=1)
+    free = jnp.ones((N - 1, 3), it.path.dtype).at[0, 0].set(0.0)
+    if prob.case in (1, 2):
+        free = free.at[N - 2, 2].set(0.0)
+    on_set = jnp.zeros(N - 1, bool).at[N - 2].set(prob.case in (3, 4))
+    first = (c == 1).astype(it.path.dtype)
+    return xs, bs, free, on_set, first
+
+
+def _interior_window_z(prob, fr, Zw, xs, bs, free, on_set, first):
+    M = prob.manifold
+    X = [_free(M, xs[i], bs[i], free[i] * Zw[i]) for i in range(3)]
+    if prob.case in (3, 4):
+        ms = fr.end.shape[1]
+        projected = jax.vmap(lambda s, x, b, zz: s.project(M, M.exp(x, jnp.tensordot(zz[:ms], b, axes=1))))(
+            prob.end_set, xs[2], fr.end, Zw[2]
+        )
+        X[2] = jnp.where(on_set, projected, X[2])
+    return interior_window(prob, *X) + first * start_term(prob, X[1])
+
+
+def _end_window_z(prob, it, fr, Zw):
+    M, N = prob.manifold, prob.steps
+    nodes = jnp.moveaxis(it.path, 1, 0)
+    XN = _end_node(prob, nodes[N], fr.end, Zw[1])
+    Xp = _free(M, nodes[N - 1], fr.nodes[N - 1], Zw[0])
+    return end_window(prob, Xp, XN, _end_velocity(prob, XN, it.v_end, fr.end, Zw[2]))
+
+
+def _grad_and_hessian(f, z, *args):
+    """Gradient and Hessian in one forward-over-reverse pass."""
+
+    def g(zz):
+        gz = jax.grad(f)(zz, *args)
+        return gz, gz
+
+    H, gz = jax.jacfwd(g, has_aux=True)(z)
+    return gz, H
+
+
+def gradient_and_hessian(prob, it: Iterate, fr: Frame):
+    """Gradient (K, b) and block-pentadiagonal Hessian of J_h at Z = 0.
+
+    Each window's local gradient and (3b × 3b) Hessian come from autodiff; they are
+    scattered into the bands. Returns ``(grad, (diag, sub1, sub2), used)`` where ``used``
+    (K, b) marks the coordinates that are real unknowns.
+    """
+    n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
+    b = n * m
+    dtype = it.path.dtype
+    z3 = jnp.zeros((3, n, m), dtype)
+    data = _window_data(prob, it, fr)
+    g_mid, H_mid = jax.vmap(lambda *d: _grad_and_hessian(lambda z, *a: _interior_window_z(prob, fr, z, *a), z3, *d))(
+        *data
+    )
+    g_end, H_end = _grad_and_hessian(lambda z: _end_window_z(prob, it, fr, z), z3)
+    g_all = jnp.concatenate([g_mid, g_end[None]]).reshape(N, 3, b)
+    H_all = jnp.concatenate([H_mid, H_end[None]]).reshape(N, 3, b, 3, b)
+    centre = jnp.arange(1, N + 1)  # window c spans blocks c − 1, c, c + 1 (block 0 = start)
+
+    grad = jnp.zeros((N + 2, b), dtype)
+    diag = jnp.zeros((N + 2, b, b), dtype)
+    sub1 = jnp.zeros((N + 2, b, b), dtype)
+    sub2 = jnp.zeros((N + 2, b, b), dtype)
+    for i in range(3):
+        grad = grad.at[centre - 1 + i].add(g_all[:, i])
+        diag = diag.at[centre - 1 + i].add(H_all[:, i, :, i, :])
+    sub1 = sub1.at[centre].add(H_all[:, 1, :, 0, :]).at[centre + 1].add(H_all[:, 2, :, 1, :])
+    sub2 = sub2.at[centre + 1].add(H_all[:, 2, :, 0, :])
+    grad, diag, sub1, sub2 = grad[1:], diag[1:], sub1[1:], sub2[1:]
+    sub2 = sub2.at[:2].set(0.0)
+    sub1 = sub1.at[:1].set(0.0)
+
+    used = used_mask(prob, fr, dtype)
+    diag = diag + jax.vmap(jnp.diag)(1.0 - used)
+    return grad * used, (diag, sub1, sub2), used
+
+
+def used_mask(prob, fr: Frame, dtype):
+    n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
+    ms = fr.end.shape[1]
+    part = (jnp.arange(m) < ms).astype(dtype)
+    node_end = part if prob.case in (3, 4) else jnp.zeros(m, dtype)
+    vel_end = part if prob.case in (1, 3) else jnp.zeros(m, dtype)
+    rows = jnp.concatenate([jnp.ones((N - 1, m), dtype), node_end[None], vel_end[None]])
+    return jnp.repeat(rows[:, None, :], n, axis=1).reshape(N + 1, n * m)
+
+
+def gradient(prob, it: Iterate, fr: Frame):
+    """Gradient (K, b) of J_h at Z = 0 by reverse mode through ``retract``."""
+    n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
+    Z = jnp.zeros((N + 1, n, m), it.path.dtype)
+    g = jax.grad(lambda z: energy_at(prob, retract(prob, it, fr, z)))(Z)
+    return g.reshape(N + 1, n * m) * used_mask(prob, fr, it.path.dtype)
+
+
+def energy_at(prob, it: Iterate):
+    return energy_of_path(prob, it.path, it.v_end)
+
+
+def node_gradient_norm(prob, grad):
+    """max over (block, agent) of the gradient norm, divided by h (the stopping measure)."""
+    n, m = prob.n_agents, prob.manifold.dim
+    per = jnp.linalg.norm(grad.reshape(grad.shape[0], n, m), axis=-1)
+    return jnp.max(per) / prob.h
