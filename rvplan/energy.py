@@ -48,8 +48,10 @@ def _acc_energy(M, x, a):
 def interior_window(prob, Xp, X, Xn):
     """Window c for 1 ≤ c < N: h ½‖a_c‖² + κ/(2h) d(x_{c−1}, x_c)² + h V(X_c), all agents."""
     M, h = prob.manifold, prob.h
-    acc = (jax.vmap(M.log)(X, Xn) + jax.vmap(M.log)(X, Xp)) / h**2
-    kinetic = prob.kappa / (2.0 * h) * jax.vmap(M.sqdist)(Xp, X)
+    back = jax.vmap(M.log)(X, Xp)
+    acc = (jax.vmap(M.log)(X, Xn) + back) / h**2
+    # d(x_{c−1}, x_c)² = ‖log_{x_c} x_{c−1}‖²: the log is already at hand
+    kinetic = prob.kappa / (2.0 * h) * jax.vmap(M.inner)(X, back, back)
     return jnp.sum(h * _acc_energy(M, X, acc) + kinetic) + h * node_potential(prob, X)
 
 
@@ -64,10 +66,11 @@ def start_term(prob, X1):
 def end_window(prob, Xp, X, V):
     """Window N: w_N ½‖a_N‖² (not in case 4) + κ/(2h) d(x_{N−1}, x_N)² + w_N V(X_N)."""
     M, h = prob.manifold, prob.h
-    kinetic = prob.kappa / (2.0 * h) * jax.vmap(M.sqdist)(Xp, X)
+    back = jax.vmap(M.log)(X, Xp)
+    kinetic = prob.kappa / (2.0 * h) * jax.vmap(M.inner)(X, back, back)
     total = jnp.sum(kinetic) + 0.5 * h * node_potential(prob, X)
     if prob.case != 4:
-        acc = 2.0 * (jax.vmap(M.log)(X, Xp) + h * V) / h**2
+        acc = 2.0 * (back + h * V) / h**2
         total = total + jnp.sum(0.5 * h * _acc_energy(M, X, acc))
     return total
 

@@ -19,10 +19,13 @@ from .solvers import tangent as tg
 STATUS = {
     _newton.RUNNING: "running",
     _newton.CONVERGED: "converged",
-    _newton.MAX_ITER: "max_iter: iteration limit reached before tol",
-    _newton.STEP_FAILED: "step failed: no acceptable step (damping exhausted)",
-    _newton.NON_FINITE: "non-finite energy or gradient",
+    # the gradient's rounding floor (~ eps / h⁴) lies above tol: minimiser to working precision
+    _newton.AT_FLOOR: "converged: rounding floor",
+    _newton.MAX_ITER: "max_iter",
+    _newton.STEP_FAILED: "step failed",
+    _newton.NON_FINITE: "non-finite",
 }
+_CONVERGED_CODES = (_newton.CONVERGED, _newton.AT_FLOOR)
 
 
 @dataclasses.dataclass
@@ -237,7 +240,7 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
         path=it.path,
         times=prob.times,
         energy=J,
-        converged=(code == _newton.CONVERGED) and path_ok and bool(jnp.isfinite(J)),
+        converged=(code in _CONVERGED_CODES) and path_ok and bool(jnp.isfinite(J)),
         iterations=int(k),
         grad_norm=float(gn),
         status=STATUS[code],

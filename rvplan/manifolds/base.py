@@ -97,6 +97,14 @@ class Manifold(abc.ABC):
         """Whether x is a point of M up to ``atol``."""
 
     # -- derived operations ---------------------------------------------------------------
+    def retraction(self, x, v):
+        """A second-order retraction (agrees with ``exp`` to second order in v).
+
+        Pull-backs through it have the same gradient and Hessian at v = 0 as through
+        ``exp``; spaces override it with something cheaper to differentiate.
+        """
+        return self.exp(x, v)
+
     def norm(self, x, v):
         """‖v‖_x, with a zero gradient (never NaN) at v = 0."""
         return safe_norm(self.inner(x, v, v))

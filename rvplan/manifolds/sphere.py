@@ -29,6 +29,11 @@ class Sphere(Manifold):
         # steps and changes no derivative along tangent directions.
         return y / jnp.sqrt(jnp.dot(y, y))
 
+    def retraction(self, x, v):
+        # (x + v)/|x + v| = x + v − ½|v|² x + O(|v|³): second order, like exp.
+        y = x + v
+        return y / jnp.sqrt(jnp.dot(y, y))
+
     def _default_direction(self, x):
         """Unit tangent at x used at the antipode, where every direction is minimising."""
         k = jnp.argmin(jnp.abs(x))

@@ -21,7 +21,7 @@ from . import tangent as tg
 from .linalg import banded_matvec, banded_solve
 
 # status codes (see rvplan.solve.STATUS)
-RUNNING, CONVERGED, MAX_ITER, STEP_FAILED, NON_FINITE = 0, 1, 2, 3, 4
+RUNNING, CONVERGED, MAX_ITER, STEP_FAILED, NON_FINITE, AT_FLOOR = 0, 1, 2, 3, 4, 5
 
 
 class State(NamedTuple):
@@ -82,40 +82,68 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         history = s.history.at[s.iteration, 1].set(gn).at[s.iteration, 0].set(s.energy)
         return s._replace(grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
 
-    def body(s):
-        s = linearise(s)
-        done = s.gnorm <= tol
+    def candidate(s, fr, matrix, size):
+        """Step from (matrix) p = −g, capped; its trial point, energy, ρ and acceptability."""
         diag, sub1, sub2 = s.hess
-        scale = jnp.mean(jnp.abs(jnp.diagonal(diag, axis1=1, axis2=2)))
-        damped = diag + (s.lam * scale) * jnp.eye(diag.shape[-1], dtype=dtype)
-        p, ok = banded_solve(damped, sub1, sub2, -s.grad)
+        p, ok = banded_solve(matrix, sub1, sub2, -s.grad)
         p = jnp.where(ok, p, 0.0)
         if max_step is not None:
             node = jnp.max(jnp.linalg.norm(p.reshape(N + 1, n, m), axis=-1))
             p = p * jnp.minimum(1.0, max_step / jnp.maximum(node, 1e-300))
         pred = -(jnp.sum(s.grad * p) + 0.5 * jnp.sum(p * banded_matvec(diag, sub1, sub2, p)))
-        fr = tg.frame(prob, s.it)
         trial = tg.retract(prob, s.it, fr, p.reshape(N + 1, n, m))
         J_t = tg.energy_at(prob, trial)
         actual = s.energy - J_t
         rho = actual / jnp.where(pred > 0, pred, 1.0)
-        # At the rounding floor ρ is noise: accept steps that do not increase J beyond it.
-        floor = 100.0 * eps * jnp.maximum(jnp.abs(s.energy), 1.0)
-        accept = ~done & ok & jnp.isfinite(J_t) & (((pred > 0) & (rho > 1e-4)) | ((pred <= floor) & (actual >= -floor)))
+        # At the rounding floor ρ is noise (J_h itself is only known to ~1e-13 relative):
+        # a step the model calls negligible is acceptable unless J rises beyond that noise.
+        negligible = (pred <= 100.0 * eps * size) & (actual >= -1e4 * eps * size)
+        usable = ok & jnp.isfinite(J_t)
+        return p, ok, trial, J_t, rho, usable, negligible
+
+    def body(s):
+        s = linearise(s)
+        done = s.gnorm <= tol
+        diag = s.hess[0]
+        fr = tg.frame(prob, s.it)
+        size = jnp.maximum(jnp.abs(s.energy), 1.0)
+        scale = jnp.mean(jnp.abs(jnp.diagonal(diag, axis1=1, axis2=2)))
+        eye = jnp.eye(diag.shape[-1], dtype=dtype)
+        # Two candidates: the pure Newton step, taken whenever it is good (ρ > 1/4), which
+        # makes convergence quadratic however large λ became; and the damped step.
+        p_n, ok_n, trial_n, J_n, rho_n, usable_n, negl_n = candidate(s, fr, diag, size)
+        p_d, _, trial_d, J_d, rho_d, usable_d, negl_d = candidate(s, fr, diag + (s.lam * scale) * eye, size)
+        # A pure Newton step at the rounding level with a rounding-level decrement means
+        # the iterate is the minimiser to working precision (the gradient's rounding floor,
+        # ~ eps / h⁴ in the stopping measure, may lie above a small tol for large N).
+        path_scale = 1.0 + jnp.max(jnp.abs(s.it.path))
+        done_floor = (
+            ~done
+            & ok_n
+            & (jnp.max(jnp.abs(p_n)) <= 1e3 * eps * path_scale)
+            & (jnp.abs(jnp.sum(p_n * s.grad)) <= 1e3 * eps * size)
+        )
+        go = ~done & ~done_floor
+        take_n = go & usable_n & ((rho_n > 0.25) | negl_n)
+        take_d = go & ~take_n & usable_d & ((rho_d > 1e-4) | negl_d)
+        accept = take_n | take_d
+        rho = jnp.where(take_n, rho_n, rho_d)
+        p = jnp.where(take_n, p_n, p_d)
 
         lam_up = jnp.maximum(s.lam * s.nu, 1e-8)
         lam_down = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
         lam = jnp.where(accept, jnp.where(lam_down < 1e-12, 0.0, lam_down), lam_up)
         nu = jnp.where(accept, 2.0, s.nu * 2.0)
+        trial = jax.tree.map(lambda a, b: jnp.where(take_n, a, b), trial_n, trial_d)
         it = jax.tree.map(lambda a, c: jnp.where(accept, a, c), trial, s.it)
-        J = jnp.where(accept, J_t, s.energy)
-        k = jnp.where(done, s.iteration, s.iteration + 1)
-        status = jnp.where(done, CONVERGED, RUNNING)
+        J = jnp.where(take_n, J_n, jnp.where(take_d, J_d, s.energy))
+        k = jnp.where(done | done_floor, s.iteration, s.iteration + 1)
+        status = jnp.where(done, CONVERGED, jnp.where(done_floor, AT_FLOOR, RUNNING))
         status = jnp.where(~jnp.isfinite(s.gnorm), NON_FINITE, status)
         status = jnp.where((status == RUNNING) & (lam > 1e12), STEP_FAILED, status)
         status = jnp.where((status == RUNNING) & (k >= max_iter), MAX_ITER, status)
         step_len = jnp.where(accept, jnp.sqrt(jnp.sum(p * p)), 0.0)
-        history = jnp.where(done, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
+        history = jnp.where(done | done_floor, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
         return State(it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept)
 
     state = jax.lax.while_loop(cond, body, state)
@@ -128,6 +156,6 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         None,
     )
     state = state._replace(grad=g, gnorm=tg.node_gradient_norm(prob, g))
-    final = jnp.where(state.gnorm <= tol, CONVERGED, state.status)
+    final = jnp.where((state.gnorm <= tol) & (state.status != AT_FLOOR), CONVERGED, state.status)
     final = jnp.where(~(jnp.isfinite(state.energy) & jnp.isfinite(state.gnorm)), NON_FINITE, final)
     return state._replace(status=final)

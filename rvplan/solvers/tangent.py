@@ -50,8 +50,11 @@ def frame(prob, it: Iterate) -> Frame:
     return Frame(B, Bs)
 
 
-def _free(M, xbar, B, z):
-    return jax.vmap(lambda x, b, zz: M.exp(x, jnp.tensordot(zz, b, axes=1)))(xbar, B, z)
+def _free(M, xbar, B, z, second_order=False):
+    """Nodes exp(x̄, B z); with ``second_order`` the cheaper second-order retraction, which
+    has the same derivatives up to order two at z = 0 (used where Hessians are formed)."""
+    step = M.retraction if second_order else M.exp
+    return jax.vmap(lambda x, b, zz: step(x, jnp.tensordot(zz, b, axes=1)))(xbar, B, z)
 
 
 def _end_node(prob, xbar, Bs, z):
@@ -107,7 +110,7 @@ def _window_data(prob, it: Iterate, fr: Frame):
 
 def _interior_window_z(prob, fr, Zw, xs, bs, free, on_set, first):
     M = prob.manifold
-    X = [_free(M, xs[i], bs[i], free[i] * Zw[i]) for i in range(3)]
+    X = [_free(M, xs[i], bs[i], free[i] * Zw[i], second_order=True) for i in range(3)]
     if prob.case in (3, 4):
         ms = fr.end.shape[1]
         projected = jax.vmap(lambda s, x, b, zz: s.project(M, M.exp(x, jnp.tensordot(zz[:ms], b, axes=1))))(
@@ -121,7 +124,7 @@ def _end_window_z(prob, it, fr, Zw):
     M, N = prob.manifold, prob.steps
     nodes = jnp.moveaxis(it.path, 1, 0)
     XN = _end_node(prob, nodes[N], fr.end, Zw[1])
-    Xp = _free(M, nodes[N - 1], fr.nodes[N - 1], Zw[0])
+    Xp = _free(M, nodes[N - 1], fr.nodes[N - 1], Zw[0], second_order=True)
     return end_window(prob, Xp, XN, _end_velocity(prob, XN, it.v_end, fr.end, Zw[2]))
 
 

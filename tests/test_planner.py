@@ -1,0 +1,226 @@
+"""The planner: exact solutions at O(h²), Hessian, boundary cases, Newton's rate, L-BFGS."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from exact import fitted_order, geodesic_problem, harmonic_problem, latitude_problem
+
+import rvplan as rv
+from rvplan.solve import feasible_start
+from rvplan.solvers import tangent as tg
+from rvplan.solvers.linalg import banded_to_dense
+
+
+def path_error(sol, exact):
+    M = sol.problem.manifold
+    return float(jnp.max(jax.vmap(M.dist)(sol.path[0], exact(sol.times))))
+
+
+def measured_order(make, steps):
+    errors = []
+    for N in steps:
+        prob, exact = make(N)
+        sol = rv.solve(prob)
+        assert sol.converged, (N, sol.status)
+        errors.append(path_error(sol, exact))
+    return fitted_order(steps, errors), errors
+
+
+@pytest.mark.parametrize(
+    "manifold", [rv.Sphere(2), rv.SO3(), rv.SE2(mass=2.0, inertia=0.3), rv.Hyperbolic(2), rv.Euclidean(3)], ids=repr
+)
+def test_reparametrised_geodesics_converge_at_second_order(manifold):
+    steps = [16, 32, 64]
+    for kappa in (0.0, 2.0):
+        order, errors = measured_order(lambda N, k=kappa: geodesic_problem(manifold, k, N), steps)
+        assert abs(order - 2.0) < 0.3, (kappa, errors)
+
+
+def test_latitude_circle_converges_at_second_order():
+    """The π/4 latitude circle (κ = 0, V = 0) is a Riemannian cubic but not a geodesic."""
+    order, errors = measured_order(latitude_problem, [16, 32, 64, 128])
+    assert abs(order - 2.0) < 0.3, errors
+    assert errors[-1] < 1e-5
+
+
+def test_latitude_circle_held_by_a_height_potential():
+    """Derived exact solution with a potential: any colatitude φ, κ > 0, V = c z."""
+    order, errors = measured_order(
+        lambda N: latitude_problem(N, phi=1.2, omega=2.0, T=1.5, kappa=0.5, with_potential=True), [16, 32, 64]
+    )
+    assert abs(order - 2.0) < 0.3, errors
+    # without the potential the same data give a different curve
+    prob, exact = latitude_problem(32, phi=1.2, omega=2.0, T=1.5, kappa=0.5, with_potential=False)
+    assert path_error(rv.solve(prob), exact) > 1e-2
+
+
+def test_harmonic_se2_converges_at_second_order():
+    """Derived exact solution with a potential on SE(2): metric weights m, J in the gradient."""
+    order, errors = measured_order(harmonic_problem, [16, 32, 64])
+    assert abs(order - 2.0) < 0.3, errors
+
+
+# -- structure of the Newton system -------------------------------------------------------
+
+
+def two_agents_on_sphere(case, N=10):
+    M = rv.Sphere(2)
+    agents = []
+    for phi in (0.0, np.pi):
+        x0 = jnp.array([np.sin(1.2) * np.cos(phi), np.sin(1.2) * np.sin(phi), np.cos(1.2)])
+        v0 = 0.3 * M.proj(x0, jnp.array([-np.sin(phi), np.cos(phi), 0.0]))
+        end = jnp.array(
+            [np.sin(np.pi / 4) * np.cos(phi + 2.5), np.sin(np.pi / 4) * np.sin(phi + 2.5), np.cos(np.pi / 4)]
+        )
+        S = rv.Latitude(np.pi / 4)
+        kw = {
+            1: dict(end=end, end_set=S),
+            2: dict(end=end, end_velocity=jnp.zeros(3)),
+            3: dict(end_set=S),
+            4: dict(end_set=S, free_end_velocity=True),
+        }[case]
+        agents.append(rv.Agent(start=x0, start_velocity=v0, **kw))
+    return rv.Problem(
+        M,
+        agents,
+        horizon=2.0,
+        steps=N,
+        kappa=0.5,
+        obstacles=[rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.3, 0.01)],
+        collision=rv.Collision(sigma=0.5),
+    )
+
+
+def perturbed_start(prob, seed=0, size=0.05):
+    it = feasible_start(prob)
+    fr = tg.frame(prob, it)
+    shape = (prob.steps + 1, prob.n_agents, prob.manifold.dim)
+    used = tg.used_mask(prob, fr, jnp.float64).reshape(shape)
+    return tg.retract(prob, it, fr, size * used * jax.random.normal(jax.random.PRNGKey(seed), shape))
+
+
+@pytest.mark.parametrize("case", [1, 3])
+def test_banded_hessian_matches_dense_autodiff_and_finite_differences(case):
+    prob = two_agents_on_sphere(case, N=6)
+    it = perturbed_start(prob, seed=case)
+    fr = tg.frame(prob, it)
+    g, bands, used = jax.jit(tg.gradient_and_hessian)(prob, it, fr)
+    shape = (prob.steps + 1, prob.n_agents, prob.manifold.dim)
+
+    def f(z):
+        return tg.energy_at(prob, tg.retract(prob, it, fr, z.reshape(shape)))
+
+    z0 = jnp.zeros(int(np.prod(shape)))
+    u = np.asarray(used).ravel().astype(bool)
+    H = np.asarray(banded_to_dense(*bands))[u][:, u]
+    H_dense = np.asarray(jax.jit(jax.hessian(f))(z0))[u][:, u]
+    np.testing.assert_allclose(np.asarray(g).ravel(), np.asarray(jax.grad(f)(z0)) * u, atol=1e-9)
+    np.testing.assert_allclose(H, H_dense, atol=1e-9 * np.abs(H_dense).max())
+    # central differences of the gradient, column by column (independent of jax.hessian)
+    grad = jax.jit(jax.grad(f))
+    eps = 1e-6
+    cols = np.flatnonzero(u)[:: max(1, u.sum() // 12)]
+    for j in cols:
+        e = np.zeros(z0.shape)
+        e[j] = eps
+        fd = (np.asarray(grad(z0 + e)) - np.asarray(grad(z0 - e)))[u] / (2 * eps)
+        np.testing.assert_allclose(H[:, list(np.flatnonzero(u)).index(j)], fd, atol=1e-5 * np.abs(H).max())
+
+
+@pytest.mark.parametrize("case", [1, 2, 3, 4])
+def test_boundary_cases_hold_and_energy_is_stationary_in_free_end_data(case):
+    prob = two_agents_on_sphere(case)
+    sol = rv.solve(prob)
+    assert sol.converged, sol.status
+    M, S = prob.manifold, rv.Latitude(np.pi / 4)
+    x_end = sol.path[:, -1]
+    if case in (1, 3, 4):
+        for i in range(2):
+            assert float(S.violation(M, x_end[i])) < 1e-12
+    if case in (1, 2):
+        np.testing.assert_allclose(np.asarray(x_end), np.asarray(prob.end), atol=1e-14)
+    if case in (1, 3):  # v_N ∈ T S
+        for i in range(2):
+            v = sol.end_velocity[i]
+            np.testing.assert_allclose(np.asarray(S.tangent_proj(M, x_end[i], v)), np.asarray(v), atol=1e-12)
+    if case == 2:
+        np.testing.assert_allclose(np.asarray(sol.end_velocity), 0.0)
+    # stationarity of J_h along the free end data, by central differences of rv.energy
+    J0 = float(rv.energy(prob, sol.path, sol.end_velocity))
+    assert J0 == pytest.approx(float(sol.energy), rel=1e-12)
+    eps = 1e-5
+    for i in range(2):
+        b = S.tangent_basis(M, x_end[i])[0]
+        if case in (3, 4):  # move the end node along S
+            plus = sol.path.at[i, -1].set(S.retract(M, x_end[i], jnp.array([eps])))
+            minus = sol.path.at[i, -1].set(S.retract(M, x_end[i], jnp.array([-eps])))
+            vp = sol.end_velocity.at[i].set(S.tangent_proj(M, plus[i, -1], sol.end_velocity[i]))
+            vm = sol.end_velocity.at[i].set(S.tangent_proj(M, minus[i, -1], sol.end_velocity[i]))
+            dJ = (float(rv.energy(prob, plus, vp)) - float(rv.energy(prob, minus, vm))) / (2 * eps)
+            assert abs(dJ) < 1e-6, dJ
+        if case in (1, 3):  # move the end velocity within T S
+            vp = sol.end_velocity.at[i].add(eps * b)
+            vm = sol.end_velocity.at[i].add(-eps * b)
+            dJ = (float(rv.energy(prob, sol.path, vp)) - float(rv.energy(prob, sol.path, vm))) / (2 * eps)
+            assert abs(dJ) < 1e-6, dJ
+
+
+def test_newton_converges_quadratically():
+    prob = two_agents_on_sphere(2)
+    sol = rv.solve(prob, init=perturbed_start(prob, size=0.1).path, tol=1e-12)
+    assert sol.converged
+    g = sol.history[:, 1]
+    g = g[np.isfinite(g)]
+    # last iterations in the quadratic regime: log g_{k+1} ≈ 2 log g_k + c
+    tail = g[(g < 1e-1) & (g > 1e-12)]
+    assert len(tail) >= 3, g
+    rates = np.log(tail[2:] / tail[1:-1]) / np.log(tail[1:-1] / tail[:-2])
+    assert np.max(rates) > 1.8, (g, rates)
+
+
+def test_newton_and_lbfgs_reach_the_same_minimiser():
+    prob, _ = latitude_problem(16, phi=1.0, with_potential=True)
+    newton = rv.solve(prob)
+    lbfgs = rv.solve(prob, method="lbfgs", tol=1e-7, max_iter=5000)
+    assert newton.converged and lbfgs.converged, (newton.status, lbfgs.status)
+    assert lbfgs.iterations > 5 * newton.iterations
+    np.testing.assert_allclose(np.asarray(lbfgs.path), np.asarray(newton.path), atol=1e-6)
+    assert float(lbfgs.energy) == pytest.approx(float(newton.energy), rel=1e-10)
+
+
+def test_new_values_of_the_same_structure_do_not_recompile():
+    from rvplan import solve as solve_module
+
+    prob_a, _ = latitude_problem(16)
+    first = rv.solve(prob_a)
+    size = len(solve_module._COMPILED)
+    for omega in (1.0, 0.7):
+        prob_b, _ = latitude_problem(16, omega=omega)
+        again = rv.solve(prob_b)
+        assert again.compile_time == 0.0
+        assert again.converged
+    assert len(solve_module._COMPILED) == size
+    assert first.converged
+
+
+def test_infeasible_geodesic_start_is_bent_around_the_obstacle():
+    """Both agents' geodesics run through the north pole (inside the cap) at the same time."""
+    M = rv.Sphere(2)
+    agents = []
+    for phi in (0.0, np.pi / 2):
+        x0 = jnp.array([np.sin(1.0) * np.cos(phi), np.sin(1.0) * np.sin(phi), np.cos(1.0)])
+        xT = jnp.array([-x0[0], -x0[1], x0[2]])
+        agents.append(rv.Agent(start=x0, start_velocity=jnp.zeros(3), end=xT, end_velocity=jnp.zeros(3)))
+    prob = rv.Problem(
+        M,
+        agents,
+        horizon=1.0,
+        steps=16,
+        obstacles=[rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.3, 0.01)],
+        collision=rv.Collision(0.5),
+    )
+    sol = rv.solve(prob)
+    assert sol.converged
+    theta = jnp.arccos(jnp.clip(sol.path[..., 2], -1, 1))
+    assert float(jnp.min(theta)) > 0.3
