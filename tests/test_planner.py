@@ -182,7 +182,8 @@ def test_newton_converges_quadratically():
 def test_newton_and_lbfgs_reach_the_same_minimiser():
     prob, _ = latitude_problem(16, phi=1.0, with_potential=True)
     newton = rv.solve(prob)
-    lbfgs = rv.solve(prob, method="lbfgs", tol=1e-7, max_iter=5000)
+    # a line search sees only J_h, known to ~1e-15: gradients below ~1e-5 are out of its reach
+    lbfgs = rv.solve(prob, method="lbfgs", tol=3e-5, max_iter=5000)
     assert newton.converged and lbfgs.converged, (newton.status, lbfgs.status)
     assert lbfgs.iterations > 5 * newton.iterations
     np.testing.assert_allclose(np.asarray(lbfgs.path), np.asarray(newton.path), atol=1e-6)
@@ -190,7 +191,9 @@ def test_newton_and_lbfgs_reach_the_same_minimiser():
 
 
 def test_new_values_of_the_same_structure_do_not_recompile():
-    from rvplan import solve as solve_module
+    import importlib
+
+    solve_module = importlib.import_module("rvplan.solve")
 
     prob_a, _ = latitude_problem(16)
     first = rv.solve(prob_a)
