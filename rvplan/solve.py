@@ -117,12 +117,22 @@ def _normals(prob, path):
 
 
 @jax.jit
+def _energy(prob, path, v_end):
+    return energy_of_path(prob, path, v_end)
+
+
 def _feasible(prob, path, v_end):
-    return jnp.isfinite(energy_of_path(prob, path, v_end))
+    return jnp.isfinite(_energy(prob, path, v_end))
 
 
 def feasible_start(prob: Problem) -> tg.Iterate:
-    """The geodesic start, bent sideways (sin-shaped detours, several sides) until feasible."""
+    """The geodesic start if feasible; otherwise the lowest-energy feasible sideways detour.
+
+    Detours bend every agent's geodesic by a sine bump along a normal of the path, with
+    several amplitudes and several side patterns (all left, all right, alternating); among
+    the feasible ones the one with the lowest J_h is returned, which keeps the start away
+    from the barriers (a start that only just clears them makes the first Newton steps tiny).
+    """
     it = geodesic_start(prob)
     if bool(_feasible(prob, it.path, it.v_end)):
         return it
@@ -133,6 +143,7 @@ def feasible_start(prob: Problem) -> tg.Iterate:
     scale = float(jnp.max(jax.vmap(M.dist)(prob.start, it.path[:, -1]))) if flat else 1.0
     scale = max(scale, 1e-3)
     patterns = [np.ones(n), -np.ones(n), (-1.0) ** np.arange(n), -((-1.0) ** np.arange(n))]
+    best, best_energy = None, np.inf
     for amp in (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.4):
         for signs in patterns:
             w = jnp.asarray(signs, it.path.dtype)[:, None] * amp * scale * bump[None, :]
@@ -140,12 +151,15 @@ def feasible_start(prob: Problem) -> tg.Iterate:
             path = jax.vmap(jax.vmap(M.exp))(it.path, tangent)
             path = path.at[:, 0].set(it.path[:, 0]).at[:, -1].set(it.path[:, -1])
             cand = tg.Iterate(path, _end_velocity_guess(prob, path))
-            if bool(_feasible(prob, cand.path, cand.v_end)):
-                return cand
-    raise ValueError(
-        "init: the geodesic start crosses an obstacle or a collision and no sideways detour is feasible; "
-        "pass a feasible init= path"
-    )
+            J = float(_energy(prob, cand.path, cand.v_end))
+            if np.isfinite(J) and J < best_energy:
+                best, best_energy = cand, J
+    if best is None:
+        raise ValueError(
+            "init: the geodesic start crosses an obstacle or a collision and no sideways detour is feasible; "
+            "pass a feasible init= path"
+        )
+    return best
 
 
 # -- the compiled solver ------------------------------------------------------------------

@@ -130,7 +130,7 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         rho = jnp.where(take_n, rho_n, rho_d)
         p = jnp.where(take_n, p_n, p_d)
 
-        lam_up = jnp.maximum(s.lam * s.nu, 1e-8)
+        lam_up = jnp.maximum(s.lam * s.nu, 1e-4)
         lam_down = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
         lam = jnp.where(accept, jnp.where(lam_down < 1e-12, 0.0, lam_down), lam_up)
         nu = jnp.where(accept, 2.0, s.nu * 2.0)
