@@ -89,6 +89,13 @@ class SO3(Manifold):
     def exp(self, x, v):
         return x @ rotation_exp(vee(x.T @ v))
 
+    def retraction(self, x, v):
+        # Cayley: (I − A)⁻¹(I + A) = I + 2(A + A²)/(1 + |a|²), A = ω̂/2, agrees with
+        # Exp(ω̂) = I + ω̂ + ω̂²/2 + O(|ω|³) to second order, and has no branches.
+        a = 0.5 * vee(x.T @ v)
+        k = hat(a)
+        return x @ (jnp.eye(3, dtype=x.dtype) + 2.0 / (1.0 + jnp.dot(a, a)) * (k + k @ k))
+
     def log(self, x, y):
         return x @ hat(rotation_log(x.T @ y))
 
