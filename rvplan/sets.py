@@ -8,6 +8,8 @@ array data are leaves, so sets of several agents stack and problems can be vmapp
 
 from __future__ import annotations
 
+import abc
+
 import jax
 import jax.numpy as jnp
 
@@ -15,12 +17,12 @@ from ._pytree import pytree_dataclass as _pytree
 from .manifolds import SE2, Euclidean, Manifold, Sphere
 
 
-class EndSet:
-    """Base class of end sets. Subclasses define ``constraint`` (c(x) = 0 on S) or override."""
+class EndSet(abc.ABC):
+    """Base class of end sets: S = {c(x) = 0}; subclasses give ``codim`` and ``constraint``."""
 
-    #: number of constraints k (dim S = dim M − k)
+    @abc.abstractmethod
     def codim(self, M: Manifold) -> int:
-        raise NotImplementedError
+        """Number of constraints k (dim S = dim M − k)."""
 
     def dim(self, M: Manifold) -> int:
         return M.dim - self.codim(M)
@@ -28,8 +30,9 @@ class EndSet:
     def check_manifold(self, M: Manifold) -> None:
         """Raise ValueError if S cannot live on M."""
 
+    @abc.abstractmethod
     def constraint(self, M, x):
-        raise NotImplementedError
+        """c(x) ∈ ℝ^k, zero exactly on S."""
 
     # -- generic level-set machinery ------------------------------------------------------
     def normals(self, M, x):
