@@ -28,7 +28,8 @@ class EndSet(abc.ABC):
         return M.dim - self.codim(M)
 
     def check_manifold(self, M: Manifold) -> None:
-        """Raise ValueError if S cannot live on M."""
+        """Raise ValueError if S cannot live on M (every manifold is fine by default)."""
+        return None
 
     @abc.abstractmethod
     def constraint(self, M, x):
