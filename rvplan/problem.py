@@ -26,7 +26,7 @@ import numpy as np
 
 from .manifolds import Manifold, Product
 from .potentials import Cap, Collision, Disk, Obstacle
-from .sets import EndSet, LevelSet, Point
+from .sets import EndSet, Point
 
 
 @dataclasses.dataclass
@@ -253,9 +253,8 @@ class Problem:
                 viol = float(self.end_set_one(i).violation(M, self.end[i]))
                 if not viol <= 1e-6:
                     raise ValueError(f"agents[{i}].end: not on its end_set (constraint violation {viol:.3g})")
-            if self.case in (1, 3, 4) and isinstance(self.end_set_one(i), LevelSet | EndSet):
-                s = self.end_set_one(i)
-                for leaf in jax.tree.leaves(s):
+            if self.case != 2:
+                for leaf in jax.tree.leaves(self.end_set_one(i)):
                     if not bool(jnp.all(jnp.isfinite(leaf))):
                         raise ValueError(f"agents[{i}].end_set: contains NaN or inf")
         for j, ob in enumerate(self.obstacles):

@@ -5,9 +5,13 @@ exact gradient and block-pentadiagonal Hessian (``tangent.gradient_and_hessian``
 solves ``(H + λ s I) p = −g`` by banded Cholesky (s: the mean Hessian diagonal). A failed
 factorisation (H not positive definite) or a trial point with any infinite potential or
 non-finite energy is rejected and λ raised; accepted iterates therefore stay feasible.
-λ starts at 0 (pure Newton) and is updated from the ratio ρ of actual to predicted
-decrease (Nielsen's rule), so that near the solution full Newton steps are taken and
-convergence is quadratic. The whole loop is one ``lax.while_loop``.
+λ starts at 0 and is updated from the ratio ρ of actual to predicted decrease (Nielsen's
+rule). Every iteration first tries the pure Newton step (taken when ρ > 1/4) and only then
+the damped one, so the tail is quadratic however large λ grew far from the solution. When
+the Newton step and its decrement are at the rounding level the iterate is the minimiser
+to working precision and the loop stops (status AT_FLOOR). The gradient and Hessian are
+formed at one place in the program, after accepted steps only. The whole loop is one
+``lax.while_loop``.
 """
 
 from __future__ import annotations
@@ -39,9 +43,8 @@ class State(NamedTuple):
 
 
 def _linearise(prob, it):
-    fr = tg.frame(prob, it)
-    g, H, _ = tg.gradient_and_hessian(prob, it, fr)
-    return fr, g, H
+    g, H, _ = tg.gradient_and_hessian(prob, it, tg.frame(prob, it))
+    return g, H
 
 
 def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
@@ -73,11 +76,7 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
 
     def linearise(s):
         # One place in the program where the Hessian is formed: only after an accepted step.
-        def new(_):
-            _, g, H = _linearise(prob, s.it)
-            return g, H
-
-        g, H = jax.lax.cond(s.fresh, new, lambda _: (s.grad, s.hess), None)
+        g, H = jax.lax.cond(s.fresh, lambda _: _linearise(prob, s.it), lambda _: (s.grad, s.hess), None)
         gn = tg.node_gradient_norm(prob, g)
         history = s.history.at[s.iteration, 1].set(gn).at[s.iteration, 0].set(s.energy)
         return s._replace(grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
