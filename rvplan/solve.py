@@ -171,8 +171,8 @@ def _program(method, max_iter, max_step):
     def run(prob, it0, tol):
         if method == "newton":
             s = _newton.newton(prob, it0, tol, max_iter, max_step)
-            return s.it, s.energy, s.gnorm, s.iteration, s.status, s.history
-        s = _lbfgs.lbfgs(prob, it0, tol, max_iter)
+        else:
+            s = _lbfgs.lbfgs(prob, it0, tol, max_iter)
         return s.it, s.energy, s.gnorm, s.iteration, s.status, s.history
 
     return run
