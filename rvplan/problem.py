@@ -257,6 +257,7 @@ class Problem:
                 for leaf in jax.tree.leaves(self.end_set_one(i)):
                     if not bool(jnp.all(jnp.isfinite(leaf))):
                         raise ValueError(f"agents[{i}].end_set: contains NaN or inf")
+        fixed = [("start", self.start)] + ([("end", self.end)] if self.case in (1, 2) else [])
         for j, ob in enumerate(self.obstacles):
             if not isinstance(ob, Obstacle | Disk | Cap):
                 raise ValueError(f"obstacles[{j}]: expected rv.Obstacle, rv.Disk or rv.Cap, got {type(ob).__name__}")
@@ -270,7 +271,6 @@ class Problem:
                 raise ValueError(f"obstacles[{j}].radius: must be >= 0, got {float(ob.radius)}")
             if isinstance(ob, Cap) and not bool(M.belongs(ob.center, atol=1e-6)):
                 raise ValueError(f"obstacles[{j}].center: not a point of {M!r}")
-            fixed = [("start", self.start)] + ([("end", self.end)] if self.case in (1, 2) else [])
             for name, pts in fixed:
                 for i in range(self.n_agents):
                     if not float(ob.clearance(M, pts[i])) > 0:
@@ -287,7 +287,6 @@ class Problem:
                 raise ValueError(f"collision.power: must be > 0, got {col.power}")
             if col.cutoff is not None and not float(col.cutoff) > 2 * float(col.radius):
                 raise ValueError(f"collision.cutoff: must exceed 2 * radius, got {col.cutoff}")
-            fixed = [("start", self.start)] + ([("end", self.end)] if self.case in (1, 2) else [])
             for name, pts in fixed:
                 for i in range(self.n_agents):
                     for k in range(i + 1, self.n_agents):

@@ -39,12 +39,14 @@ class State(NamedTuple):
     iteration: jax.Array
     status: jax.Array
     history: jax.Array  # (max_iter + 1, 3): energy, gradient measure, step length
-    fresh: jax.Array  # the iterate changed: gradient and Hessian must be formed again
+    fresh: jax.Array  # the iterate changed: frame, gradient and Hessian must be formed again
+    frame: tg.Frame  # tangent bases at ``it``
 
 
 def _linearise(prob, it):
-    g, H, _ = tg.gradient_and_hessian(prob, it, tg.frame(prob, it))
-    return g, H
+    fr = tg.frame(prob, it)
+    g, H, _ = tg.gradient_and_hessian(prob, it, fr)
+    return fr, g, H
 
 
 def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
@@ -69,6 +71,7 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         status0,
         history,
         jnp.asarray(True),
+        jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda it: tg.frame(prob, it), it0)),
     )
 
     def cond(s):
@@ -76,10 +79,10 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
 
     def linearise(s):
         # One place in the program where the Hessian is formed: only after an accepted step.
-        g, H = jax.lax.cond(s.fresh, lambda _: _linearise(prob, s.it), lambda _: (s.grad, s.hess), None)
+        fr, g, H = jax.lax.cond(s.fresh, lambda _: _linearise(prob, s.it), lambda _: (s.frame, s.grad, s.hess), None)
         gn = tg.node_gradient_norm(prob, g)
         history = s.history.at[s.iteration, 1].set(gn).at[s.iteration, 0].set(s.energy)
-        return s._replace(grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
+        return s._replace(frame=fr, grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
 
     def candidate(s, fr, matrix, size):
         """Step from (matrix) p = −g, capped; its trial point, energy, ρ and acceptability."""
@@ -104,7 +107,7 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         s = linearise(s)
         done = s.gnorm <= tol
         diag = s.hess[0]
-        fr = tg.frame(prob, s.it)
+        fr = s.frame
         size = jnp.maximum(jnp.abs(s.energy), 1.0)
         scale = jnp.mean(jnp.abs(jnp.diagonal(diag, axis1=1, axis2=2)))
         eye = jnp.eye(diag.shape[-1], dtype=dtype)
@@ -143,7 +146,7 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         status = jnp.where((status == RUNNING) & (k >= max_iter), MAX_ITER, status)
         step_len = jnp.where(accept, jnp.sqrt(jnp.sum(p * p)), 0.0)
         history = jnp.where(done | done_floor, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
-        return State(it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept)
+        return State(it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept, s.frame)
 
     state = jax.lax.while_loop(cond, body, state)
     # Where the loop stopped on a limit the last accepted step was not measured: do it

@@ -112,11 +112,7 @@ def _interior_window_z(prob, fr, Zw, xs, bs, free, on_set, first):
     M = prob.manifold
     X = [_free(M, xs[i], bs[i], free[i] * Zw[i], second_order=True) for i in range(3)]
     if prob.case in (3, 4):
-        ms = fr.end.shape[1]
-        projected = jax.vmap(lambda s, x, b, zz: s.project(M, M.exp(x, jnp.tensordot(zz[:ms], b, axes=1))))(
-            prob.end_set, xs[2], fr.end, Zw[2]
-        )
-        X[2] = jnp.where(on_set, projected, X[2])
+        X[2] = jnp.where(on_set, _end_node(prob, xs[2], fr.end, Zw[2]), X[2])
     return interior_window(prob, *X) + first * start_term(prob, X[1])
 
 
