@@ -22,3 +22,9 @@ from .sets import LevelSet as LevelSet
 from .sets import Point as Point
 from .solve import Solution as Solution
 from .solve import solve as solve
+from .verify import Clearance as Clearance
+from .verify import ConvergenceStudy as ConvergenceStudy
+from .verify import Report as Report
+from .verify import clearance as clearance
+from .verify import convergence_study as convergence_study
+from .verify import residual as residual

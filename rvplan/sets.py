@@ -79,6 +79,27 @@ class EndSet(abc.ABC):
         """|c(x)|: how far x is from S."""
         return jnp.max(jnp.abs(jnp.atleast_1d(self.constraint(M, x))))
 
+    def shape_operator(self, M, x, nu, u):
+        """A_ν u ∈ T_x S, defined by ⟨A_ν u, w⟩ = ⟨II(u, w), ν⟩ for w ∈ T_x S.
+
+        Only the normal part of ν counts. With ν⊥ = Σ_a λ_a grad c_a, differentiating
+        ⟨w, grad c_a⟩ = 0 along S gives ⟨II(u, w), grad c_a⟩ = −Hess c_a(u, w), and the
+        Riemannian Hessian is the second derivative of c along geodesics (polarised).
+        """
+        nrm = self.normals(M, x)
+        lam = jnp.linalg.solve(self._gram(M, x, nrm), jax.vmap(lambda a: M.inner(x, a, nu))(nrm))
+
+        def quad(w):  # Hess c(w, w) = d²/ds² c(exp(x, s w)) at s = 0
+            def c(s):
+                return jnp.atleast_1d(self.constraint(M, M.exp(x, s * w)))
+
+            zero, one = jnp.zeros((), x.dtype), jnp.ones((), x.dtype)
+            return jax.jvp(lambda s: jax.jvp(c, (s,), (one,))[1], (zero,), (one,))[1]
+
+        basis = self.tangent_basis(M, x)
+        coef = jax.vmap(lambda w: -0.25 * jnp.dot(lam, quad(u + w) - quad(u - w)))(basis)
+        return jnp.tensordot(coef, basis, axes=1)
+
 
 class Point(EndSet):
     """S = {p}: a fixed end position."""
@@ -102,6 +123,9 @@ class Point(EndSet):
 
     def violation(self, M, x):
         return M.dist(self.p, x)
+
+    def shape_operator(self, M, x, nu, u):
+        return jnp.zeros_like(u)
 
 
 Point = _pytree(Point, ["p"])
