@@ -10,6 +10,8 @@ from .manifolds import Sphere as Sphere
 
 __version__ = "0.1.0"
 from .energy import energy as energy
+from .plot import animate as animate
+from .plot import plot as plot
 from .potentials import Cap as Cap
 from .potentials import Collision as Collision
 from .potentials import Disk as Disk

@@ -5,9 +5,10 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .manifolds import Sphere
-from .potentials import Cap, Collision
+from .manifolds import SE2, Sphere
+from .potentials import Cap, Collision, Disk
 from .problem import Agent, Problem
+from .sets import Circle
 
 
 def sphere_point(colatitude, longitude):
@@ -44,4 +45,47 @@ def sphere_example(steps=64, horizon=4.0, tau=1.0, sigma=0.5, colatitude=2 * np.
         kappa=0.0,
         obstacles=[Cap(jnp.array([0.0, 0.0, 1.0]), np.pi / 4, tau)],
         collision=Collision(sigma=sigma),
+    )
+
+
+#: the SE(2) example's obstacles: (centre, radius)
+SE2_DISKS = (((-1.6, 0.55), 0.45), ((-1.3, -0.9), 0.4), ((0.6, 0.1), 0.35))
+
+
+def se2_example(steps=64, case=3, horizon=5.0, tau=0.02, sigma=0.05, agent_radius=0.15, kappa=0.1):
+    """Three planar rigid bodies (m = 2, J = 0.5) crossing a field of disks to a circle.
+
+    The bodies start at rest-heading east on the left, one above the other, with forward
+    speed 1; the end set is S¹ × {‖q − c‖ = 0.9}, c = (2.5, 0) (the paper's SE(2) setting).
+    ``case=3`` leaves the end position on the circle and the end velocity in T S free;
+    ``case=1`` fixes the end poses at circle angles 150°, 180°, 210° with the heading
+    along the circle's inward normal. The straight (geodesic) start of every body runs
+    through a disk (paper's V = τ/(‖q − p‖² − (d + r)²), agent radius d = 0.15), and the
+    bodies would collide near the circle (σ/(‖q_i − q_j‖² − 4d²)), so the barriers shape the
+    solution.
+    """
+    if case not in (1, 3):
+        raise ValueError(f"case: the SE(2) example has cases 1 and 3, got {case!r}")
+    M = SE2(mass=2.0, inertia=0.5)
+    centre, radius = jnp.array([2.5, 0.0]), 0.9
+    S = Circle(centre, radius)
+    agents = []
+    for i, y in enumerate((0.8, -0.1, -1.0)):
+        start = jnp.array([-4.0, y, 0.0])
+        v0 = jnp.array([1.0, 0.0, 0.0])
+        if case == 3:
+            agents.append(Agent(start=start, start_velocity=v0, end_set=S))
+        else:
+            ang = np.pi * (150.0 + 30.0 * i) / 180.0
+            end = jnp.array([centre[0] + radius * np.cos(ang), centre[1] + radius * np.sin(ang), ang - np.pi])
+            agents.append(Agent(start=start, start_velocity=v0, end=end, end_set=S))
+    disks = [Disk(jnp.array(c), r, tau=tau, agent_radius=agent_radius) for c, r in SE2_DISKS]
+    return Problem(
+        M,
+        agents,
+        horizon=horizon,
+        steps=steps,
+        kappa=kappa,
+        obstacles=disks,
+        collision=Collision(sigma=sigma, radius=agent_radius),
     )

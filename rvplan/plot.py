@@ -1,14 +1,404 @@
-"""Figures (the only module of rvplan that imports matplotlib)."""
+"""Figures (the only module of rvplan that imports matplotlib).
+
+``rv.plot(x)`` dispatches on what it is given: a ``Solution`` on SE(2) or ℝ² (the plane with
+the obstacles, the end circle, the paths and the bodies' headings), on S² (a 3-D sphere with
+the caps and the paths), on any other space (per-agent speed and clearance against time), or a
+``ConvergenceStudy`` (log-log residuals against h). ``rv.animate(sol)`` moves the agents
+along their paths (matplotlib animation; ``save="x.gif"`` writes it with Pillow).
+"""
 
 from __future__ import annotations
 
 import numpy as np
+
+_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2")
 
 
 def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _colour(i):
+    return _COLOURS[i % len(_COLOURS)]
+
+
+def _kind(M):
+    from .manifolds import SE2, Euclidean, Sphere
+
+    if isinstance(M, SE2) or (isinstance(M, Euclidean) and M.dim == 2):
+        return "plane"
+    if isinstance(M, Sphere) and M.n == 2:
+        return "sphere"
+    return "other"
+
+
+def plot(obj, ax=None, **kwargs):
+    """A matplotlib figure of a ``Solution`` or a ``ConvergenceStudy`` (see the module doc)."""
+    from .verify import ConvergenceStudy
+
+    if isinstance(obj, ConvergenceStudy):
+        return plot_convergence(obj, ax=ax, **kwargs)
+    if not hasattr(obj, "problem") or not hasattr(obj, "path"):
+        raise ValueError(f"plot: expected an rv.Solution or rv.ConvergenceStudy, got {type(obj).__name__}")
+    kind = _kind(obj.problem.manifold)
+    if kind == "plane":
+        return plot_plane(obj, ax=ax, **kwargs)
+    if kind == "sphere":
+        return plot_sphere(obj, ax=ax, **kwargs)
+    return plot_timeseries(obj, **kwargs)
+
+
+# -- the plane (SE(2), ℝ²) ----------------------------------------------------------------
+
+
+def _plane_scene(ax, prob):
+    """Obstacles (solid: the disk; dashed: inflated by the agent radius) and end circles."""
+    from matplotlib.patches import Circle as CirclePatch
+
+    from .potentials import Disk
+    from .sets import Circle
+
+    for ob in prob.obstacles:
+        if isinstance(ob, Disk):
+            c, r, d = np.asarray(ob.center), float(ob.radius), float(ob.agent_radius)
+            ax.add_patch(CirclePatch(c, r, fc="0.55", ec="0.25", lw=1.0, alpha=0.85, zorder=2))
+            if d > 0:
+                ax.add_patch(CirclePatch(c, r + d, fc="none", ec="0.4", lw=0.8, ls="--", zorder=2))
+    if prob.case != 2 and isinstance(prob.end_set_one(0), Circle):
+        seen = set()
+        for i in range(prob.n_agents):
+            S = prob.end_set_one(i)
+            key = (tuple(np.round(np.asarray(S.center), 12)), round(float(S.radius), 12))
+            if key in seen:
+                continue
+            seen.add(key)
+            ax.add_patch(
+                CirclePatch(np.asarray(S.center), float(S.radius), fc="none", ec="k", lw=1.4, ls=(0, (5, 3)), zorder=3)
+            )
+
+
+def plot_plane(sol, ax=None, arrows=8, bodies=True, title=None):
+    """Paths in the plane; on SE(2) arrows show each body's heading θ at ``arrows`` times."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle as CirclePatch
+
+    from .manifolds import SE2
+
+    plt = _plt()
+    prob = sol.problem
+    if ax is None:
+        _, ax = plt.subplots(figsize=(8.0, 5.2), constrained_layout=True)
+    path = np.asarray(sol.path)
+    se2 = isinstance(prob.manifold, SE2)
+    _plane_scene(ax, prob)
+    radius = float(prob.collision.radius) if prob.collision is not None else 0.0
+    span = np.ptp(path[..., :2].reshape(-1, 2), axis=0).max()
+    for i in range(prob.n_agents):
+        q = path[i, :, :2]
+        col = _colour(i)
+        ax.plot(q[:, 0], q[:, 1], "-", color=col, lw=2.0, zorder=4, label=f"agent {i + 1}")
+        ax.plot(q[:, 0], q[:, 1], ".", color=col, ms=2.5, zorder=4)
+        ax.plot(*q[0], "o", color=col, ms=7, mec="k", zorder=5)
+        ax.plot(*q[-1], "s", color=col, ms=7, mec="k", zorder=5)
+        if se2 and arrows:
+            ks = np.linspace(0, len(q) - 1, arrows).round().astype(int)
+            th = path[i, ks, 2]
+            L = 0.06 * span
+            ax.quiver(
+                q[ks, 0],
+                q[ks, 1],
+                L * np.cos(th),
+                L * np.sin(th),
+                color=col,
+                angles="xy",
+                scale_units="xy",
+                scale=1.0,
+                width=0.004,
+                zorder=6,
+            )
+            if bodies and radius > 0:
+                for k in ks:
+                    ax.add_patch(CirclePatch(q[k], radius, fc=col, ec=col, alpha=0.18, lw=0.8, zorder=3))
+    handles, labels = ax.get_legend_handles_labels()
+    handles += [
+        Line2D([], [], marker="o", ls="", color="0.3", mec="k", label="start"),
+        Line2D([], [], marker="s", ls="", color="0.3", mec="k", label="end"),
+    ]
+    if prob.case != 2:
+        handles.append(Line2D([], [], color="k", ls=(0, (5, 3)), label="end set S"))
+    ax.legend(handles=handles, fontsize=8, loc="best", framealpha=0.9)
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.margins(0.06)
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.grid(True, alpha=0.2)
+    ax.set_title(title or _title(sol))
+    return ax.figure
+
+
+def _title(sol):
+    prob = sol.problem
+    name = type(prob.manifold).__name__
+    return f"{prob.n_agents} agents on {name}, N = {prob.steps}: J_h = {float(sol.energy):.6g} ({sol.status})"
+
+
+# -- the sphere ---------------------------------------------------------------------------
+
+
+def _cap_boundary(centre, radius, n=200):
+    c = np.asarray(centre, float)
+    a = np.array([1.0, 0.0, 0.0]) if abs(c[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = a - c * c.dot(a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(c, e1)
+    t = np.linspace(0, 2 * np.pi, n)
+    return np.cos(radius) * c[None] + np.sin(radius) * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2)
+
+
+def _geodesic_polyline(path, sub=8):
+    """Dense points along the geodesic segments between nodes (for smooth 3-D curves)."""
+    out = [path[0]]
+    for x, y in zip(path[:-1], path[1:]):
+        c = np.clip(np.dot(x, y), -1.0, 1.0)
+        th = np.arccos(c)
+        for s in np.linspace(0, 1, sub + 1)[1:]:
+            if th < 1e-9:
+                p = (1 - s) * x + s * y
+            else:
+                p = (np.sin((1 - s) * th) * x + np.sin(s * th) * y) / np.sin(th)
+            out.append(p / np.linalg.norm(p))
+    return np.array(out)
+
+
+def _sphere_scene(ax, prob, view):
+    from .potentials import Cap
+
+    u, v = np.mgrid[0 : 2 * np.pi : 60j, 0 : np.pi : 30j]
+    xs, ys, zs = np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)
+    ax.plot_surface(xs, ys, zs, color="#dfe8f2", alpha=0.35, lw=0, rstride=1, cstride=1, shade=False, zorder=0)
+    ax.plot_wireframe(xs, ys, zs, color="0.6", lw=0.25, alpha=0.35, rstride=5, cstride=5)
+    for ob in prob.obstacles:
+        if isinstance(ob, Cap):
+            c, r = np.asarray(ob.center, float), float(ob.radius)
+            # the cap as a shaded patch: points with d(x, c) ≤ r
+            a = np.array([1.0, 0.0, 0.0]) if abs(c[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            e1 = a - c * c.dot(a)
+            e1 /= np.linalg.norm(e1)
+            e2 = np.cross(c, e1)
+            rr, tt = np.mgrid[0:r:12j, 0 : 2 * np.pi : 60j]
+            pts = (
+                np.cos(rr)[..., None] * c
+                + np.sin(rr)[..., None] * (np.cos(tt)[..., None] * e1 + np.sin(tt)[..., None] * e2)
+            ) * 1.003
+            ax.plot_surface(pts[..., 0], pts[..., 1], pts[..., 2], color="0.45", alpha=0.55, lw=0, shade=False)
+            b = _cap_boundary(c, r) * 1.004
+            ax.plot(b[:, 0], b[:, 1], b[:, 2], color="0.2", lw=1.2)
+    ax.view_init(*view)
+    ax.set_box_aspect((1, 1, 1))
+    lim = 1.0
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_zlim(-lim, lim)
+    ax.set_axis_off()
+
+
+def _front(points, view):
+    """True where a point of the unit sphere faces the viewer."""
+    elev, azim = np.deg2rad(view[0]), np.deg2rad(view[1])
+    eye = np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
+    return points @ eye >= -0.02
+
+
+def plot_sphere(sol, ax=None, view=(28, -60), title=None):
+    """Paths on S² in 3-D (hidden parts of the paths dotted), caps shaded."""
+    plt = _plt()
+    prob = sol.problem
+    if ax is None:
+        fig = plt.figure(figsize=(7.0, 6.6), constrained_layout=True)
+        ax = fig.add_subplot(projection="3d")
+    _sphere_scene(ax, prob, view)
+    path = np.asarray(sol.path)
+    for i in range(prob.n_agents):
+        col = _colour(i)
+        pts = _geodesic_polyline(path[i]) * 1.008
+        front = _front(pts, view)
+        seg_front = np.where(front, pts, np.nan)
+        seg_back = np.where(~front, pts, np.nan)
+        ax.plot(*seg_front.T, color=col, lw=2.2, label=f"agent {i + 1}", zorder=5)
+        ax.plot(*seg_back.T, color=col, lw=1.0, ls=":", alpha=0.7, zorder=4)
+        nodes = path[i] * 1.008
+        nf = _front(nodes, view)
+        ax.scatter(*nodes[nf].T, color=col, s=5, depthshade=False, zorder=5)
+        ax.scatter(*nodes[0], color=col, s=60, marker="o", edgecolors="k", depthshade=False, zorder=6)
+        ax.scatter(*nodes[-1], color=col, s=60, marker="s", edgecolors="k", depthshade=False, zorder=6)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(title or _title(sol), fontsize=10)
+    return ax.figure
+
+
+# -- other spaces -------------------------------------------------------------------------
+
+
+def plot_timeseries(sol, title=None):
+    """Speed ‖ẋ‖ (from the geodesic segments) and obstacle/pair clearance against time."""
+    import jax
+
+    from .verify import _clearance_arrays
+
+    plt = _plt()
+    prob = sol.problem
+    M = prob.manifold
+    path = sol.path
+    h = float(prob.h)
+    t = np.asarray(prob.times)
+    speed = np.asarray(jax.vmap(jax.vmap(M.dist))(path[:, :-1], path[:, 1:])) / h
+    fig, axes = plt.subplots(2, 1, figsize=(7.5, 5.5), sharex=True, constrained_layout=True)
+    for i in range(prob.n_agents):
+        axes[0].plot(0.5 * (t[1:] + t[:-1]), speed[i], color=_colour(i), label=f"agent {i + 1}")
+    axes[0].set_ylabel("speed ‖ẋ‖")
+    axes[0].legend(fontsize=8)
+    obs, dist, _ = (np.asarray(a) for a in _clearance_arrays(prob, path, 8))
+    ts = t[:-1, None] + h * np.linspace(0, 1, 8)[None]
+    if prob.obstacles:
+        axes[1].plot(ts.ravel(), obs.min(axis=0).ravel(), color="0.3", label="min obstacle barrier B")
+    if prob.n_agents > 1:
+        axes[1].plot(ts.ravel(), dist.min(axis=0).ravel(), color="C3", label="min pair distance")
+    axes[1].set_xlabel("t")
+    axes[1].set_ylabel("clearance")
+    if prob.obstacles or prob.n_agents > 1:
+        axes[1].legend(fontsize=8)
+    axes[0].set_title(title or _title(sol))
+    return fig
+
+
+# -- diagnostics --------------------------------------------------------------------------
+
+
+def plot_diagnostics(sol, report=None):
+    """EL residual per node (log scale) and clearance along the segments, against time."""
+    from .verify import _clearance_arrays, residual
+
+    plt = _plt()
+    rep = residual(sol) if report is None else report
+    prob = sol.problem
+    t = np.asarray(prob.times)
+    h = float(prob.h)
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 3.8), constrained_layout=True)
+    for i in range(prob.n_agents):
+        axes[0].semilogy(t[1:-1], rep.el_nodes[i], ".-", color=_colour(i), ms=3, lw=1, label=f"agent {i + 1}")
+    axes[0].set_xlabel("t")
+    axes[0].set_ylabel("EL residual (relative)")
+    axes[0].set_title(f"EL residual, max {rep.el_max:.2e}")
+    axes[0].grid(True, which="both", alpha=0.25)
+    axes[0].legend(fontsize=8)
+    samples = 16
+    obs, dist, radius = (np.asarray(a) for a in _clearance_arrays(prob, sol.path, samples))
+    ts = (t[:-1, None] + h * np.linspace(0, 1, samples)[None]).ravel()
+    if prob.obstacles:
+        for i in range(prob.n_agents):
+            axes[1].plot(ts, obs[i].ravel(), color=_colour(i), lw=1.2, label=f"agent {i + 1}: obstacle B")
+    if prob.n_agents > 1:
+        gap = dist.min(axis=0).ravel() - 2.0 * float(radius)
+        axes[1].plot(ts, gap, color="k", lw=1.2, ls="--", label="closest pair: d − 2r")
+    axes[1].axhline(0.0, color="r", lw=0.8)
+    axes[1].set_xlabel("t")
+    axes[1].set_ylabel("clearance")
+    c = rep.clearance
+    axes[1].set_title(f"clearance along segments (min B {c.obstacle:.3g}, min gap {c.pair_gap:.3g})")
+    axes[1].grid(True, alpha=0.25)
+    axes[1].legend(fontsize=8)
+    return fig
+
+
+# -- animation ----------------------------------------------------------------------------
+
+
+def animate(sol, save=None, fps=20, frames=None, trail=True):
+    """A ``matplotlib.animation.FuncAnimation`` of the agents moving along ``sol.path``.
+
+    Args:
+      sol: a ``Solution`` on SE(2)/ℝ² or S².
+      save: optional file name; ``.gif`` is written with Pillow.
+      fps: frames per second of the saved file.
+      frames: number of frames (default: one per node, at most 120).
+      trail: draw the path travelled so far.
+    """
+    from matplotlib import animation
+    from matplotlib.patches import Circle as CirclePatch
+
+    from .manifolds import SE2
+
+    plt = _plt()
+    prob = sol.problem
+    kind = _kind(prob.manifold)
+    if kind == "other":
+        raise ValueError(f"animate: needs a solution on SE(2), ℝ² or S², got {prob.manifold!r}")
+    path = np.asarray(sol.path)
+    K = path.shape[1]
+    frames = min(K, 120) if frames is None else int(frames)
+    idx = np.linspace(0, K - 1, frames).round().astype(int)
+    times = np.asarray(prob.times)
+    if kind == "plane":
+        fig = plot_plane(sol, arrows=0)
+        ax = fig.axes[0]
+        for line in ax.lines:
+            line.set_alpha(0.25)
+        se2 = isinstance(prob.manifold, SE2)
+        radius = float(prob.collision.radius) if prob.collision is not None else 0.0
+        span = np.ptp(path[..., :2].reshape(-1, 2), axis=0).max()
+        size = radius if radius > 0 else 0.02 * span
+        discs = [
+            ax.add_patch(CirclePatch(path[i, 0, :2], size, fc=_colour(i), ec="k", zorder=7)) for i in range(len(path))
+        ]
+        trails = [ax.plot([], [], color=_colour(i), lw=2.4, zorder=6)[0] for i in range(len(path))]
+        heads = []
+        if se2:
+            L = max(2.2 * size, 0.05 * span)
+            heads = [ax.plot([], [], color="k", lw=2.0, zorder=8)[0] for _ in range(len(path))]
+        label = ax.text(0.02, 0.96, "", transform=ax.transAxes, fontsize=10, va="top")
+
+        def update(f):
+            k = idx[f]
+            for i in range(len(path)):
+                discs[i].center = path[i, k, :2]
+                if trail:
+                    trails[i].set_data(path[i, : k + 1, 0], path[i, : k + 1, 1])
+                if se2:
+                    q, th = path[i, k, :2], path[i, k, 2]
+                    heads[i].set_data([q[0], q[0] + L * np.cos(th)], [q[1], q[1] + L * np.sin(th)])
+            label.set_text(f"t = {times[k]:.2f}")
+            return [*discs, *trails, *heads, label]
+
+    else:
+        fig = plt.figure(figsize=(6.4, 6.0), constrained_layout=True)
+        ax = fig.add_subplot(projection="3d")
+        view = (28, -60)
+        _sphere_scene(ax, prob, view)
+        dots = [ax.plot([], [], [], "o", color=_colour(i), ms=9, mec="k", zorder=8)[0] for i in range(len(path))]
+        trails = [ax.plot([], [], [], color=_colour(i), lw=2.2, zorder=7)[0] for i in range(len(path))]
+        label = ax.text2D(0.02, 0.96, "", transform=ax.transAxes, fontsize=10, va="top")
+        dense = [_geodesic_polyline(path[i], sub=4) * 1.01 for i in range(len(path))]
+
+        def update(f):
+            k = idx[f]
+            for i in range(len(path)):
+                p = path[i, k] * 1.01
+                dots[i].set_data([p[0]], [p[1]])
+                dots[i].set_3d_properties([p[2]])
+                if trail:
+                    d = dense[i][: 4 * k + 1]
+                    trails[i].set_data(d[:, 0], d[:, 1])
+                    trails[i].set_3d_properties(d[:, 2])
+            label.set_text(f"t = {times[k]:.2f}")
+            return [*dots, *trails, label]
+
+    anim = animation.FuncAnimation(fig, update, frames=frames, interval=1000.0 / fps, blit=False)
+    if save is not None:
+        anim.save(str(save), writer=animation.PillowWriter(fps=fps))
+    return anim
 
 
 # -- convergence --------------------------------------------------------------------------
@@ -56,4 +446,4 @@ def plot_convergence(study, ax=None, keys=None):
     return ax.figure
 
 
-__all__ = ["plot_convergence"]
+__all__ = ["animate", "plot", "plot_convergence", "plot_diagnostics", "plot_plane", "plot_sphere", "plot_timeseries"]

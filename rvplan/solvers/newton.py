@@ -84,17 +84,20 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         history = s.history.at[s.iteration, 1].set(gn).at[s.iteration, 0].set(s.energy)
         return s._replace(frame=fr, grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
 
-    def candidate(s, fr, matrix, size):
-        """Step from (matrix) p = −g, capped; its trial point, energy, ρ and acceptability."""
+    def candidates(s, fr, lam, scale, size):
+        """The pure Newton step (λ = 0) and the damped one, solved, capped, tried and scored
+        together (one vmapped copy of the solve, the retraction and J_h in the program)."""
         diag, sub1, sub2 = s.hess
-        p, ok = banded_solve(matrix, sub1, sub2, -s.grad)
-        p = jnp.where(ok, p, 0.0)
+        eye = jnp.eye(diag.shape[-1], dtype=dtype)
+        mats = jnp.stack([diag, diag + (lam * scale) * eye])
+        p, ok = jax.vmap(lambda A: banded_solve(A, sub1, sub2, -s.grad))(mats)
+        p = jnp.where(ok[:, None, None], p, 0.0)
         if max_step is not None:
-            node = jnp.max(jnp.linalg.norm(p.reshape(N + 1, n, m), axis=-1))
-            p = p * jnp.minimum(1.0, max_step / jnp.maximum(node, 1e-300))
-        pred = -(jnp.sum(s.grad * p) + 0.5 * jnp.sum(p * banded_matvec(diag, sub1, sub2, p)))
-        trial = tg.retract(prob, s.it, fr, p.reshape(N + 1, n, m))
-        J_t = tg.energy_at(prob, trial)
+            node = jnp.max(jnp.linalg.norm(p.reshape(2, N + 1, n, m), axis=-1), axis=(1, 2))
+            p = p * jnp.minimum(1.0, max_step / jnp.maximum(node, 1e-300))[:, None, None]
+        pred = -jax.vmap(lambda q: jnp.sum(s.grad * q) + 0.5 * jnp.sum(q * banded_matvec(diag, sub1, sub2, q)))(p)
+        trial = jax.vmap(lambda q: tg.retract(prob, s.it, fr, q.reshape(N + 1, n, m)))(p)
+        J_t = jax.vmap(lambda it: tg.energy_at(prob, it))(trial)
         actual = s.energy - J_t
         rho = actual / jnp.where(pred > 0, pred, 1.0)
         # At the rounding floor ρ is noise (J_h itself is only known to ~1e-13 relative):
@@ -110,11 +113,10 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         fr = s.frame
         size = jnp.maximum(jnp.abs(s.energy), 1.0)
         scale = jnp.mean(jnp.abs(jnp.diagonal(diag, axis1=1, axis2=2)))
-        eye = jnp.eye(diag.shape[-1], dtype=dtype)
-        # Two candidates: the pure Newton step, taken whenever it is good (ρ > 1/4), which
-        # makes convergence quadratic however large λ became; and the damped step.
-        p_n, ok_n, trial_n, J_n, rho_n, usable_n, negl_n = candidate(s, fr, diag, size)
-        p_d, _, trial_d, J_d, rho_d, usable_d, negl_d = candidate(s, fr, diag + (s.lam * scale) * eye, size)
+        # Two candidates: the pure Newton step (index 0), taken whenever it is good (ρ > 1/4),
+        # which makes convergence quadratic however large λ became; and the damped step (1).
+        p2, ok2, trial2, J2, rho2, usable2, negl2 = candidates(s, fr, s.lam, scale, size)
+        p_n, ok_n = p2[0], ok2[0]
         # A pure Newton step at the rounding level with a rounding-level decrement means
         # the iterate is the minimiser to working precision (the gradient's rounding floor,
         # ~ eps / h⁴ in the stopping measure, may lie above a small tol for large N).
@@ -125,39 +127,34 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
             & (jnp.max(jnp.abs(p_n)) <= 1e3 * eps * path_scale)
             & (jnp.abs(jnp.sum(p_n * s.grad)) <= 1e3 * eps * size)
         )
-        go = ~done & ~done_floor
-        take_n = go & usable_n & ((rho_n > 0.25) | negl_n)
-        take_d = go & ~take_n & usable_d & ((rho_d > 1e-4) | negl_d)
+        # The iteration limit is checked here, after the linearisation, so that the final
+        # gradient is always the one at the returned iterate.
+        limit = ~done & ~done_floor & (s.iteration >= max_iter)
+        go = ~done & ~done_floor & ~limit
+        take_n = go & usable2[0] & ((rho2[0] > 0.25) | negl2[0])
+        take_d = go & ~take_n & usable2[1] & ((rho2[1] > 1e-4) | negl2[1])
         accept = take_n | take_d
-        rho = jnp.where(take_n, rho_n, rho_d)
-        p = jnp.where(take_n, p_n, p_d)
+        pick = jnp.where(take_n, 0, 1)
+        rho, p = rho2[pick], p2[pick]
 
         lam_up = jnp.maximum(s.lam * s.nu, 1e-4)
         lam_down = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
         lam = jnp.where(accept, jnp.where(lam_down < 1e-12, 0.0, lam_down), lam_up)
         nu = jnp.where(accept, 2.0, s.nu * 2.0)
-        trial = jax.tree.map(lambda a, b: jnp.where(take_n, a, b), trial_n, trial_d)
+        trial = jax.tree.map(lambda a: a[pick], trial2)
         it = jax.tree.map(lambda a, c: jnp.where(accept, a, c), trial, s.it)
-        J = jnp.where(take_n, J_n, jnp.where(take_d, J_d, s.energy))
-        k = jnp.where(done | done_floor, s.iteration, s.iteration + 1)
-        status = jnp.where(done, CONVERGED, jnp.where(done_floor, AT_FLOOR, RUNNING))
+        J = jnp.where(accept, J2[pick], s.energy)
+        stop = done | done_floor | limit
+        k = jnp.where(stop, s.iteration, s.iteration + 1)
+        status = jnp.where(done, CONVERGED, jnp.where(done_floor, AT_FLOOR, jnp.where(limit, MAX_ITER, RUNNING)))
         status = jnp.where(~jnp.isfinite(s.gnorm), NON_FINITE, status)
         status = jnp.where((status == RUNNING) & (lam > 1e12), STEP_FAILED, status)
-        status = jnp.where((status == RUNNING) & (k >= max_iter), MAX_ITER, status)
         step_len = jnp.where(accept, jnp.sqrt(jnp.sum(p * p)), 0.0)
-        history = jnp.where(done | done_floor, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
+        history = jnp.where(stop, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
         return State(it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept, s.frame)
 
     state = jax.lax.while_loop(cond, body, state)
-    # Where the loop stopped on a limit the last accepted step was not measured: do it
-    # with a (cheap) reverse-mode gradient.
-    g = jax.lax.cond(
-        state.status == CONVERGED,
-        lambda _: state.grad,
-        lambda _: tg.gradient(prob, state.it, tg.frame(prob, state.it)),
-        None,
-    )
-    state = state._replace(grad=g, gnorm=tg.node_gradient_norm(prob, g))
-    final = jnp.where((state.gnorm <= tol) & (state.status != AT_FLOOR), CONVERGED, state.status)
-    final = jnp.where(~(jnp.isfinite(state.energy) & jnp.isfinite(state.gnorm)), NON_FINITE, final)
+    # Every exit happens right after a linearisation at the final iterate (or after rejected
+    # steps, which leave it unchanged): state.grad and state.gnorm belong to state.it.
+    final = jnp.where(~(jnp.isfinite(state.energy) & jnp.isfinite(state.gnorm)), NON_FINITE, state.status)
     return state._replace(status=final)
