@@ -22,8 +22,10 @@ from .sets import Circle as Circle
 from .sets import Latitude as Latitude
 from .sets import LevelSet as LevelSet
 from .sets import Point as Point
+from .solve import BatchSolution as BatchSolution
 from .solve import Solution as Solution
 from .solve import solve as solve
+from .solve import solve_batch as solve_batch
 from .verify import Clearance as Clearance
 from .verify import ConvergenceStudy as ConvergenceStudy
 from .verify import Report as Report

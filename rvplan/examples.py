@@ -52,11 +52,12 @@ def sphere_example(steps=64, horizon=4.0, tau=1.0, sigma=0.5, colatitude=2 * np.
 SE2_DISKS = (((-1.6, 0.55), 0.45), ((-1.3, -0.9), 0.4), ((0.6, 0.1), 0.35))
 
 
-def se2_example(steps=64, case=3, horizon=5.0, tau=0.02, sigma=0.05, agent_radius=0.15, kappa=0.1):
+def se2_example(steps=64, case=3, horizon=5.0, tau=0.1, sigma=0.1, agent_radius=0.15, kappa=0.1):
     """Three planar rigid bodies (m = 2, J = 0.5) crossing a field of disks to a circle.
 
-    The bodies start at rest-heading east on the left, one above the other, with forward
-    speed 1; the end set is S¹ × {‖q − c‖ = 0.9}, c = (2.5, 0) (the paper's SE(2) setting).
+    The bodies start on the left, one above the other, heading east with speed 1 and
+    spinning (θ̇ = 0.6, −0.4, 0.3; on the paper's flat SE(2) the heading evolves on its own);
+    the end set is S¹ × {‖q − c‖ = 0.9}, c = (2.5, 0) (the paper's SE(2) setting).
     ``case=3`` leaves the end position on the circle and the end velocity in T S free;
     ``case=1`` fixes the end poses at circle angles 150°, 180°, 210° with the heading
     along the circle's inward normal. The straight (geodesic) start of every body runs
@@ -72,7 +73,7 @@ def se2_example(steps=64, case=3, horizon=5.0, tau=0.02, sigma=0.05, agent_radiu
     agents = []
     for i, y in enumerate((0.8, -0.1, -1.0)):
         start = jnp.array([-4.0, y, 0.0])
-        v0 = jnp.array([1.0, 0.0, 0.0])
+        v0 = jnp.array([1.0, 0.0, (0.6, -0.4, 0.3)[i]])
         if case == 3:
             agents.append(Agent(start=start, start_velocity=v0, end_set=S))
         else:

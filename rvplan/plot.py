@@ -212,31 +212,62 @@ def _front(points, view):
     return points @ eye >= -0.02
 
 
-def plot_sphere(sol, ax=None, view=(28, -60), title=None):
-    """Paths on S² in 3-D (hidden parts of the paths dotted), caps shaded."""
-    plt = _plt()
-    prob = sol.problem
-    if ax is None:
-        fig = plt.figure(figsize=(7.0, 6.6), constrained_layout=True)
-        ax = fig.add_subplot(projection="3d")
+def _auto_views(path, elevation=22.0):
+    """Two opposite views centred on the paths' mean longitude (front and back)."""
+    mean = path.reshape(-1, 3).mean(axis=0)
+    azim = float(np.degrees(np.arctan2(mean[1], mean[0]))) if np.hypot(mean[0], mean[1]) > 1e-6 else -60.0
+    return ((elevation, azim), (elevation, azim + 180.0))
+
+
+def _sphere_paths(ax, prob, path, view, legend=True):
     _sphere_scene(ax, prob, view)
-    path = np.asarray(sol.path)
     for i in range(prob.n_agents):
         col = _colour(i)
         pts = _geodesic_polyline(path[i]) * 1.008
-        front = _front(pts, view)
-        seg_front = np.where(front, pts, np.nan)
-        seg_back = np.where(~front, pts, np.nan)
-        ax.plot(*seg_front.T, color=col, lw=2.2, label=f"agent {i + 1}", zorder=5)
-        ax.plot(*seg_back.T, color=col, lw=1.0, ls=":", alpha=0.7, zorder=4)
+        front = _front(pts, view)[:, None]
+        ax.plot(*np.where(front, pts, np.nan).T, color=col, lw=2.2, label=f"agent {i + 1}", zorder=5)
+        ax.plot(*np.where(~front, pts, np.nan).T, color=col, lw=1.0, ls=":", alpha=0.6, zorder=4)
         nodes = path[i] * 1.008
         nf = _front(nodes, view)
         ax.scatter(*nodes[nf].T, color=col, s=5, depthshade=False, zorder=5)
-        ax.scatter(*nodes[0], color=col, s=60, marker="o", edgecolors="k", depthshade=False, zorder=6)
-        ax.scatter(*nodes[-1], color=col, s=60, marker="s", edgecolors="k", depthshade=False, zorder=6)
-    ax.legend(loc="upper left", fontsize=8)
-    ax.set_title(title or _title(sol), fontsize=10)
-    return ax.figure
+        for k, marker in ((0, "o"), (-1, "s")):
+            alpha = 1.0 if _front(nodes[k][None], view)[0] else 0.35
+            ax.scatter(*nodes[k], color=col, s=60, marker=marker, edgecolors="k", alpha=alpha, depthshade=False)
+    if legend:
+        from matplotlib.lines import Line2D
+
+        handles, _ = ax.get_legend_handles_labels()
+        handles += [
+            Line2D([], [], marker="o", ls="", color="0.4", mec="k", label="start"),
+            Line2D([], [], marker="s", ls="", color="0.4", mec="k", label="end"),
+            Line2D([], [], color="0.4", ls=":", label="far side"),
+        ]
+        ax.legend(handles=handles, loc="upper left", fontsize=8)
+
+
+def plot_sphere(sol, ax=None, views=None, title=None):
+    """Paths on S² in 3-D, seen from two opposite sides (far-side parts dotted), caps shaded.
+
+    Args:
+      sol: a ``Solution`` on ``Sphere(2)``.
+      ax: optional 3-D axes (then one view only).
+      views: (elevation, azimuth) pairs in degrees (default: the front and back of the paths).
+    """
+    plt = _plt()
+    prob = sol.problem
+    path = np.asarray(sol.path)
+    views = _auto_views(path) if views is None else tuple(views)
+    if ax is not None:
+        _sphere_paths(ax, prob, path, views[0])
+        ax.set_title(title or _title(sol), fontsize=10)
+        return ax.figure
+    fig = plt.figure(figsize=(5.6 * len(views), 5.6), constrained_layout=True)
+    for j, view in enumerate(views):
+        a = fig.add_subplot(1, len(views), j + 1, projection="3d")
+        _sphere_paths(a, prob, path, view, legend=(j == 0))
+        a.set_title(f"seen from longitude {view[1] % 360:.0f}°", fontsize=9)
+    fig.suptitle(title or _title(sol), fontsize=11)
+    return fig
 
 
 # -- other spaces -------------------------------------------------------------------------
@@ -375,7 +406,7 @@ def animate(sol, save=None, fps=20, frames=None, trail=True):
     else:
         fig = plt.figure(figsize=(6.4, 6.0), constrained_layout=True)
         ax = fig.add_subplot(projection="3d")
-        view = (28, -60)
+        view = _auto_views(path)[0]
         _sphere_scene(ax, prob, view)
         dots = [ax.plot([], [], [], "o", color=_colour(i), ms=9, mec="k", zorder=8)[0] for i in range(len(path))]
         trails = [ax.plot([], [], [], color=_colour(i), lw=2.2, zorder=7)[0] for i in range(len(path))]

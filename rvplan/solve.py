@@ -125,6 +125,38 @@ def _feasible(prob, path, v_end):
     return jnp.isfinite(_energy(prob, path, v_end))
 
 
+_AMPLITUDES = (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.4)
+
+
+@jax.jit
+def _detours(prob, it):
+    """All sideways detours of the geodesic start, and their J_h: (C, n, N + 1, *ps), (C,)."""
+    M, N, n = prob.manifold, prob.steps, prob.n_agents
+    dtype = it.path.dtype
+    normals = _normals(prob, it.path)
+    bump = jnp.sin(jnp.pi * jnp.arange(N + 1) / N).astype(dtype)
+    if isinstance(M, (SE2, Euclidean)):
+        scale = jnp.maximum(jnp.max(jax.vmap(M.dist)(prob.start, it.path[:, -1])), 1e-3)
+    else:
+        scale = jnp.ones((), dtype)
+    alt = (-1.0) ** np.arange(n)
+    patterns = jnp.asarray(np.stack([np.ones(n), -np.ones(n), alt, -alt]), dtype)  # (P, n)
+    amps = jnp.asarray(_AMPLITUDES, dtype)
+    w = (amps[:, None, None, None] * patterns[None, :, :, None]).reshape(-1, n, 1) * scale * bump  # (C, n, N + 1)
+
+    def candidate(wc):
+        tangent = normals * wc.reshape(wc.shape + (1,) * (normals.ndim - 2))
+        path = jax.vmap(jax.vmap(M.exp))(it.path, tangent)
+        path = path.at[:, 0].set(it.path[:, 0]).at[:, -1].set(it.path[:, -1])
+        v_end = _end_velocity_guess(prob, path)
+        return path, v_end, energy_of_path(prob, path, v_end)
+
+    return jax.vmap(candidate)(w)
+
+
+_geodesic_start = jax.jit(geodesic_start)
+
+
 def feasible_start(prob: Problem) -> tg.Iterate:
     """The geodesic start if feasible; otherwise the lowest-energy feasible sideways detour.
 
@@ -132,34 +164,21 @@ def feasible_start(prob: Problem) -> tg.Iterate:
     several amplitudes and several side patterns (all left, all right, alternating); among
     the feasible ones the one with the lowest J_h is returned, which keeps the start away
     from the barriers (a start that only just clears them makes the first Newton steps tiny).
+    All candidates are built and evaluated in one compiled, vmapped program.
     """
-    it = geodesic_start(prob)
+    it = _geodesic_start(prob)
     if bool(_feasible(prob, it.path, it.v_end)):
         return it
-    M, N, n = prob.manifold, prob.steps, prob.n_agents
-    normals = _normals(prob, it.path)
-    bump = jnp.sin(jnp.pi * jnp.arange(N + 1) / N).astype(it.path.dtype)
-    flat = isinstance(M, (SE2, Euclidean))
-    scale = float(jnp.max(jax.vmap(M.dist)(prob.start, it.path[:, -1]))) if flat else 1.0
-    scale = max(scale, 1e-3)
-    patterns = [np.ones(n), -np.ones(n), (-1.0) ** np.arange(n), -((-1.0) ** np.arange(n))]
-    best, best_energy = None, np.inf
-    for amp in (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.4):
-        for signs in patterns:
-            w = jnp.asarray(signs, it.path.dtype)[:, None] * amp * scale * bump[None, :]
-            tangent = normals * w.reshape(w.shape + (1,) * (normals.ndim - 2))
-            path = jax.vmap(jax.vmap(M.exp))(it.path, tangent)
-            path = path.at[:, 0].set(it.path[:, 0]).at[:, -1].set(it.path[:, -1])
-            cand = tg.Iterate(path, _end_velocity_guess(prob, path))
-            J = float(_energy(prob, cand.path, cand.v_end))
-            if np.isfinite(J) and J < best_energy:
-                best, best_energy = cand, J
-    if best is None:
+    paths, v_ends, energies = _detours(prob, it)
+    energies = np.asarray(energies)
+    ok = np.isfinite(energies)
+    if not ok.any():
         raise ValueError(
             "init: the geodesic start crosses an obstacle or a collision and no sideways detour is feasible; "
             "pass a feasible init= path"
         )
-    return best
+    best = int(np.argmin(np.where(ok, energies, np.inf)))
+    return tg.Iterate(paths[best], v_ends[best])
 
 
 # -- the compiled solver ------------------------------------------------------------------
@@ -264,4 +283,161 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
         solve_time=solve_time,
         problem=prob,
         method=method,
+    )
+
+
+# -- batches ------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class BatchSolution:
+    """Result of ``rv.solve_batch``: the fields of ``Solution`` with a leading batch axis.
+
+    ``status`` is a list of strings and ``problems`` the list of problems; ``sols[i]`` is the
+    ``Solution`` of problem i and ``len(sols)`` the batch size.
+    """
+
+    path: jax.Array
+    times: jax.Array
+    energy: jax.Array
+    converged: np.ndarray
+    iterations: np.ndarray
+    grad_norm: np.ndarray
+    status: list
+    end_velocity: jax.Array
+    history: np.ndarray
+    compile_time: float
+    solve_time: float
+    problems: list
+    method: str = "newton"
+    devices: int = 1
+
+    def __len__(self):
+        return len(self.problems)
+
+    def __getitem__(self, i) -> Solution:
+        k = int(self.iterations[i])
+        return Solution(
+            path=self.path[i],
+            times=self.times[i],
+            energy=self.energy[i],
+            converged=bool(self.converged[i]),
+            iterations=k,
+            grad_norm=float(self.grad_norm[i]),
+            status=self.status[i],
+            end_velocity=self.end_velocity[i],
+            history=self.history[i][: k + 1],
+            compile_time=self.compile_time,
+            solve_time=self.solve_time,
+            problem=self.problems[i],
+            method=self.method,
+        )
+
+    def __repr__(self):
+        ok = int(np.sum(self.converged))
+        return f"BatchSolution({len(self)} problems, {ok} converged, devices={self.devices})"
+
+
+_COMPILED_BATCH: dict = {}
+
+
+def _batch_sharding(batch):
+    """Shard the batch axis over all devices (NamedSharding on a 1-D mesh), or None."""
+    devices = jax.devices()
+    if len(devices) < 2:
+        return None, 1
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")), len(devices)
+
+
+def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_step="auto") -> BatchSolution:
+    """Solve many problems of one structure in one compiled, vmapped program.
+
+    Args:
+      probs: a list of ``Problem`` that differ only in array values (same manifold, steps,
+        case, obstacle kinds, potential function, shapes).
+      init: None (a feasible start per problem) or stacked paths (batch, *sol.path.shape).
+      method, tol, max_iter, max_step: as in ``rv.solve``.
+
+    Every problem keeps its own convergence mask and status inside the while loop: a
+    finished problem stops changing and a failing one does not affect the others. The batch
+    axis is sharded over ``jax.devices()`` (padded to a multiple of the device count by
+    repeating the last problem), so the same call uses every GPU of a machine. For several
+    hosts, call ``jax.distributed.initialize()`` first on every host: ``jax.devices()`` then
+    lists all of them and the same sharding spans the cluster.
+
+    Returns:
+      A ``BatchSolution``.
+    """
+    probs = list(probs)
+    if not probs or not all(isinstance(p, Problem) for p in probs):
+        raise ValueError("probs: expected a non-empty list of rv.Problem")
+    if method not in ("newton", "lbfgs"):
+        raise ValueError(f"method: expected 'newton' or 'lbfgs', got {method!r}")
+    if int(max_iter) != max_iter or max_iter < 1:
+        raise ValueError(f"max_iter: must be a positive integer, got {max_iter!r}")
+    if not float(tol) > 0:
+        raise ValueError(f"tol: must be > 0, got {tol!r}")
+    first = jax.tree.structure(probs[0])
+
+    def shapes(p):
+        return [(jnp.shape(a), jnp.result_type(a)) for a in jax.tree.leaves(p)]
+
+    shapes0 = shapes(probs[0])
+    for i, p in enumerate(probs[1:], 1):
+        if jax.tree.structure(p) != first or shapes(p) != shapes0:
+            raise ValueError(
+                f"probs[{i}]: differs from probs[0] in structure (manifold, steps, case, obstacles, "
+                "potential or array shapes); solve_batch needs problems that differ only in values"
+            )
+    B = len(probs)
+    if init is None:
+        its = [_initial_iterate(p, None) for p in probs]
+    else:
+        init = np.asarray(init)
+        expected = (B, probs[0].n_agents, probs[0].steps + 1, *probs[0].manifold.point_shape)
+        if init.shape != expected:
+            raise ValueError(f"init: expected shape {expected}, got {init.shape}")
+        its = [_initial_iterate(p, init[i]) for i, p in enumerate(probs)]
+    if max_step == "auto":
+        max_step = _default_max_step(probs[0])
+    sharding, ndev = _batch_sharding(B)
+    pad = (-B) % ndev
+    stack = lambda *xs: jnp.stack(xs)  # noqa: E731
+    prob_b = jax.tree.map(stack, *(probs + [probs[-1]] * pad))
+    it_b = jax.tree.map(stack, *(its + [its[-1]] * pad))
+    tol_arr = jnp.asarray(tol, dtype=probs[0].start.dtype)
+    if sharding is not None:
+        prob_b, it_b = jax.device_put((prob_b, it_b), sharding)
+    args = (prob_b, it_b, tol_arr)
+    leaves, treedef = jax.tree.flatten(args)
+    key = (treedef, tuple((jnp.shape(a), jnp.result_type(a)) for a in leaves), method, int(max_iter), max_step, ndev)
+    compile_time = 0.0
+    if key not in _COMPILED_BATCH:
+        t0 = time.perf_counter()
+        program = jax.vmap(_program(method, int(max_iter), max_step), in_axes=(0, 0, None))
+        _COMPILED_BATCH[key] = jax.jit(program).lower(*args).compile()
+        compile_time = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    it, J, gn, k, status, history = jax.block_until_ready(_COMPILED_BATCH[key](*args))
+    solve_time = time.perf_counter() - t0
+    it, J, gn, k, status, history = jax.tree.map(lambda a: a[:B], (it, J, gn, k, status, history))
+    codes = np.asarray(status)
+    finite = np.asarray(jnp.all(jnp.isfinite(it.path.reshape(B, -1)), axis=1)) & np.isfinite(np.asarray(J))
+    converged = np.isin(codes, _CONVERGED_CODES) & finite
+    return BatchSolution(
+        path=it.path,
+        times=jnp.stack([p.times for p in probs]),
+        energy=J,
+        converged=converged,
+        iterations=np.asarray(k),
+        grad_norm=np.asarray(gn),
+        status=[STATUS[int(c)] for c in codes],
+        end_velocity=it.v_end,
+        history=np.asarray(history),
+        compile_time=compile_time,
+        solve_time=solve_time,
+        problems=probs,
+        method=method,
+        devices=ndev,
     )
