@@ -1,0 +1,209 @@
+"""rvplan against CasADi + IPOPT and scipy L-BFGS on the same J_h from the same feasible start.
+
+The problem is the paper's S² example (2 agents, polar cap τ/(θ − π/4)², collision ½/d², κ = 0,
+case 2), at several N. All three solvers start from rvplan's feasible start (the lowest-energy
+sideways detour of the geodesics) and minimise the same discrete energy J_h (DESIGN.md §2):
+
+* rvplan: banded Riemannian Newton (``rv.solve(prob, init=start)``);
+* CasADi + IPOPT: J_h transcribed by hand in CasADi's symbolic language, nodes in ℝ³ with the
+  equality constraints ‖x‖² = 1, exact Hessian of the Lagrangian (sparse, MUMPS), tol 1e-10 —
+  what a user would write instead of rvplan;
+* scipy L-BFGS-B: J_h and its gradient from rvplan's jitted energy, nodes parametrised as
+  y/‖y‖ (the first-order baseline).
+
+Times are medians over ``--repeats`` runs after a warm-up (compile/setup time reported apart).
+Final J_h of every solver is evaluated by ``rv.energy`` on its path (IPOPT's nodes projected onto
+the sphere). Writes benchmarks/results/vs_ipopt.json and .png and prints a table.
+
+    python benchmarks/vs_ipopt.py [--steps 32 64 128 256] [--repeats 3]   # needs the [bench] extra
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import casadi as ca  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.optimize  # noqa: E402
+
+import rvplan as rv  # noqa: E402
+from rvplan.examples import sphere_example  # noqa: E402
+from rvplan.solve import feasible_start  # noqa: E402
+
+
+def _log(x, y):
+    """Sphere log in CasADi (the same formula as rvplan's away from x = y)."""
+    d = y - x
+    w = d - ca.dot(x, d) * x
+    s = ca.sqrt(ca.dot(w, w) + 1e-30)
+    return ca.atan2(s, ca.dot(x, y)) / s * w
+
+
+def _dist(x, y):
+    w = (y - x) - ca.dot(x, y - x) * x
+    return ca.atan2(ca.sqrt(ca.dot(w, w) + 1e-30), ca.dot(x, y))
+
+
+def casadi_problem(prob):
+    """J_h of the sphere example as a CasADi NLP in the free interior nodes (ℝ³ each)."""
+    n, N, h = prob.n_agents, prob.steps, float(prob.h)
+    cap = prob.obstacles[0]
+    c, r, tau = np.asarray(cap.center), float(cap.radius), float(cap.tau)
+    sigma = float(prob.collision.sigma)
+    x0, v0 = np.asarray(prob.start), np.asarray(prob.start_velocity)
+    xN, vN = np.asarray(prob.end), np.asarray(prob.end_velocity)
+    Z = ca.SX.sym("z", 3 * n * (N - 1))
+    nodes = []
+    for i in range(n):
+        free = [Z[3 * (i * (N - 1) + k) : 3 * (i * (N - 1) + k) + 3] for k in range(N - 1)]
+        nodes.append([ca.DM(x0[i]), *free, ca.DM(xN[i])])
+
+    def potential(k):
+        V = 0
+        for i in range(n):
+            V += tau / (_dist(ca.DM(c), nodes[i][k]) - r) ** 2
+        for i in range(n):
+            for j in range(i + 1, n):
+                V += sigma / _dist(nodes[i][k], nodes[j][k]) ** 2
+        return V
+
+    J = 0
+    for i in range(n):
+        X = nodes[i]
+        a0 = 2 * (_log(X[0], X[1]) - h * ca.DM(v0[i])) / h**2
+        aN = 2 * (_log(X[N], X[N - 1]) + h * ca.DM(vN[i])) / h**2
+        J += 0.5 * h * 0.5 * (ca.dot(a0, a0) + ca.dot(aN, aN))
+        for k in range(1, N):
+            a = (_log(X[k], X[k + 1]) + _log(X[k], X[k - 1])) / h**2
+            J += h * 0.5 * ca.dot(a, a)
+    for k in range(N + 1):
+        J += (0.5 * h if k in (0, N) else h) * potential(k)
+    g = ca.vertcat(*[ca.dot(nodes[i][k], nodes[i][k]) - 1 for i in range(n) for k in range(1, N)])
+    return Z, J, g
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--steps", type=int, nargs="+", default=[32, 64, 128, 256])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--lbfgs-max-iter", type=int, default=20000)
+    args = parser.parse_args()
+    rows = []
+    for N in args.steps:
+        prob = sphere_example(steps=N)
+        start = feasible_start(prob)
+        init = np.asarray(start.path)
+        row = dict(steps=N, start_energy=float(rv.energy(prob, init)))
+
+        # rvplan
+        sol = rv.solve(prob, init=init)
+        times = [rv.solve(prob, init=init).solve_time for _ in range(args.repeats)]
+        row["rvplan"] = dict(
+            status=sol.status,
+            iterations=sol.iterations,
+            energy=float(sol.energy),
+            compile_s=sol.compile_time,
+            solve_s=float(np.median(times)),
+        )
+
+        # CasADi + IPOPT
+        t0 = time.perf_counter()
+        Z, J, g = casadi_problem(prob)
+        opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-10, "ipopt.max_iter": 3000}
+        solver = ca.nlpsol("ipopt", "ipopt", {"x": Z, "f": J, "g": g}, opts)
+        setup = time.perf_counter() - t0
+        z0 = init[:, 1:-1].reshape(-1)
+        ip_times, res = [], None
+        for _ in range(args.repeats + 1):
+            t0 = time.perf_counter()
+            res = solver(x0=z0, lbg=0, ubg=0)
+            ip_times.append(time.perf_counter() - t0)
+        stats = solver.stats()
+        zs = np.asarray(res["x"]).reshape(prob.n_agents, N - 1, 3)
+        zs = zs / np.linalg.norm(zs, axis=-1, keepdims=True)
+        path = init.copy()
+        path[:, 1:-1] = zs
+        row["ipopt"] = dict(
+            status=stats["return_status"],
+            iterations=int(stats["iter_count"]),
+            energy=float(rv.energy(prob, path)),
+            setup_s=setup,
+            solve_s=float(np.median(ip_times[1:])),
+        )
+
+        # scipy L-BFGS-B on y ↦ J_h(y / ‖y‖)
+        shape = (prob.n_agents, N - 1, 3)
+        full = jnp.asarray(init)
+
+        def J_of_y(y):
+            p = full.at[:, 1:-1].set(y / jnp.linalg.norm(y, axis=-1, keepdims=True))
+            return rv.energy(prob, p)
+
+        value_and_grad = jax.jit(jax.value_and_grad(J_of_y))
+
+        def fun(yflat):
+            v, gr = value_and_grad(jnp.asarray(yflat).reshape(shape))
+            return float(v), np.asarray(gr).ravel()
+
+        fun(z0)  # compile
+        t0 = time.perf_counter()
+        options = dict(maxiter=args.lbfgs_max_iter, maxfun=4 * args.lbfgs_max_iter, gtol=1e-9, ftol=1e-15)
+        lb = scipy.optimize.minimize(fun, z0, jac=True, method="L-BFGS-B", options=options)
+        lb_time = time.perf_counter() - t0
+        row["lbfgs"] = dict(status=str(lb.message), iterations=int(lb.nit), energy=float(lb.fun), solve_s=lb_time)
+        rows.append(row)
+        rp, ip, lbr = row["rvplan"], row["ipopt"], row["lbfgs"]
+        print(
+            f"N={N:4d} | rvplan {rp['iterations']:3d} it {rp['solve_s'] * 1e3:8.1f} ms J={rp['energy']:.10f} "
+            f"(compile {rp['compile_s']:.1f} s) | IPOPT {ip['iterations']:4d} it {ip['solve_s'] * 1e3:8.1f} ms "
+            f"J={ip['energy']:.10f} | L-BFGS {lbr['iterations']:6d} it {lbr['solve_s']:7.2f} s J={lbr['energy']:.10f} "
+            f"| speed-up vs IPOPT {ip['solve_s'] / rp['solve_s']:.0f}x"
+        )
+    out = pathlib.Path(__file__).parent / "results"
+    out.mkdir(exist_ok=True)
+    meta = dict(
+        machine=platform.processor() or platform.machine(),
+        cpus=__import__("os").cpu_count(),
+        jax=jax.__version__,
+        casadi=ca.__version__,
+        backend=jax.default_backend(),
+    )
+    (out / "vs_ipopt.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    Ns = [r["steps"] for r in rows]
+    series = (
+        ("rvplan", "rvplan (banded Newton)", "o"),
+        ("ipopt", "CasADi + IPOPT", "s"),
+        ("lbfgs", "scipy L-BFGS-B", "^"),
+    )
+    for key, label, m in series:
+        axes[0].loglog(Ns, [r[key]["solve_s"] for r in rows], marker=m, label=label)
+        axes[1].semilogx(Ns, [r[key]["iterations"] for r in rows], marker=m, label=label)
+    axes[0].set_xlabel("N")
+    axes[0].set_ylabel("solve time (s, median)")
+    axes[1].set_xlabel("N")
+    axes[1].set_ylabel("iterations")
+    axes[1].set_yscale("log")
+    for ax in axes:
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.suptitle("Paper's S² example, same J_h, same feasible start")
+    fig.savefig(out / "vs_ipopt.png", dpi=110)
+    print(f"wrote {out / 'vs_ipopt.json'} and vs_ipopt.png")
+
+
+if __name__ == "__main__":
+    main()
