@@ -26,6 +26,18 @@ STATUS = {
     _newton.NON_FINITE: "non-finite",
 }
 _CONVERGED_CODES = (_newton.CONVERGED, _newton.AT_FLOOR)
+# a stationary path whose segments (not nodes) cross an obstacle or each other
+UNCERTIFIED = "infeasible between nodes"
+
+
+def _certified(prob, path) -> bool:
+    """Clearance along dense points of every segment (``rv.clearance``); trivially true
+    without obstacles and collisions."""
+    if not prob.obstacles and prob.collision is None:
+        return True
+    from .verify import clearance
+
+    return clearance(prob, path).feasible
 
 
 @dataclasses.dataclass
@@ -36,7 +48,10 @@ class Solution:
       path: (n_agents, steps + 1, *point_shape).
       times: (steps + 1,).
       energy: J_h at ``path``.
-      converged: True only when ``grad_norm <= tol`` at a feasible path.
+      converged: True only when ``grad_norm <= tol`` (or the rounding floor is reached) at a
+        path that is certified clear along dense points of every segment (``rv.clearance``);
+        a stationary path that crosses an obstacle between nodes has status
+        "infeasible between nodes" and converged False.
       iterations: solver iterations (Newton: accepted and rejected steps).
       grad_norm: max_k ‖Riemannian gradient at node k‖ / h.
       status: why the solver stopped.
@@ -269,14 +284,18 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
     solve_time = time.perf_counter() - t0
     code = int(status)
     path_ok = bool(jnp.all(jnp.isfinite(it.path)))
+    converged = (code in _CONVERGED_CODES) and path_ok and bool(jnp.isfinite(J))
+    label = STATUS[code]
+    if converged and not _certified(prob, it.path):
+        converged, label = False, UNCERTIFIED
     return Solution(
         path=it.path,
         times=prob.times,
         energy=J,
-        converged=(code in _CONVERGED_CODES) and path_ok and bool(jnp.isfinite(J)),
+        converged=converged,
         iterations=int(k),
         grad_norm=float(gn),
-        status=STATUS[code],
+        status=label,
         end_velocity=it.v_end,
         history=np.asarray(history)[: int(k) + 1],
         compile_time=compile_time,
@@ -425,6 +444,10 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
     codes = np.asarray(status)
     finite = np.asarray(jnp.all(jnp.isfinite(it.path.reshape(B, -1)), axis=1)) & np.isfinite(np.asarray(J))
     converged = np.isin(codes, _CONVERGED_CODES) & finite
+    labels = [STATUS[int(c)] for c in codes]
+    for i in np.flatnonzero(converged):
+        if not _certified(probs[i], it.path[i]):
+            converged[i], labels[i] = False, UNCERTIFIED
     return BatchSolution(
         path=it.path,
         times=jnp.stack([p.times for p in probs]),
@@ -432,7 +455,7 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
         converged=converged,
         iterations=np.asarray(k),
         grad_norm=np.asarray(gn),
-        status=[STATUS[int(c)] for c in codes],
+        status=labels,
         end_velocity=it.v_end,
         history=np.asarray(history),
         compile_time=compile_time,

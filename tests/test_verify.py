@@ -247,3 +247,25 @@ def test_bad_arguments():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         rv.clearance(prob, exact_solution(prob, exact).path)
+
+
+def test_solve_never_returns_a_tunnelling_path_as_converged():
+    """On a coarse grid the stationary path hops its nodes around a small cap while a segment
+    cuts through it: rv.solve reports it, instead of calling it converged."""
+    from rvplan.examples import sphere_point
+
+    agent = rv.Agent(
+        start=sphere_point(0.6, 0.0),
+        start_velocity=jnp.zeros(3),
+        end=sphere_point(0.6, np.pi),
+        end_velocity=jnp.zeros(3),
+    )
+    prob = rv.Problem(
+        rv.Sphere(2), [agent], horizon=1.0, steps=5, obstacles=[rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.3, 1e-4)]
+    )
+    sol = rv.solve(prob)
+    assert sol.grad_norm < 1e-6  # stationary ...
+    assert not sol.converged and sol.status == "infeasible between nodes"  # ... but not certified
+    assert rv.clearance(prob, sol.path).obstacle < 0
+    nodes = jax.vmap(lambda x: prob.obstacles[0].clearance(prob.manifold, x))(sol.path[0])
+    assert float(jnp.min(nodes)) > 0  # every node is free
