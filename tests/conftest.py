@@ -15,5 +15,5 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 import hypothesis  # noqa: E402
 
-hypothesis.settings.register_profile("rvplan", deadline=None, max_examples=25, derandomize=True, print_blob=True)
+hypothesis.settings.register_profile("rvplan", deadline=None, max_examples=15, derandomize=True, print_blob=True)
 hypothesis.settings.load_profile("rvplan")

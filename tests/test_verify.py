@@ -75,8 +75,10 @@ MINIMISERS = {
     "SE2, no potential": (lambda N: geodesic_problem(rv.SE2(mass=2.0, inertia=0.3), 2.0, N)[0], [16, 32, 64], True),
     "SE2, potential": (lambda N: harmonic_problem(N)[0], [16, 32, 64], True),
     # On SO(3) the evaluator's own O(h⁴) error is larger than the minimiser's O(h²) residual
-    # up to N ≈ 100 (measured: centred nodes 5.9e-3, 5.9e-4, 1.1e-4): it falls faster there.
-    "SO3, no potential": (so3_problem, [24, 48, 96], False),
+    # up to N ≈ 100 (measured at N = 12, 24, 48: max 0.52, 0.10, 8.5e-3; centred nodes 2.7e-2,
+    # 5.9e-3, 5.9e-4): it falls faster there. (N = 12, 24, 48 share their compiled programs
+    # with the SO(3) geodesic tests.)
+    "SO3, no potential": (so3_problem, [12, 24, 48], False),
 }
 
 
