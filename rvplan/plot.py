@@ -148,12 +148,17 @@ def _title(sol):
 # -- the sphere ---------------------------------------------------------------------------
 
 
-def _cap_boundary(centre, radius, n=200):
-    c = np.asarray(centre, float)
+def _cap_frame(c):
+    """An orthonormal basis (e1, e2) of the tangent plane at the unit vector c."""
     a = np.array([1.0, 0.0, 0.0]) if abs(c[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = a - c * c.dot(a)
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(c, e1)
+    return e1, np.cross(c, e1)
+
+
+def _cap_boundary(centre, radius, n=200):
+    c = np.asarray(centre, float)
+    e1, e2 = _cap_frame(c)
     t = np.linspace(0, 2 * np.pi, n)
     return np.cos(radius) * c[None] + np.sin(radius) * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2)
 
@@ -184,10 +189,7 @@ def _sphere_scene(ax, prob, view):
         if isinstance(ob, Cap):
             c, r = np.asarray(ob.center, float), float(ob.radius)
             # the cap as a shaded patch: points with d(x, c) ≤ r
-            a = np.array([1.0, 0.0, 0.0]) if abs(c[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-            e1 = a - c * c.dot(a)
-            e1 /= np.linalg.norm(e1)
-            e2 = np.cross(c, e1)
+            e1, e2 = _cap_frame(c)
             rr, tt = np.mgrid[0:r:12j, 0 : 2 * np.pi : 60j]
             pts = (
                 np.cos(rr)[..., None] * c

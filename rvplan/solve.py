@@ -212,17 +212,43 @@ def _program(method, max_iter, max_step):
     return run
 
 
-def compiled(prob, it0, tol, method, max_iter, max_step):
-    """The compiled solver for this problem structure (built and timed once)."""
-    args = (prob, it0, tol)
+def compiled(args, method, max_iter, max_step, batch_devices=None):
+    """The compiled solver for these arguments' structure (built and timed once).
+
+    ``args`` is ``(prob, it0, tol)``; with ``batch_devices`` set, prob and it0 carry a leading
+    batch axis (sharded over that many devices) and the program is vmapped over it.
+    """
     leaves, treedef = jax.tree.flatten(args)
     key = (treedef, tuple((jnp.shape(a), jnp.result_type(a)) for a in leaves), method, max_iter, max_step)
+    key += (batch_devices,)
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     t0 = time.perf_counter()
-    exe = jax.jit(_program(method, max_iter, max_step)).lower(*args).compile()
+    program = _program(method, max_iter, max_step)
+    if batch_devices is not None:
+        program = jax.vmap(program, in_axes=(0, 0, None))
+    exe = jax.jit(program).lower(*args).compile()
     _COMPILED[key] = exe
     return exe, time.perf_counter() - t0
+
+
+def _check_solver_args(method, tol, max_iter):
+    if method not in ("newton", "lbfgs"):
+        raise ValueError(f"method: expected 'newton' or 'lbfgs', got {method!r}")
+    if int(max_iter) != max_iter or max_iter < 1:
+        raise ValueError(f"max_iter: must be a positive integer, got {max_iter!r}")
+    if not float(tol) > 0:
+        raise ValueError(f"tol: must be > 0, got {tol!r}")
+
+
+def _outcome(prob, code, path, energy):
+    """(converged, status) of a finished solve: a stopping code of success, finite values,
+    and a path certified clear along its segments."""
+    finite = bool(jnp.all(jnp.isfinite(path))) and bool(jnp.isfinite(energy))
+    converged = (code in _CONVERGED_CODES) and finite
+    if converged and not _certified(prob, path):
+        return False, UNCERTIFIED
+    return converged, STATUS[code]
 
 
 def _default_max_step(prob):
@@ -268,26 +294,16 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
     Returns:
       A ``Solution``; ``converged`` is False whenever tol was not reached.
     """
-    if method not in ("newton", "lbfgs"):
-        raise ValueError(f"method: expected 'newton' or 'lbfgs', got {method!r}")
-    if int(max_iter) != max_iter or max_iter < 1:
-        raise ValueError(f"max_iter: must be a positive integer, got {max_iter!r}")
-    if not float(tol) > 0:
-        raise ValueError(f"tol: must be > 0, got {tol!r}")
+    _check_solver_args(method, tol, max_iter)
     if max_step == "auto":
         max_step = _default_max_step(prob)
     it0 = _initial_iterate(prob, init)
     tol_arr = jnp.asarray(tol, dtype=prob.start.dtype)
-    exe, compile_time = compiled(prob, it0, tol_arr, method, int(max_iter), max_step)
+    exe, compile_time = compiled((prob, it0, tol_arr), method, int(max_iter), max_step)
     t0 = time.perf_counter()
     it, J, gn, k, status, history = jax.block_until_ready(exe(prob, it0, tol_arr))
     solve_time = time.perf_counter() - t0
-    code = int(status)
-    path_ok = bool(jnp.all(jnp.isfinite(it.path)))
-    converged = (code in _CONVERGED_CODES) and path_ok and bool(jnp.isfinite(J))
-    label = STATUS[code]
-    if converged and not _certified(prob, it.path):
-        converged, label = False, UNCERTIFIED
+    converged, label = _outcome(prob, int(status), it.path, J)
     return Solution(
         path=it.path,
         times=prob.times,
@@ -357,9 +373,6 @@ class BatchSolution:
         return f"BatchSolution({len(self)} problems, {ok} converged, devices={self.devices})"
 
 
-_COMPILED_BATCH: dict = {}
-
-
 def _batch_sharding(batch):
     """Shard the batch axis over all devices (NamedSharding on a 1-D mesh), or None."""
     devices = jax.devices()
@@ -391,12 +404,7 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
     probs = list(probs)
     if not probs or not all(isinstance(p, Problem) for p in probs):
         raise ValueError("probs: expected a non-empty list of rv.Problem")
-    if method not in ("newton", "lbfgs"):
-        raise ValueError(f"method: expected 'newton' or 'lbfgs', got {method!r}")
-    if int(max_iter) != max_iter or max_iter < 1:
-        raise ValueError(f"max_iter: must be a positive integer, got {max_iter!r}")
-    if not float(tol) > 0:
-        raise ValueError(f"tol: must be > 0, got {tol!r}")
+    _check_solver_args(method, tol, max_iter)
     first = jax.tree.structure(probs[0])
 
     def shapes(p):
@@ -429,25 +437,15 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
     if sharding is not None:
         prob_b, it_b = jax.device_put((prob_b, it_b), sharding)
     args = (prob_b, it_b, tol_arr)
-    leaves, treedef = jax.tree.flatten(args)
-    key = (treedef, tuple((jnp.shape(a), jnp.result_type(a)) for a in leaves), method, int(max_iter), max_step, ndev)
-    compile_time = 0.0
-    if key not in _COMPILED_BATCH:
-        t0 = time.perf_counter()
-        program = jax.vmap(_program(method, int(max_iter), max_step), in_axes=(0, 0, None))
-        _COMPILED_BATCH[key] = jax.jit(program).lower(*args).compile()
-        compile_time = time.perf_counter() - t0
+    exe, compile_time = compiled(args, method, int(max_iter), max_step, batch_devices=ndev)
     t0 = time.perf_counter()
-    it, J, gn, k, status, history = jax.block_until_ready(_COMPILED_BATCH[key](*args))
+    it, J, gn, k, status, history = jax.block_until_ready(exe(*args))
     solve_time = time.perf_counter() - t0
     it, J, gn, k, status, history = jax.tree.map(lambda a: a[:B], (it, J, gn, k, status, history))
     codes = np.asarray(status)
-    finite = np.asarray(jnp.all(jnp.isfinite(it.path.reshape(B, -1)), axis=1)) & np.isfinite(np.asarray(J))
-    converged = np.isin(codes, _CONVERGED_CODES) & finite
-    labels = [STATUS[int(c)] for c in codes]
-    for i in np.flatnonzero(converged):
-        if not _certified(probs[i], it.path[i]):
-            converged[i], labels[i] = False, UNCERTIFIED
+    outcomes = [_outcome(p, int(codes[i]), it.path[i], J[i]) for i, p in enumerate(probs)]
+    converged = np.array([c for c, _ in outcomes])
+    labels = [lab for _, lab in outcomes]
     return BatchSolution(
         path=it.path,
         times=jnp.stack([p.times for p in probs]),
