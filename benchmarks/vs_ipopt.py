@@ -52,12 +52,20 @@ def _dist(x, y):
     return ca.atan2(ca.sqrt(ca.dot(w, w) + 1e-30), ca.dot(x, y))
 
 
-def casadi_problem(prob):
-    """J_h of the sphere example as a CasADi NLP in the free interior nodes (ℝ³ each)."""
+def casadi_problem(prob, parametric=False):
+    """J_h of the sphere example as a CasADi NLP in the free interior nodes (ℝ³ each).
+
+    With ``parametric`` the weights (τ, σ) are NLP parameters (returned last): one solver then
+    serves every problem of the family, as a user solving many of them would build it.
+    """
     n, N, h = prob.n_agents, prob.steps, float(prob.h)
     cap = prob.obstacles[0]
-    c, r, tau = np.asarray(cap.center), float(cap.radius), float(cap.tau)
-    sigma = float(prob.collision.sigma)
+    c, r = np.asarray(cap.center), float(cap.radius)
+    if parametric:
+        P = ca.SX.sym("p", 2)
+        tau, sigma = P[0], P[1]
+    else:
+        tau, sigma = float(cap.tau), float(prob.collision.sigma)
     x0, v0 = np.asarray(prob.start), np.asarray(prob.start_velocity)
     xN, vN = np.asarray(prob.end), np.asarray(prob.end_velocity)
     Z = ca.SX.sym("z", 3 * n * (N - 1))
@@ -87,7 +95,7 @@ def casadi_problem(prob):
     for k in range(N + 1):
         J += (0.5 * h if k in (0, N) else h) * potential(k)
     g = ca.vertcat(*[ca.dot(nodes[i][k], nodes[i][k]) - 1 for i in range(n) for k in range(1, N)])
-    return Z, J, g
+    return (Z, J, g, P) if parametric else (Z, J, g)
 
 
 def main():

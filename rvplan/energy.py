@@ -41,38 +41,48 @@ def node_potential(prob, X):
     return total
 
 
-def _acc_energy(M, x, a):
-    return 0.5 * jax.vmap(M.inner)(x, a, a)
+def agent_window(M, h, kappa, xp, x, xn):
+    """One agent's share of window c (1 ≤ c < N): h ½‖a_c‖² + κ/(2h) d(x_{c−1}, x_c)²."""
+    back = M.log(x, xp)
+    acc = (M.log(x, xn) + back) / h**2
+    # d(x_{c−1}, x_c)² = ‖log_{x_c} x_{c−1}‖²: the log is already at hand
+    return 0.5 * h * M.inner(x, acc, acc) + kappa / (2.0 * h) * M.inner(x, back, back)
+
+
+def agent_start(M, h, x0, v0, x1):
+    """One agent's w_0 ½‖a_0‖² with the ghost node eliminated (depends on x_1 only)."""
+    acc = 2.0 * (M.log(x0, x1) - h * v0) / h**2
+    return 0.25 * h * M.inner(x0, acc, acc)
+
+
+def agent_end(M, h, kappa, xp, x, v, with_acc: bool):
+    """One agent's share of window N: w_N ½‖a_N‖² (``with_acc``) + κ/(2h) d(x_{N−1}, x_N)²."""
+    back = M.log(x, xp)
+    total = kappa / (2.0 * h) * M.inner(x, back, back)
+    if with_acc:
+        acc = 2.0 * (back + h * v) / h**2
+        total = total + 0.25 * h * M.inner(x, acc, acc)
+    return total
 
 
 def interior_window(prob, Xp, X, Xn):
-    """Window c for 1 ≤ c < N: h ½‖a_c‖² + κ/(2h) d(x_{c−1}, x_c)² + h V(X_c), all agents."""
+    """Window c for 1 ≤ c < N: the agents' shares + h V(X_c)."""
     M, h = prob.manifold, prob.h
-    back = jax.vmap(M.log)(X, Xp)
-    acc = (jax.vmap(M.log)(X, Xn) + back) / h**2
-    # d(x_{c−1}, x_c)² = ‖log_{x_c} x_{c−1}‖²: the log is already at hand
-    kinetic = prob.kappa / (2.0 * h) * jax.vmap(M.inner)(X, back, back)
-    return jnp.sum(h * _acc_energy(M, X, acc) + kinetic) + h * node_potential(prob, X)
+    kin = jax.vmap(lambda a, b, c: agent_window(M, h, prob.kappa, a, b, c))(Xp, X, Xn)
+    return jnp.sum(kin) + h * node_potential(prob, X)
 
 
 def start_term(prob, X1):
-    """w_0 ½‖a_0‖² with the ghost node eliminated (depends on x_1 only)."""
+    """w_0 ½‖a_0‖² of all agents."""
     M, h = prob.manifold, prob.h
-    X0 = prob.start
-    acc = 2.0 * (jax.vmap(M.log)(X0, X1) - h * prob.start_velocity) / h**2
-    return jnp.sum(0.5 * h * _acc_energy(M, X0, acc))
+    return jnp.sum(jax.vmap(lambda x0, v0, x1: agent_start(M, h, x0, v0, x1))(prob.start, prob.start_velocity, X1))
 
 
 def end_window(prob, Xp, X, V):
-    """Window N: w_N ½‖a_N‖² (not in case 4) + κ/(2h) d(x_{N−1}, x_N)² + w_N V(X_N)."""
+    """Window N: the agents' shares + w_N V(X_N)."""
     M, h = prob.manifold, prob.h
-    back = jax.vmap(M.log)(X, Xp)
-    kinetic = prob.kappa / (2.0 * h) * jax.vmap(M.inner)(X, back, back)
-    total = jnp.sum(kinetic) + 0.5 * h * node_potential(prob, X)
-    if prob.case != 4:
-        acc = 2.0 * (back + h * V) / h**2
-        total = total + jnp.sum(0.5 * h * _acc_energy(M, X, acc))
-    return total
+    kin = jax.vmap(lambda a, b, v: agent_end(M, h, prob.kappa, a, b, v, prob.case != 4))(Xp, X, V)
+    return jnp.sum(kin) + 0.5 * h * node_potential(prob, X)
 
 
 def constant_term(prob):

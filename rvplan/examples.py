@@ -90,3 +90,38 @@ def se2_example(steps=64, case=3, horizon=5.0, tau=0.1, sigma=0.1, agent_radius=
         obstacles=disks,
         collision=Collision(sigma=sigma, radius=agent_radius),
     )
+
+
+def ring_example(n_agents=8, steps=64, horizon=4.0, tau=0.1, sigma=0.01, sweep=np.pi / 2, colatitudes=(1.1, 1.3)):
+    """Counter-rotating rings of agents on S² around a polar cap (many-agent benchmarks).
+
+    Agents alternate between two rings: the even ones start on colatitude
+    ``colatitudes[0]`` and fly ``sweep`` east, the odd ones on ``colatitudes[1]`` and fly
+    ``sweep`` west, all rest to rest (case 2) in time ``horizon``; start longitudes are
+    spread evenly, so every agent of one ring passes agents of the other. The great circles
+    between start and end bend towards the pole, where the cap of geodesic radius π/4 (the
+    paper's τ/(θ − π/4)²) pushes them back; pairs repel by σ/d².
+    """
+    if int(n_agents) != n_agents or n_agents < 1:
+        raise ValueError(f"n_agents: must be a positive integer, got {n_agents!r}")
+    agents = []
+    for i in range(int(n_agents)):
+        lon = 2 * np.pi * i / n_agents
+        colat, direction = (colatitudes[0], 1.0) if i % 2 == 0 else (colatitudes[1], -1.0)
+        agents.append(
+            Agent(
+                start=sphere_point(colat, lon),
+                start_velocity=jnp.zeros(3),
+                end=sphere_point(colat, lon + direction * sweep),
+                end_velocity=jnp.zeros(3),
+            )
+        )
+    return Problem(
+        Sphere(2),
+        agents,
+        horizon=horizon,
+        steps=steps,
+        kappa=0.0,
+        obstacles=[Cap(jnp.array([0.0, 0.0, 1.0]), np.pi / 4, tau)],
+        collision=Collision(sigma=sigma) if n_agents > 1 else None,
+    )

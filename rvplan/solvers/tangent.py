@@ -22,7 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..energy import end_window, energy_of_path, interior_window, start_term
+from ..energy import agent_start, agent_window, end_window, energy_of_path, node_potential
 
 
 class Iterate(NamedTuple):
@@ -93,7 +93,7 @@ def _window_data(prob, it: Iterate, fr: Frame):
 
     All of them share one code path (so one Hessian is compiled): a node that is fixed
     (the start in window 1, a fixed end in window N − 1) gets a zero mask on its
-    coordinates, a free end on S gets projected, and a_0 is switched on in window 1 only.
+    coordinates and a free end on S gets projected.
     """
     N = prob.steps
     nodes = jnp.moveaxis(it.path, 1, 0)
@@ -104,16 +104,30 @@ def _window_data(prob, it: Iterate, fr: Frame):
     if prob.case in (1, 2):
         free = free.at[N - 2, 2].set(0.0)
     on_set = jnp.zeros(N - 1, bool).at[N - 2].set(prob.case in (3, 4))
-    first = (c == 1).astype(it.path.dtype)
-    return xs, bs, free, on_set, first
+    return xs, bs, free, on_set
 
 
-def _interior_window_z(prob, fr, Zw, xs, bs, free, on_set, first):
+def _agent_window_z(prob, z, xs, bs, free, on_set, end_set, b_end):
+    """One agent's share of window c in its tangent coordinates z (3, m)."""
     M = prob.manifold
-    X = [_free(M, xs[i], bs[i], free[i] * Zw[i], second_order=True) for i in range(3)]
+    X = [M.retraction(xs[i], jnp.tensordot(free[i] * z[i], bs[i], axes=1)) for i in range(3)]
     if prob.case in (3, 4):
-        X[2] = jnp.where(on_set, _end_node(prob, xs[2], fr.end, Zw[2]), X[2])
-    return interior_window(prob, *X) + first * start_term(prob, X[1])
+        ms = b_end.shape[0]
+        on = end_set.project(M, M.exp(xs[2], jnp.tensordot(z[2, :ms], b_end, axes=1)))
+        X[2] = jnp.where(on_set, on, X[2])
+    return agent_window(M, prob.h, prob.kappa, *X)
+
+
+def _start_z(prob, z, x1, B1):
+    """w_0 ½‖a_0‖² of all agents in the tangent coordinates z (n, m) of x_1."""
+    M = prob.manifold
+    X1 = _free(M, x1, B1, z, second_order=True)
+    return jnp.sum(jax.vmap(lambda x0, v0, x: agent_start(M, prob.h, x0, v0, x))(prob.start, prob.start_velocity, X1))
+
+
+def _node_potential_z(prob, z, x, B):
+    """h V at an interior node in the tangent coordinates z (n, m) of all agents."""
+    return prob.h * node_potential(prob, _free(prob.manifold, x, B, z, second_order=True))
 
 
 def _end_window_z(prob, it, fr, Zw):
@@ -135,36 +149,73 @@ def _grad_and_hessian(f, z, *args):
     return gz, H
 
 
+def _has_potential(prob):
+    return bool(prob.obstacles) or prob.potential is not None or (prob.collision is not None and prob.n_agents > 1)
+
+
+def _place(blocks, before, after):
+    """Stack of per-window blocks shifted into the block index space (zero-padded, no scatter)."""
+    return jnp.pad(blocks, [(before, after)] + [(0, 0)] * (blocks.ndim - 1))
+
+
 def gradient_and_hessian(prob, it: Iterate, fr: Frame):
     """Gradient (K, b) and block-pentadiagonal Hessian of J_h at Z = 0.
 
-    Each window's local gradient and (3b × 3b) Hessian come from autodiff; they are
-    scattered into the bands. Returns ``(grad, (diag, sub1, sub2), used)`` where ``used``
-    (K, b) marks the coordinates that are real unknowns.
+    J_h is split by structure (DESIGN.md §2): each agent's share of window c depends on its
+    own three nodes only, so its local Hessian is 3m × 3m (vmapped over windows and agents)
+    and enters the bands block-diagonally over agents; the potential at node c couples the
+    agents at one time only (an nm × nm Hessian per node), and so does the start term a_0
+    (node 1 only); the end window (end node, end
+    velocity, half-weight potential) is differentiated whole. Local gradients and Hessians
+    come from forward-over-reverse autodiff and are added into the bands by shifted
+    padding. Returns ``(grad, (diag, sub1, sub2), used)`` where ``used`` (K, b) marks the
+    coordinates that are real unknowns.
     """
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     b = n * m
     dtype = it.path.dtype
-    z3 = jnp.zeros((3, n, m), dtype)
-    data = _window_data(prob, it, fr)
-    g_mid, H_mid = jax.vmap(lambda *d: _grad_and_hessian(lambda z, *a: _interior_window_z(prob, fr, z, *a), z3, *d))(
-        *data
-    )
-    g_end, H_end = _grad_and_hessian(lambda z: _end_window_z(prob, it, fr, z), z3)
-    g_all = jnp.concatenate([g_mid, g_end[None]]).reshape(N, 3, b)
-    H_all = jnp.concatenate([H_mid, H_end[None]]).reshape(N, 3, b, 3, b)
-    centre = jnp.arange(1, N + 1)  # window c spans blocks c − 1, c, c + 1 (block 0 = start)
+    xs, bs, free, on_set = _window_data(prob, it, fr)
 
-    grad = jnp.zeros((N + 2, b), dtype)
-    diag = jnp.zeros((N + 2, b, b), dtype)
-    sub1 = jnp.zeros((N + 2, b, b), dtype)
-    sub2 = jnp.zeros((N + 2, b, b), dtype)
-    for i in range(3):
-        grad = grad.at[centre - 1 + i].add(g_all[:, i])
-        diag = diag.at[centre - 1 + i].add(H_all[:, i, :, i, :])
-    sub1 = sub1.at[centre].add(H_all[:, 1, :, 0, :]).at[centre + 1].add(H_all[:, 2, :, 1, :])
-    sub2 = sub2.at[centre + 1].add(H_all[:, 2, :, 0, :])
-    grad, diag, sub1, sub2 = grad[1:], diag[1:], sub1[1:], sub2[1:]
+    def agent(xs_a, bs_a, end_set, b_end):
+        def one(x, B, fr_, on):
+            f = lambda z: _agent_window_z(prob, z, x, B, fr_, on, end_set, b_end)  # noqa: E731
+            return _grad_and_hessian(f, jnp.zeros((3, m), dtype))
+
+        return jax.vmap(one)(xs_a, bs_a, free, on_set)
+
+    # (n, N − 1, 3, m) and (n, N − 1, 3, m, 3, m)
+    g_a, H_a = jax.vmap(agent, in_axes=(2, 2, 0, 0))(xs, bs, prob.end_set, fr.end)
+    eye_n = jnp.eye(n, dtype=dtype)
+
+    def blockdiag(i, j):  # window blocks (i, j) of all agents: (N − 1, b, b)
+        return jnp.einsum("awpq,ac->wapcq", H_a[:, :, i, :, j, :], eye_n).reshape(N - 1, b, b)
+
+    g_w = jnp.moveaxis(g_a, 0, 2).reshape(N - 1, 3, b)
+    H_w = {(i, j): blockdiag(i, j) for (i, j) in ((0, 0), (1, 1), (2, 2), (1, 0), (2, 1), (2, 0))}
+    nodes = jnp.moveaxis(it.path, 1, 0)
+    if _has_potential(prob):
+        g_p, H_p = jax.vmap(
+            lambda x, B: _grad_and_hessian(lambda z: _node_potential_z(prob, z, x, B), jnp.zeros((n, m), dtype))
+        )(nodes[1:N], fr.nodes[1:N])
+        g_w = g_w.at[:, 1].add(g_p.reshape(N - 1, b))
+        H_w[1, 1] = H_w[1, 1] + H_p.reshape(N - 1, b, b)
+
+    g_s, H_s = _grad_and_hessian(lambda z: _start_z(prob, z, nodes[1], fr.nodes[1]), jnp.zeros((n, m), dtype))
+    g_w = g_w.at[0, 1].add(g_s.reshape(b))
+    H_w[1, 1] = H_w[1, 1].at[0].add(H_s.reshape(b, b))
+
+    z3 = jnp.zeros((3, n, m), dtype)
+    g_e, H_e = _grad_and_hessian(lambda z: _end_window_z(prob, it, fr, z), z3)
+    g_e, H_e = g_e.reshape(3, b), H_e.reshape(3, b, 3, b)
+    g_all = jnp.concatenate([g_w, g_e[None]])  # (N, 3, b): window c = 1 … N
+    H_all = {ij: jnp.concatenate([H, H_e[None, ij[0], :, ij[1], :]]) for ij, H in H_w.items()}
+
+    # Window c spans blocks c − 1, c, c + 1 of an index space of N + 2 blocks in which block
+    # 0 is the (fixed) start and is dropped at the end.
+    grad = sum(_place(g_all[:, i], i, 2 - i) for i in range(3))[1:]
+    diag = sum(_place(H_all[i, i], i, 2 - i) for i in range(3))[1:]
+    sub1 = (_place(H_all[1, 0], 1, 1) + _place(H_all[2, 1], 2, 0))[1:]
+    sub2 = _place(H_all[2, 0], 2, 0)[1:]
     sub2 = sub2.at[:2].set(0.0)
     sub1 = sub1.at[:1].set(0.0)
 
