@@ -15,6 +15,7 @@ from .problem import Problem
 from .solvers import lbfgs as _lbfgs
 from .solvers import newton as _newton
 from .solvers import tangent as tg
+from .verify import segments_clear
 
 STATUS = {
     _newton.RUNNING: "running",
@@ -24,6 +25,9 @@ STATUS = {
     _newton.MAX_ITER: "max_iter",
     _newton.STEP_FAILED: "step failed",
     _newton.NON_FINITE: "non-finite",
+    # every step the solver tried would carry a segment through an obstacle or another agent
+    # between nodes (feasible at the nodes only): the grid is too coarse for the barriers
+    _newton.BLOCKED: "blocked between nodes (refine steps)",
 }
 _CONVERGED_CODES = (_newton.CONVERGED, _newton.AT_FLOOR)
 # a stationary path whose segments (not nodes) cross an obstacle or each other
@@ -132,12 +136,9 @@ def _normals(prob, path):
 
 
 @jax.jit
-def _energy(prob, path, v_end):
-    return energy_of_path(prob, path, v_end)
-
-
 def _feasible(prob, path, v_end):
-    return jnp.isfinite(_energy(prob, path, v_end))
+    """Finite J_h at the nodes and clear along dense points of every segment."""
+    return jnp.isfinite(energy_of_path(prob, path, v_end)) & segments_clear(prob, path)
 
 
 _AMPLITUDES = (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.4)
@@ -164,7 +165,8 @@ def _detours(prob, it):
         path = jax.vmap(jax.vmap(M.exp))(it.path, tangent)
         path = path.at[:, 0].set(it.path[:, 0]).at[:, -1].set(it.path[:, -1])
         v_end = _end_velocity_guess(prob, path)
-        return path, v_end, energy_of_path(prob, path, v_end)
+        J = jnp.where(segments_clear(prob, path), energy_of_path(prob, path, v_end), jnp.inf)
+        return path, v_end, J
 
     return jax.vmap(candidate)(w)
 
@@ -189,8 +191,8 @@ def feasible_start(prob: Problem) -> tg.Iterate:
     ok = np.isfinite(energies)
     if not ok.any():
         raise ValueError(
-            "init: the geodesic start crosses an obstacle or a collision and no sideways detour is feasible; "
-            "pass a feasible init= path"
+            "init: the geodesic start crosses an obstacle or a collision and none of the "
+            f"{len(energies)} sideways detours is clear along its segments; pass a feasible init= path"
         )
     best = int(np.argmin(np.where(ok, energies, np.inf)))
     return tg.Iterate(paths[best], v_ends[best])
@@ -276,7 +278,9 @@ def _initial_iterate(prob, init):
         path = path.at[:, -1].set(jax.vmap(lambda s, x: s.project(M, x, iterations=30))(prob.end_set, path[:, -1]))
     it = tg.Iterate(path, _end_velocity_guess(prob, path))
     if not bool(_feasible(prob, it.path, it.v_end)):
-        raise ValueError("init: the path is infeasible (a node is inside an obstacle or in collision)")
+        raise ValueError(
+            "init: the path is infeasible (a node, or a segment between nodes, is inside an obstacle or in collision)"
+        )
     return it
 
 

@@ -177,7 +177,24 @@ def _clearance_arrays(prob, path, samples):
     return obs, dist, radius
 
 
-def clearance(prob, path, samples: int = 16) -> Clearance:
+#: dense points per segment in ``rv.clearance`` and in the solvers' step acceptance (the same
+#: number, so a path the solver accepts is one the certificate passes).
+SEGMENT_SAMPLES = 16
+
+
+def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES):
+    """Traceable: True where ``path`` stays clear of every obstacle and every other agent at
+    ``samples`` points of each geodesic segment (a NaN is never clear)."""
+    if not prob.obstacles and prob.collision is None:
+        return jnp.all(jnp.isfinite(path))
+    obs, dist, radius = _clearance_arrays(prob, path, samples)
+    ok = jnp.all(obs > 0)  # False on NaN
+    if prob.collision is not None and prob.n_agents > 1:
+        ok = ok & jnp.all(dist - 2.0 * radius > 0)
+    return ok
+
+
+def clearance(prob, path, samples: int = SEGMENT_SAMPLES) -> Clearance:
     """Clearance of ``path`` (n, N + 1, *ps) along ``samples`` points of each segment."""
     if int(samples) != samples or samples < 2:
         raise ValueError(f"samples: need an integer >= 2, got {samples!r}")

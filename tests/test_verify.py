@@ -251,9 +251,11 @@ def test_bad_arguments():
         rv.clearance(prob, exact_solution(prob, exact).path)
 
 
-def test_solve_never_returns_a_tunnelling_path_as_converged():
-    """On a coarse grid the stationary path hops its nodes around a small cap while a segment
-    cuts through it: rv.solve reports it, instead of calling it converged."""
+@pytest.mark.parametrize("method", ["newton", "lbfgs"])
+def test_solve_never_tunnels_between_nodes(method):
+    """On a coarse grid J_h's minimiser hops its nodes around a small cap while a segment
+    cuts through it. The solvers accept no step whose segments cross the cap: they stop at
+    the edge of the segment-feasible set and say so, with a path clear along its segments."""
     from rvplan.examples import sphere_point
 
     agent = rv.Agent(
@@ -262,12 +264,12 @@ def test_solve_never_returns_a_tunnelling_path_as_converged():
         end=sphere_point(0.6, np.pi),
         end_velocity=jnp.zeros(3),
     )
-    prob = rv.Problem(
-        rv.Sphere(2), [agent], horizon=1.0, steps=5, obstacles=[rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.3, 1e-4)]
-    )
-    sol = rv.solve(prob)
-    assert sol.grad_norm < 1e-6  # stationary ...
-    assert not sol.converged and sol.status == "infeasible between nodes"  # ... but not certified
-    assert rv.clearance(prob, sol.path).obstacle < 0
-    nodes = jax.vmap(lambda x: prob.obstacles[0].clearance(prob.manifold, x))(sol.path[0])
-    assert float(jnp.min(nodes)) > 0  # every node is free
+    cap = rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.3, 1e-4)
+    prob = rv.Problem(rv.Sphere(2), [agent], horizon=1.0, steps=5, obstacles=[cap])
+    sol = rv.solve(prob, method=method, max_iter=500)
+    assert not sol.converged and sol.status == "blocked between nodes (refine steps)"
+    assert sol.grad_norm > 1.0  # not stationary: the cap blocks the way
+    assert rv.clearance(prob, sol.path).feasible
+    if method == "newton":  # refining the grid, as the status says, gives a certified path
+        fine = rv.solve(rv.Problem(rv.Sphere(2), [agent], horizon=1.0, steps=24, obstacles=[cap]))
+        assert fine.converged and rv.clearance(fine.problem, fine.path).feasible

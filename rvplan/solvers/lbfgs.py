@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from . import tangent as tg
-from .newton import CONVERGED, MAX_ITER, NON_FINITE, RUNNING, STEP_FAILED
+from .newton import BLOCKED, CONVERGED, MAX_ITER, NON_FINITE, RUNNING, STEP_FAILED
 
 
 class State(NamedTuple):
@@ -114,11 +114,11 @@ def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, memory: int = 20):
             alpha, _, _, tries = c
             alpha = alpha * 0.5
             t = tg.retract(prob, s.it, fr, (alpha * p).reshape(K, n, m))
-            return alpha, tg.energy_at(prob, t), t, tries + 1
+            return alpha, tg.trial_energy(prob, t), t, tries + 1
 
         t1 = tg.retract(prob, s.it, fr, p.reshape(K, n, m))
         alpha, J_t, trial, tries = jax.lax.while_loop(
-            ls_cond, ls_body, (jnp.asarray(1.0, dtype), tg.energy_at(prob, t1), t1, 0)
+            ls_cond, ls_body, (jnp.asarray(1.0, dtype), tg.trial_energy(prob, t1), t1, 0)
         )
         ok = jnp.isfinite(J_t) & (J_t <= s.energy + 1e-4 * alpha * slope)
         fr_t = tg.frame(prob, trial)
@@ -140,7 +140,9 @@ def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, memory: int = 20):
         k = s.iteration + 1
         status = jnp.where(gn <= tol, CONVERGED, RUNNING)
         status = jnp.where(~(jnp.isfinite(J) & jnp.isfinite(gn)), NON_FINITE, status)
-        status = jnp.where((status == RUNNING) & ~ok, STEP_FAILED, status)
+        # a failed line search whose last trial was feasible at the nodes but not between them
+        between = jnp.isfinite(tg.energy_at(prob, trial)) & ~tg.segments_clear(prob, trial.path)
+        status = jnp.where((status == RUNNING) & ~ok, jnp.where(between, BLOCKED, STEP_FAILED), status)
         status = jnp.where((status == RUNNING) & (k >= max_iter), MAX_ITER, status)
         history = s.history.at[k].set(jnp.stack([J, gn, jnp.sqrt(jnp.sum(step**2))]))
         return State(it, J, g, gn, S, Y, count, k, status, history)

@@ -3,8 +3,10 @@
 Each iteration pulls J_h back to tangent coordinates at the current iterate, forms the
 exact gradient and block-pentadiagonal Hessian (``tangent.gradient_and_hessian``) and
 solves ``(H + λ s I) p = −g`` by banded Cholesky (s: the mean Hessian diagonal). A failed
-factorisation (H not positive definite) or a trial point with any infinite potential or
-non-finite energy is rejected and λ raised; accepted iterates therefore stay feasible.
+factorisation (H not positive definite) or a trial point with any infinite potential,
+non-finite energy or a segment that crosses an obstacle or another agent between nodes
+(``tangent.trial_energy``) is rejected and λ raised; accepted iterates therefore stay
+feasible along their segments, not only at their nodes.
 λ starts at 0 and is updated from the ratio ρ of actual to predicted decrease (Nielsen's
 rule). Every iteration first tries the pure Newton step (taken when ρ > 1/4) and only then
 the damped one, so the tail is quadratic however large λ grew far from the solution. When
@@ -25,7 +27,7 @@ from . import tangent as tg
 from .linalg import banded_matvec, banded_solve
 
 # status codes (see rvplan.solve.STATUS)
-RUNNING, CONVERGED, MAX_ITER, STEP_FAILED, NON_FINITE, AT_FLOOR = 0, 1, 2, 3, 4, 5
+RUNNING, CONVERGED, MAX_ITER, STEP_FAILED, NON_FINITE, AT_FLOOR, BLOCKED = 0, 1, 2, 3, 4, 5, 6
 
 
 class State(NamedTuple):
@@ -41,6 +43,7 @@ class State(NamedTuple):
     history: jax.Array  # (max_iter + 1, 3): energy, gradient measure, step length
     fresh: jax.Array  # the iterate changed: frame, gradient and Hessian must be formed again
     frame: tg.Frame  # tangent bases at ``it``
+    blocked: jax.Array  # the last rejected step was feasible at the nodes but crossed a barrier between them
 
 
 def _linearise(prob, it):
@@ -72,6 +75,7 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         history,
         jnp.asarray(True),
         jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda it: tg.frame(prob, it), it0)),
+        jnp.asarray(False),
     )
 
     def cond(s):
@@ -97,14 +101,17 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
             p = p * jnp.minimum(1.0, max_step / jnp.maximum(node, 1e-300))[:, None, None]
         pred = -jax.vmap(lambda q: jnp.sum(s.grad * q) + 0.5 * jnp.sum(q * banded_matvec(diag, sub1, sub2, q)))(p)
         trial = jax.vmap(lambda q: tg.retract(prob, s.it, fr, q.reshape(N + 1, n, m)))(p)
-        J_t = jax.vmap(lambda it: tg.energy_at(prob, it))(trial)
+        J_nodes = jax.vmap(lambda it: tg.energy_at(prob, it))(trial)
+        clear = jax.vmap(lambda it: tg.segments_clear(prob, it.path))(trial)
+        J_t = jnp.where(clear, J_nodes, jnp.inf)
+        between = ok & jnp.isfinite(J_nodes) & ~clear
         actual = s.energy - J_t
         rho = actual / jnp.where(pred > 0, pred, 1.0)
         # At the rounding floor ρ is noise (J_h itself is only known to ~1e-13 relative):
         # a step the model calls negligible is acceptable unless J rises beyond that noise.
         negligible = (pred <= 100.0 * eps * size) & (actual >= -1e4 * eps * size)
         usable = ok & jnp.isfinite(J_t)
-        return p, ok, trial, J_t, rho, usable, negligible
+        return p, ok, trial, J_t, rho, usable, negligible, between
 
     def body(s):
         s = linearise(s)
@@ -115,7 +122,7 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         scale = jnp.mean(jnp.abs(jnp.diagonal(diag, axis1=1, axis2=2)))
         # Two candidates: the pure Newton step (index 0), taken whenever it is good (ρ > 1/4),
         # which makes convergence quadratic however large λ became; and the damped step (1).
-        p2, ok2, trial2, J2, rho2, usable2, negl2 = candidates(s, fr, s.lam, scale, size)
+        p2, ok2, trial2, J2, rho2, usable2, negl2, between2 = candidates(s, fr, s.lam, scale, size)
         p_n, ok_n = p2[0], ok2[0]
         # A pure Newton step at the rounding level with a rounding-level decrement means
         # the iterate is the minimiser to working precision (the gradient's rounding floor,
@@ -148,10 +155,12 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         k = jnp.where(stop, s.iteration, s.iteration + 1)
         status = jnp.where(done, CONVERGED, jnp.where(done_floor, AT_FLOOR, jnp.where(limit, MAX_ITER, RUNNING)))
         status = jnp.where(~jnp.isfinite(s.gnorm), NON_FINITE, status)
-        status = jnp.where((status == RUNNING) & (lam > 1e12), STEP_FAILED, status)
+        blocked = jnp.where(accept, False, between2[1] | (s.blocked & ~take_d))
+        failed = (status == RUNNING) & (lam > 1e12)
+        status = jnp.where(failed, jnp.where(blocked, BLOCKED, STEP_FAILED), status)
         step_len = jnp.where(accept, jnp.sqrt(jnp.sum(p * p)), 0.0)
         history = jnp.where(stop, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
-        return State(it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept, s.frame)
+        return State(it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept, s.frame, blocked)
 
     state = jax.lax.while_loop(cond, body, state)
     # Every exit happens right after a linearisation at the final iterate (or after rejected

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from ..energy import agent_start, agent_window, end_window, energy_of_path, node_potential
+from ..verify import segments_clear  # noqa: F401  (re-exported for the solvers)
 
 
 class Iterate(NamedTuple):
@@ -244,6 +245,13 @@ def gradient(prob, it: Iterate, fr: Frame):
 
 def energy_at(prob, it: Iterate):
     return energy_of_path(prob, it.path, it.v_end)
+
+
+def trial_energy(prob, it: Iterate):
+    """J_h of a trial iterate, +∞ unless its path is clear of obstacles and of the other
+    agents at dense points of every segment (``verify.segments_clear``, the certificate's
+    test): the solvers accept no step that tunnels between nodes."""
+    return jnp.where(segments_clear(prob, it.path), energy_at(prob, it), jnp.inf)
 
 
 def node_gradient_norm(prob, grad):
