@@ -232,6 +232,11 @@ class Problem:
     # -- validation -----------------------------------------------------------------------
     def _validate(self, agents):
         M = self.manifold
+        for name in ("horizon", "kappa"):
+            if jnp.ndim(getattr(self, name)) != 0:
+                raise ValueError(f"{name}: must be a scalar, got shape {jnp.shape(getattr(self, name))}")
+        if self.potential is not None and not callable(self.potential):
+            raise ValueError(f"potential: must be a callable V(X), got {type(self.potential).__name__}")
         if not bool(jnp.all(jnp.isfinite(self.horizon))) or not float(self.horizon) > 0:
             raise ValueError(f"horizon: must be a finite number > 0, got {float(self.horizon)}")
         if not np.isfinite(float(self.kappa)) or float(self.kappa) < 0:
@@ -254,9 +259,22 @@ class Problem:
                 if not viol <= 1e-6:
                     raise ValueError(f"agents[{i}].end: not on its end_set (constraint violation {viol:.3g})")
             if self.case != 2:
-                for leaf in jax.tree.leaves(self.end_set_one(i)):
+                S = self.end_set_one(i)
+                for leaf in jax.tree.leaves(S):
                     if not bool(jnp.all(jnp.isfinite(leaf))):
                         raise ValueError(f"agents[{i}].end_set: contains NaN or inf")
+                try:
+                    S.check_values(M)
+                except ValueError as e:
+                    raise ValueError(f"agents[{i}].{e}") from None
+                # S must meet M: projecting the start onto S has to land on S.
+                y = S.project(M, self.start[i], iterations=30)
+                viol = float(S.violation(M, y))
+                if not (viol <= 1e-6 and bool(M.belongs(y, atol=1e-6))):
+                    raise ValueError(
+                        f"agents[{i}].end_set: does not meet {M!r} (projecting the start onto it leaves a "
+                        f"constraint violation {viol:.3g})"
+                    )
         fixed = [("start", self.start)] + ([("end", self.end)] if self.case in (1, 2) else [])
         for j, ob in enumerate(self.obstacles):
             if not isinstance(ob, Obstacle | Disk | Cap):

@@ -12,6 +12,7 @@ import abc
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._pytree import pytree_dataclass as _pytree
 from .manifolds import SE2, Euclidean, Manifold, Sphere
@@ -29,6 +30,10 @@ class EndSet(abc.ABC):
 
     def check_manifold(self, M: Manifold) -> None:
         """Raise ValueError if S cannot live on M (every manifold is fine by default)."""
+        return None
+
+    def check_values(self, M: Manifold) -> None:
+        """Raise ValueError if this set's (concrete) data describe no submanifold of M."""
         return None
 
     @abc.abstractmethod
@@ -177,6 +182,12 @@ class Circle(EndSet):
     def check_manifold(self, M):
         _planar(M)
 
+    def check_values(self, M):
+        if jnp.shape(self.center) != (2,):
+            raise ValueError(f"end_set: Circle center must have shape (2,), got {jnp.shape(self.center)}")
+        if not float(self.radius) > 0:
+            raise ValueError(f"end_set: Circle radius must be > 0, got {float(self.radius)}")
+
     def constraint(self, M, x):
         q = x[:2] - self.center
         return (jnp.dot(q, q) - self.radius**2) / (2.0 * self.radius)
@@ -203,6 +214,13 @@ class Latitude(EndSet):
     def check_manifold(self, M):
         if not (isinstance(M, Sphere) and M.n == 2):
             raise ValueError(f"end_set: Latitude needs Sphere(2), got {M!r}")
+
+    def check_values(self, M):
+        phi = float(self.colatitude)
+        if not 0.0 < phi < np.pi:
+            raise ValueError(
+                f"end_set: Latitude colatitude must lie in (0, π) (a circle on S²; 0 and π are the poles), got {phi}"
+            )
 
     def constraint(self, M, x):
         return x[2] - jnp.cos(self.colatitude)

@@ -54,8 +54,8 @@ class Solution:
       energy: J_h at ``path``.
       converged: True only when ``grad_norm <= tol`` (or the rounding floor is reached) at a
         path that is certified clear along dense points of every segment (``rv.clearance``);
-        a stationary path that crosses an obstacle between nodes has status
-        "infeasible between nodes" and converged False.
+        the solvers accept no step whose segments cross an obstacle or another agent, and a
+        solve stopped by that has status "blocked between nodes (refine steps)".
       iterations: solver iterations (Newton: accepted and rejected steps).
       grad_norm: max_k ‖Riemannian gradient at node k‖ / h.
       status: why the solver stopped.
@@ -63,6 +63,8 @@ class Solution:
       history: per-iteration (energy, grad_norm, step length) rows (NaN after the end).
       compile_time, solve_time: seconds (compile only on the first call of a structure).
       problem: the Problem solved.
+      alternatives: with ``init="multistart"``, the other distinct local solutions found
+        (``Solution`` objects, lowest energy first); empty otherwise.
     """
 
     path: jax.Array
@@ -78,6 +80,7 @@ class Solution:
     solve_time: float
     problem: Problem
     method: str = "newton"
+    alternatives: tuple = ()
 
     def __repr__(self):
         return (
@@ -289,7 +292,10 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
 
     Args:
       prob: the ``Problem``.
-      init: None (a feasible start is built) or a path shaped like ``sol.path``.
+      init: None (a feasible start is built), ``"multistart"`` (several feasible starts
+        that pass obstacles and each other on different sides, solved in one batched program;
+        the lowest-energy certified solution is returned, the others in ``sol.alternatives``)
+        or a path shaped like ``sol.path``.
       method: ``"newton"`` (banded Levenberg–Marquardt Newton) or ``"lbfgs"``.
       tol: stop when max_k ‖Riemannian gradient at node k‖ / h ≤ tol.
       max_iter: iteration limit.
@@ -299,6 +305,10 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
       A ``Solution``; ``converged`` is False whenever tol was not reached.
     """
     _check_solver_args(method, tol, max_iter)
+    if isinstance(init, str):
+        if init != "multistart":
+            raise ValueError(f"init: expected None, 'multistart' or a path, got {init!r}")
+        return _multistart(prob, method, tol, max_iter, max_step)
     if max_step == "auto":
         max_step = _default_max_step(prob)
     it0 = _initial_iterate(prob, init)
@@ -466,3 +476,53 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
         method=method,
         devices=ndev,
     )
+
+
+# -- multistart ---------------------------------------------------------------------------
+
+#: starts of a multistart solve: the geodesic one (where feasible) and the best detour of
+#: each side pattern; a fixed count, so one compiled program serves every problem of a structure
+MULTISTARTS = 5
+
+
+def multistart_inits(prob: Problem) -> np.ndarray:
+    """Feasible starts that pass obstacles and each other on different sides: (5, *sol.path.shape).
+
+    The geodesic start where it is feasible, and for each side pattern of the detours (all
+    agents left, all right, alternating, the opposite alternation) its lowest-energy
+    feasible detour. Missing ones are filled with repeats (solved, then merged).
+    """
+    it = _geodesic_start(prob)
+    paths, _, energies = _detours(prob, it)
+    E = np.asarray(energies).reshape(len(_AMPLITUDES), -1)  # (amplitude, pattern)
+    starts = []
+    if bool(_feasible(prob, it.path, it.v_end)):
+        starts.append(np.asarray(it.path))
+    for p in range(E.shape[1]):
+        col = np.where(np.isfinite(E[:, p]), E[:, p], np.inf)
+        if np.isfinite(col).any():
+            starts.append(np.asarray(paths[int(np.argmin(col)) * E.shape[1] + p]))
+    if not starts:
+        raise ValueError(
+            "init: no feasible start for a multistart: the geodesic start and every sideways detour cross an "
+            "obstacle or a collision; pass a feasible init= path"
+        )
+    starts = starts[:MULTISTARTS]
+    starts += [starts[0]] * (MULTISTARTS - len(starts))
+    return np.stack(starts)
+
+
+def _multistart(prob, method, tol, max_iter, max_step):
+    sols = solve_batch(
+        [prob] * MULTISTARTS, init=multistart_inits(prob), method=method, tol=tol, max_iter=max_iter, max_step=max_step
+    )
+    # lowest energy first among the certified solutions, then the rest; merge duplicates
+    order = sorted(range(len(sols)), key=lambda i: (not sols.converged[i], float(sols.energy[i])))
+    distinct = []
+    for i in order:
+        path = np.asarray(sols.path[i])
+        if any(np.max(np.abs(path - np.asarray(sols.path[j]))) < 1e-6 for j in distinct):
+            continue
+        distinct.append(i)
+    best, *others = [sols[i] for i in distinct]
+    return dataclasses.replace(best, alternatives=tuple(others))

@@ -25,6 +25,10 @@ def problem(agents=None, **kw):
     return rv.Problem(**data)
 
 
+def planar(end_set):
+    return rv.Problem(rv.SE2(), [rv.Agent(jnp.zeros(3), jnp.zeros(3), end_set=end_set)], horizon=1.0, steps=8)
+
+
 @pytest.mark.parametrize(
     "build, field",
     [
@@ -60,6 +64,32 @@ def problem(agents=None, **kw):
             lambda: problem(manifold=rv.SE2(), agents=[rv.Agent(jnp.zeros(3), jnp.zeros(3), end_set=rv.Latitude(1.0))]),
             "Latitude",
         ),
+        # end sets that do not meet the manifold
+        (lambda: problem(agents=[agent(end=None, end_velocity=None, end_set=rv.Latitude(4.0))]), "colatitude"),
+        (lambda: problem(agents=[agent(end=None, end_velocity=None, end_set=rv.Latitude(0.0))]), "colatitude"),
+        (lambda: problem(agents=[agent(end=None, end_velocity=None, end_set=rv.Latitude(np.nan))]), "end_set"),
+        (lambda: planar(rv.Circle(jnp.array([2.0, 0.0]), 0.0)), "radius"),
+        (lambda: planar(rv.Circle(jnp.array([2.0, 0.0, 1.0]), 1.0)), "center"),
+        (
+            lambda: problem(
+                agents=[agent(end=None, end_velocity=None, end_set=rv.LevelSet(M, lambda x: x[2] - 2.0))]
+            ),
+            "does not meet",
+        ),
+        # more NaN / inf / non-scalar / wrong-kind fields
+        (lambda: problem(agents=[agent(start_velocity=jnp.array([0.0, np.nan, 0.0]))]), "start_velocity"),
+        (lambda: problem(kappa=np.nan), "kappa"),
+        (lambda: problem(kappa=jnp.array([1.0, 2.0])), "kappa"),
+        (lambda: problem(horizon=jnp.array([1.0, 2.0])), "horizon"),
+        (lambda: problem(obstacles=[rv.Cap(jnp.array([np.nan, 0.0, 1.0]), 0.3, 1.0)]), "obstacles"),
+        (lambda: problem(obstacles=[rv.Cap(jnp.array([0.0, 0.0, 2.0]), 0.3, 1.0)]), "center"),
+        (lambda: problem(obstacles=[rv.Cap(NORTH, 0.3, np.inf)]), "obstacles"),
+        (lambda: problem(collision=rv.Collision(0.0)), "sigma"),
+        (lambda: problem(collision=rv.Collision(np.nan)), "sigma"),
+        (lambda: problem(collision=rv.Collision(0.5, radius=-1.0)), "radius"),
+        (lambda: problem(potential=3), "potential"),
+        (lambda: problem(manifold="S2"), "manifold"),
+        (lambda: problem(steps="8"), "steps"),
     ],
 )
 def test_bad_input_names_the_field(build, field):

@@ -43,7 +43,7 @@ class State(NamedTuple):
     history: jax.Array  # (max_iter + 1, 3): energy, gradient measure, step length
     fresh: jax.Array  # the iterate changed: frame, gradient and Hessian must be formed again
     frame: tg.Frame  # tangent bases at ``it``
-    blocked: jax.Array  # the last rejected step was feasible at the nodes but crossed a barrier between them
+    blocked: jax.Array  # the last trials were feasible at the nodes but crossed a barrier between them
 
 
 def _linearise(prob, it):
@@ -155,9 +155,12 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         k = jnp.where(stop, s.iteration, s.iteration + 1)
         status = jnp.where(done, CONVERGED, jnp.where(done_floor, AT_FLOOR, jnp.where(limit, MAX_ITER, RUNNING)))
         status = jnp.where(~jnp.isfinite(s.gnorm), NON_FINITE, status)
-        blocked = jnp.where(accept, False, between2[1] | (s.blocked & ~take_d))
+        # Either trial of this iteration was feasible at the nodes but crossed a barrier between
+        # them: when the solve then stalls (λ runs away, or max_iter), that is the reason.
+        blocked = jnp.where(go, between2[0] | between2[1], s.blocked)
         failed = (status == RUNNING) & (lam > 1e12)
-        status = jnp.where(failed, jnp.where(blocked, BLOCKED, STEP_FAILED), status)
+        status = jnp.where(failed, STEP_FAILED, status)
+        status = jnp.where(((status == STEP_FAILED) | (status == MAX_ITER)) & blocked, BLOCKED, status)
         step_len = jnp.where(accept, jnp.sqrt(jnp.sum(p * p)), 0.0)
         history = jnp.where(stop, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
         return State(it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept, s.frame, blocked)

@@ -1,0 +1,131 @@
+"""Reliability: coarse grids, extreme weights, close agents, large N, multistart, batches
+with a failing member, and fuzzing over random problems (issue 7)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import rvplan as rv
+from rvplan.examples import sphere_example, sphere_point
+from rvplan.solve import STATUS, UNCERTIFIED
+
+KNOWN_STATUS = set(STATUS.values()) | {UNCERTIFIED}
+
+
+def check_honest(sol):
+    """Never NaN; a known status; converged only with a certified path; always clear."""
+    assert sol.status in KNOWN_STATUS
+    assert np.all(np.isfinite(np.asarray(sol.path)))
+    assert np.isfinite(float(sol.energy))
+    c = rv.clearance(sol.problem, sol.path)
+    if sol.converged:
+        assert c.feasible
+    # accepted iterates stay clear along their segments, so even a failure returns a clear path
+    assert c.feasible
+
+
+@pytest.mark.parametrize("steps", [8, 16, 32])
+def test_paper_sphere_example_on_coarse_grids_is_certified_or_reported(steps):
+    sol = rv.solve(sphere_example(steps=steps))
+    check_honest(sol)
+    assert sol.converged  # measured: 15, 13, 12 iterations, all certified
+
+
+@pytest.mark.parametrize("tau, sigma", [(1e-8, 1e-8), (1e-8, 1e2), (1e2, 1e-8), (1e2, 1e2), (1e-4, 1.0)])
+def test_extreme_weights_never_give_nan_or_a_false_convergence(tau, sigma):
+    sol = rv.solve(sphere_example(steps=16, tau=tau, sigma=sigma))
+    check_honest(sol)
+
+
+def test_large_N():
+    sol = rv.solve(sphere_example(steps=2048))
+    check_honest(sol)
+    assert sol.converged
+    assert abs(float(sol.energy) - 15.5888) < 1e-3  # J_h converges as N grows (15.5728 at N = 64)
+
+
+def test_agents_that_start_a_millimetre_apart():
+    agents = [
+        rv.Agent(sphere_point(1.2, 0.0), jnp.zeros(3), end=sphere_point(1.2, 1.0), end_velocity=jnp.zeros(3)),
+        rv.Agent(sphere_point(1.201, 0.0), jnp.zeros(3), end=sphere_point(0.9, 1.0), end_velocity=jnp.zeros(3)),
+    ]
+    cap = rv.Cap(jnp.array([0.0, 0.0, 1.0]), np.pi / 4, 1.0)
+    prob = rv.Problem(rv.Sphere(2), agents, horizon=2.0, steps=16, obstacles=[cap], collision=rv.Collision(0.5))
+    sol = rv.solve(prob)
+    check_honest(sol)
+    assert sol.converged
+    c = rv.clearance(prob, sol.path)
+    assert 0 < c.pair_distance <= 1.001e-3  # the start itself is the closest approach
+
+
+def test_multistart_returns_the_lowest_certified_solution_and_keeps_the_others():
+    prob = sphere_example(steps=16)
+    sol = rv.solve(prob, init="multistart")
+    check_honest(sol)
+    assert sol.converged and len(sol.alternatives) >= 1
+    for alt in sol.alternatives:
+        check_honest(alt)
+        assert float(alt.energy) >= float(sol.energy) - 1e-12 or not alt.converged
+        assert np.max(np.abs(np.asarray(alt.path) - np.asarray(sol.path))) > 1e-6  # distinct local solutions
+    single = rv.solve(prob)
+    assert float(single.energy) >= float(sol.energy) - 1e-9
+    with pytest.raises(ValueError, match="init"):
+        rv.solve(prob, init="random")
+
+
+def one_agent_cap(radius, tau, lon_end):
+    agent = rv.Agent(sphere_point(0.6, 0.0), jnp.zeros(3), end=sphere_point(0.6, lon_end), end_velocity=jnp.zeros(3))
+    cap = rv.Cap(jnp.array([0.0, 0.0, 1.0]), radius, tau)
+    return rv.Problem(rv.Sphere(2), [agent], horizon=1.0, steps=5, obstacles=[cap])
+
+
+def test_a_failing_problem_in_a_batch_leaves_the_others_unchanged():
+    # problem 1 is blocked (its minimiser tunnels through the cap between nodes, see
+    # test_verify); problems 0 and 2 converge
+    probs = [one_agent_cap(0.3, 1e-2, 1.0), one_agent_cap(0.3, 1e-4, np.pi), one_agent_cap(0.2, 1e-3, 2.0)]
+    batch = rv.solve_batch(probs, max_iter=500)
+    assert batch.status[1] == "blocked between nodes (refine steps)" and not batch.converged[1]
+    for i in (0, 2):
+        alone = rv.solve(probs[i], max_iter=500)
+        assert alone.converged and batch.converged[i]
+        assert int(batch.iterations[i]) == alone.iterations
+        np.testing.assert_allclose(np.asarray(batch.path[i]), np.asarray(alone.path), atol=1e-12)
+    for i in range(3):
+        check_honest(batch[i])
+
+
+@st.composite
+def random_sphere_problem(draw):
+    """Two agents on S² at N = 10 (one compiled program), a random cap, random weights."""
+    u = lambda lo, hi: draw(st.floats(lo, hi, allow_nan=False))  # noqa: E731
+    agents = []
+    for _ in range(2):
+        x0 = sphere_point(u(0.2, 2.9), u(-np.pi, np.pi))
+        xT = sphere_point(u(0.2, 2.9), u(-np.pi, np.pi))
+        v0 = rv.Sphere(2).proj(x0, jnp.array([u(-1, 1), u(-1, 1), u(-1, 1)]))
+        agents.append(rv.Agent(x0, v0, end=xT, end_velocity=jnp.zeros(3)))
+    cap = rv.Cap(sphere_point(u(0.0, np.pi), u(-np.pi, np.pi)), u(0.05, 0.6), 10 ** u(-6, 1))
+    return dict(
+        manifold=rv.Sphere(2),
+        agents=agents,
+        horizon=u(0.5, 4.0),
+        steps=10,
+        kappa=u(0.0, 2.0),
+        obstacles=[cap],
+        collision=rv.Collision(10 ** u(-6, 1)),
+    )
+
+
+@settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(random_sphere_problem())
+def test_fuzz_random_problems_fail_only_with_value_error_and_never_lie(data):
+    try:
+        prob = rv.Problem(**data)
+        sol = rv.solve(prob, max_iter=100)
+    except ValueError as e:  # a start or end inside the cap, no feasible start, ...
+        assert str(e)  # and it says what is wrong
+        return
+    check_honest(sol)
