@@ -1,7 +1,6 @@
 """Reliability: coarse grids, extreme weights, close agents, large N, multistart, batches
 with a failing member, and fuzzing over random problems (issue 7)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
