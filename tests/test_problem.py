@@ -71,9 +71,7 @@ def planar(end_set):
         (lambda: planar(rv.Circle(jnp.array([2.0, 0.0]), 0.0)), "radius"),
         (lambda: planar(rv.Circle(jnp.array([2.0, 0.0, 1.0]), 1.0)), "center"),
         (
-            lambda: problem(
-                agents=[agent(end=None, end_velocity=None, end_set=rv.LevelSet(M, lambda x: x[2] - 2.0))]
-            ),
+            lambda: problem(agents=[agent(end=None, end_velocity=None, end_set=rv.LevelSet(M, lambda x: x[2] - 2.0))]),
             "does not meet",
         ),
         # more NaN / inf / non-scalar / wrong-kind fields
