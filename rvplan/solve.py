@@ -11,7 +11,7 @@ import numpy as np
 
 from .energy import energy_of_path
 from .manifolds import SE2, Euclidean
-from .problem import Problem
+from .problem import Problem, _is_concrete
 from .solvers import lbfgs as _lbfgs
 from .solvers import newton as _newton
 from .solvers import tangent as tg
@@ -303,6 +303,13 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
 
     Returns:
       A ``Solution``; ``converged`` is False whenever tol was not reached.
+
+    Differentiable: under ``jax.grad``, ``jax.jvp``, ``jax.jit`` or ``jax.vmap`` (any traced
+    array in ``prob``), the solve runs as one traced program and ``sol.path``,
+    ``sol.end_velocity`` and ``sol.energy`` carry derivatives with respect to every array of
+    the problem by the implicit function theorem at the solution (``rvplan.implicit``: one
+    banded solve per tangent or cotangent, no unrolled iterations). ``converged`` is then a
+    traced boolean and ``status`` reads "traced".
     """
     _check_solver_args(method, tol, max_iter)
     if isinstance(init, str):
@@ -311,6 +318,10 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
         return _multistart(prob, method, tol, max_iter, max_step)
     if max_step == "auto":
         max_step = _default_max_step(prob)
+    if not _is_concrete((prob, init)):  # under jit / grad / jvp / vmap: the differentiable solve
+        from .implicit import solve_traced
+
+        return solve_traced(prob, init, method, tol, max_iter, max_step)
     it0 = _initial_iterate(prob, init)
     tol_arr = jnp.asarray(tol, dtype=prob.start.dtype)
     exe, compile_time = compiled((prob, it0, tol_arr), method, int(max_iter), max_step)
@@ -432,6 +443,12 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
                 "potential or array shapes); solve_batch needs problems that differ only in values"
             )
     B = len(probs)
+    if max_step == "auto":
+        max_step = _default_max_step(probs[0])
+    if not (_is_concrete(probs) and _is_concrete(init)):  # traced: the differentiable solve, vmapped
+        from .implicit import solve_batch_traced
+
+        return solve_batch_traced(probs, init, method, tol, max_iter, max_step)
     if init is None:
         its = [_initial_iterate(p, None) for p in probs]
     else:
@@ -440,8 +457,6 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
         if init.shape != expected:
             raise ValueError(f"init: expected shape {expected}, got {init.shape}")
         its = [_initial_iterate(p, init[i]) for i, p in enumerate(probs)]
-    if max_step == "auto":
-        max_step = _default_max_step(probs[0])
     sharding, ndev = _batch_sharding(B)
     pad = (-B) % ndev
     stack = lambda *xs: jnp.stack(xs)  # noqa: E731
