@@ -100,7 +100,7 @@ def casadi_problem(prob, parametric=False):
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--steps", type=int, nargs="+", default=[32, 64, 128, 256])
+    parser.add_argument("--steps", type=int, nargs="+", default=[32, 64, 128, 256, 512])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--lbfgs-max-iter", type=int, default=20000)
     args = parser.parse_args()

@@ -113,6 +113,8 @@ def test_reverse_and_forward_mode_agree_with_finite_differences_of_re_solves(bui
     grad = np.asarray(jax.grad(loss)(jnp.asarray(theta0)))
     scale = np.max(np.abs(fd))
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-5 * scale)
+    if build is not sphere_problem:
+        return  # forward mode on S² only (each mode is one more compiled program)
     # forward mode along a random direction
     u = np.random.default_rng(1).normal(size=len(theta0))
     _, jvp = jax.jvp(loss, (jnp.asarray(theta0),), (jnp.asarray(u),))

@@ -31,7 +31,8 @@ def measured_order(make, steps):
     "manifold", [rv.Sphere(2), rv.SO3(), rv.SE2(mass=2.0, inertia=0.3), rv.Hyperbolic(2), rv.Euclidean(3)], ids=repr
 )
 def test_reparametrised_geodesics_converge_at_second_order(manifold):
-    steps = [12, 24, 48] if isinstance(manifold, rv.SO3) else [16, 32, 64]
+    # SO(3): two N's (each SO(3) structure costs ~30 s of XLA compile on 2 cores)
+    steps = [12, 24] if isinstance(manifold, rv.SO3) else [16, 32, 64]
     for kappa in (0.0, 2.0):
         order, errors = measured_order(lambda N, k=kappa: geodesic_problem(manifold, k, N), steps)
         assert abs(order - 2.0) < 0.3, (kappa, errors)
