@@ -449,14 +449,17 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
         from .implicit import solve_batch_traced
 
         return solve_batch_traced(probs, init, method, tol, max_iter, max_step)
-    if init is None:
-        its = [_initial_iterate(p, None) for p in probs]
-    else:
+    if init is not None:
         init = np.asarray(init)
         expected = (B, probs[0].n_agents, probs[0].steps + 1, *probs[0].manifold.point_shape)
         if init.shape != expected:
             raise ValueError(f"init: expected shape {expected}, got {init.shape}")
-        its = [_initial_iterate(p, init[i]) for i, p in enumerate(probs)]
+    its = []
+    for i, p in enumerate(probs):
+        try:
+            its.append(_initial_iterate(p, None if init is None else init[i]))
+        except ValueError as e:  # say which problem has no feasible start
+            raise ValueError(f"probs[{i}]: {e}") from None
     sharding, ndev = _batch_sharding(B)
     pad = (-B) % ndev
     stack = lambda *xs: jnp.stack(xs)  # noqa: E731

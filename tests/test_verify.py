@@ -95,9 +95,10 @@ def test_el_residual_of_discrete_minimisers_is_second_order(name):
         assert fitted_order(steps, centred) > 1.7, centred
         assert study.orders["el_max"] > 1.7, study.table()
     assert abs(study.orders["start_velocity"] - 2.0) < 0.3, study.table()
-    assert abs(study.orders["path_change"] - 2.0) < 0.3, study.table()
-    # J_h converges at least at second order (at O(h⁴) on the latitude circle)
-    assert study.orders["energy_change"] > 1.7, study.table()
+    if len(steps) >= 3:  # changes between consecutive N's need three of them
+        assert abs(study.orders["path_change"] - 2.0) < 0.3, study.table()
+        # J_h converges at least at second order (at O(h⁴) on the latitude circle)
+        assert study.orders["energy_change"] > 1.7, study.table()
 
 
 def test_residual_tests_the_curvature_term():
