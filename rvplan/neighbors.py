@@ -164,8 +164,11 @@ def segments_clear(prob, path, nb: Neighbors, samples: int):
     inequality, constant-speed geodesics), so sampling runs only when some pair is not
     settled by that bound; the sampled test is the certificate's.
     """
+    from .verify import bound_margin
+
     M, col = prob.manifold, prob.collision
     lengths = segment_lengths(M, col, path)  # (n, N)
+    margin = bound_margin(path)
 
     def bound(k):
         X0, X1 = path[:, k], path[:, k + 1]
@@ -174,7 +177,7 @@ def segments_clear(prob, path, nb: Neighbors, samples: int):
         d1 = jax.vmap(lambda x, ys: jax.vmap(lambda y: _sqdist(M, col, x, y))(ys))(X1, X1[j])
         ends = jnp.sqrt(jnp.maximum(d0, 0.0)) + jnp.sqrt(jnp.maximum(d1, 0.0))
         lb = 0.5 * (ends - lengths[:, k, None] - lengths[j, k])
-        settled = lb > 2.0 * col.radius + 1e-12
+        settled = lb > 2.0 * col.radius + margin
         return jnp.all(settled | ~nb.valid[k])
 
     settled = jnp.all(jax.lax.map(bound, jnp.arange(path.shape[1] - 1)))

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass as _pytree
 from .manifolds import SE2, Euclidean, Manifold, Sphere
+from .manifolds._numerics import safe_norm as _safe_norm
 
 
 def barrier_potential(weight, b):
@@ -110,6 +111,17 @@ class Disk(_Obstacle):
         q = position(M, x) - self.center
         return jnp.dot(q, q) - (self.agent_radius + self.radius) ** 2
 
+    def lipschitz_gap(self, M, x):
+        """‖q − c‖ − (d + r): positive exactly where ``clearance`` is, 1-Lipschitz in q."""
+        q = position(M, x) - self.center
+        return _safe_norm(jnp.dot(q, q)) - (self.agent_radius + self.radius)
+
+    @staticmethod
+    def segment_length(M, x, y):
+        """How far q moves along a segment (positions move on straight lines on ℝⁿ and SE(2))."""
+        q = position(M, y) - position(M, x)
+        return _safe_norm(jnp.dot(q, q))
+
     def check_manifold(self, M):
         if not (isinstance(M, SE2) or (isinstance(M, Euclidean) and M.dim == jnp.size(self.center))):
             raise ValueError(f"obstacles: Disk needs SE2 or Euclidean({jnp.size(self.center)}), got {M!r}")
@@ -133,6 +145,14 @@ class Cap(_Obstacle):
 
     def clearance(self, M, x):
         return M.dist(self.center, x) - self.radius
+
+    def lipschitz_gap(self, M, x):
+        """θ − r itself: 1-Lipschitz in the geodesic distance."""
+        return self.clearance(M, x)
+
+    @staticmethod
+    def segment_length(M, x, y):
+        return M.dist(x, y)
 
     def value(self, M, x):
         gap = self.clearance(M, x)
@@ -202,6 +222,26 @@ def obstacles_value(M, obstacles, x):
     for g in _groups(obstacles):
         total = total + jnp.sum(jax.vmap(lambda ob: ob.value(M, x))(g))
     return total
+
+
+def obstacles_segment_bound(M, obstacles, path):
+    """A lower bound of the clearance's sign function along every segment: (n, N), or None
+    where some obstacle has no 1-Lipschitz gap (a general ``Obstacle``).
+
+    For a gap g that is 1-Lipschitz in the distance a constant-speed segment of length δ
+    covers, g ≥ (g(x_k) + g(x_{k+1}) − δ) / 2 along the whole segment (triangle
+    inequality from both ends); a positive bound proves the segment clear of that obstacle.
+    """
+    if not all(hasattr(ob, "lipschitz_gap") for ob in obstacles):
+        return None
+    best = jnp.full(path.shape[:1] + (path.shape[1] - 1,), jnp.inf, path.dtype)
+    for g in _groups(obstacles):
+        gaps = jax.vmap(lambda ob: jax.vmap(jax.vmap(lambda x: ob.lipschitz_gap(M, x)))(path))(g)  # (o, n, N + 1)
+        first = jax.tree.map(lambda a: a[0], g)
+        lengths = jax.vmap(jax.vmap(lambda x, y: first.segment_length(M, x, y)))(path[:, :-1], path[:, 1:])
+        bound = 0.5 * (gaps[:, :, :-1] + gaps[:, :, 1:] - lengths[None])
+        best = jnp.minimum(best, jnp.min(bound, axis=0))
+    return best
 
 
 def obstacles_clearance(M, obstacles, x):

@@ -206,17 +206,67 @@ def _clearance_arrays(prob, path, samples, pairs=True):
 SEGMENT_SAMPLES = SEGMENT_SAMPLES_DEFAULT
 
 
+def bound_margin(path):
+    """How far above zero a Lipschitz lower bound must be to settle a segment: well above
+    the rounding of the distances it is made of (in the path's precision)."""
+    return 64.0 * jnp.finfo(path.dtype).eps * (1.0 + jnp.max(jnp.abs(path)))
+
+
+def _settled(prob, path):
+    """Traceable: every segment is proven clear by Lipschitz bounds from its two ends (no
+    sampling), or None where an obstacle has no such bound (a general ``Obstacle``).
+
+    Obstacles: ``potentials.obstacles_segment_bound``. Pairs: along constant-speed segments
+    of lengths δ_i, δ_j the pair distance is at least (d0 + d1 − δ_i − δ_j) / 2 (triangle
+    inequality from both ends). Both bounds hold along the whole segment, so a settled path
+    passes the sampled test too (the bound is sufficient, not necessary: a segment it does
+    not settle is sampled).
+    """
+    M = prob.manifold
+    margin = bound_margin(path)
+    settled = jnp.asarray(True)
+    if prob.obstacles:
+        from .potentials import obstacles_segment_bound
+
+        lb = obstacles_segment_bound(M, prob.obstacles, path)
+        if lb is None:
+            return None
+        settled = settled & jnp.all(lb > margin)
+    if prob.collision is not None and prob.n_agents > 1:
+        from .neighbors import segment_lengths
+
+        col = prob.collision
+        i, j = np.triu_indices(prob.n_agents, 1)
+        d = jnp.sqrt(jnp.maximum(jax.vmap(jax.vmap(lambda a, b: col.sqdist(M, a, b)))(path[i], path[j]), 0.0))
+        lengths = segment_lengths(M, col, path)
+        lb = 0.5 * (d[:, :-1] + d[:, 1:] - lengths[i] - lengths[j])
+        settled = settled & jnp.all(lb > 2.0 * col.radius + margin)
+    return settled
+
+
 def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES):
     """Traceable: True where ``path`` stays clear of every obstacle and every other agent at
     ``samples`` points of each geodesic segment (a NaN is never clear). Every pair is
-    tested (O(n²) memory); the many-agent solver uses ``neighbors.segments_clear``."""
+    tested (O(n²) memory); the many-agent solver uses ``neighbors.segments_clear``.
+
+    Segments proven clear by Lipschitz bounds from their ends (``_settled``) are not
+    sampled: the sampled test runs only when some segment is not settled that way.
+    """
+    finite = jnp.all(jnp.isfinite(path))
     if not prob.obstacles and prob.collision is None:
-        return jnp.all(jnp.isfinite(path))
-    obs, dist, radius = _clearance_arrays(prob, path, samples)
-    ok = jnp.all(obs > 0)  # False on NaN
-    if prob.collision is not None and prob.n_agents > 1:
-        ok = ok & jnp.all(dist - 2.0 * radius > 0)
-    return ok
+        return finite
+
+    def sampled():
+        obs, dist, radius = _clearance_arrays(prob, path, samples)
+        ok = jnp.all(obs > 0)  # False on NaN
+        if prob.collision is not None and prob.n_agents > 1:
+            ok = ok & jnp.all(dist - 2.0 * radius > 0)
+        return ok
+
+    settled = _settled(prob, path)
+    if settled is None:
+        return sampled()
+    return finite & jax.lax.cond(settled, lambda: jnp.asarray(True), sampled)
 
 
 def clearance(prob, path, samples: int = SEGMENT_SAMPLES) -> Clearance:

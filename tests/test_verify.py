@@ -274,3 +274,69 @@ def test_solve_never_tunnels_between_nodes(method):
     if method == "newton":  # refining the grid, as the status says, gives a certified path
         fine = rv.solve(rv.Problem(rv.Sphere(2), [agent], horizon=1.0, steps=24, obstacles=[cap]))
         assert fine.converged and rv.clearance(fine.problem, fine.path).feasible
+
+
+def _lipschitz_cases():
+    from rvplan.examples import sphere_point
+
+    S2 = rv.Sphere(2)
+    cap = rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.4, tau=0.1)
+    sphere_agents = [
+        rv.Agent(start=sphere_point(1.2, 0.0), start_velocity=jnp.zeros(3), end=sphere_point(1.2, 2.5),
+                 end_velocity=jnp.zeros(3)),
+        rv.Agent(start=sphere_point(1.0, 2.5), start_velocity=jnp.zeros(3), end=sphere_point(1.0, 0.0),
+                 end_velocity=jnp.zeros(3)),
+    ]  # fmt: skip
+    col = rv.Collision(sigma=0.1, radius=0.05)
+    sphere = rv.Problem(S2, sphere_agents, horizon=1.0, steps=48, obstacles=[cap], collision=col)
+    disk = rv.Disk(jnp.array([0.5, -1.2]), 0.5, tau=0.1, agent_radius=0.05)
+
+    def plane(M, pad):
+        agents = [
+            rv.Agent(start=jnp.array([-2.0, 0.3, *pad]), start_velocity=jnp.zeros(2 + len(pad)),
+                     end=jnp.array([2.0, -0.3, *pad]), end_velocity=jnp.zeros(2 + len(pad))),
+            rv.Agent(start=jnp.array([2.0, 1.0, *pad]), start_velocity=jnp.zeros(2 + len(pad)),
+                     end=jnp.array([-2.0, 0.2, *pad]), end_velocity=jnp.zeros(2 + len(pad))),
+        ]  # fmt: skip
+        return rv.Problem(M, agents, horizon=1.0, steps=48, obstacles=[disk], collision=col)
+
+    return {  # problem, largest perturbation
+        "S2 cap + pairs": (sphere, 0.09),
+        "R2 disk + pairs": (plane(rv.Euclidean(2), ()), 0.6),
+        "SE2 disk + pairs": (plane(rv.SE2(), (0.0,)), 0.6),
+    }
+
+
+@pytest.mark.parametrize("name", ["S2 cap + pairs", "R2 disk + pairs", "SE2 disk + pairs"])
+def test_lipschitz_segment_bound_is_sound(name):
+    """Segments the end-point bound settles are clear at 257 points of every segment, and
+    the solvers' test (bound, else 16 samples) agrees with the certificate's 16 samples
+    on random paths, clear and not."""
+    from rvplan.solve import geodesic_start
+    from rvplan.verify import _clearance_arrays, _settled, segments_clear
+
+    prob, largest = _lipschitz_cases()[name]
+    M = prob.manifold
+    base = geodesic_start(prob).path
+    keys = jax.random.split(jax.random.key(3), 96)
+    scales = largest * jnp.linspace(0.0, 1.0, 96) ** 2
+
+    def perturbed(key, s):
+        z = s * jax.random.normal(key, base.shape)
+        moved = jax.vmap(jax.vmap(lambda x, v: M.exp(x, M.proj(x, v))))(base, z)
+        return moved.at[:, 0].set(base[:, 0]).at[:, -1].set(base[:, -1])
+
+    paths = jax.vmap(perturbed)(keys, scales)
+
+    def tests(path):
+        def clear(samples):
+            obs, dist, radius = _clearance_arrays(prob, path, samples)
+            return jnp.all(obs > 0) & jnp.all(dist - 2.0 * radius > 0)
+
+        return _settled(prob, path), segments_clear(prob, path), clear(16), clear(257)
+
+    settled, solver, sampled16, sampled257 = (np.asarray(a) for a in jax.jit(jax.vmap(tests))(paths))
+    assert np.all(sampled257[settled])  # the bound is sound
+    np.testing.assert_array_equal(solver, sampled16)
+    # the test could fail: paths of every kind occur
+    assert settled.sum() >= 10 and (~sampled16).sum() >= 10 and (sampled16 & ~settled).sum() >= 1

@@ -44,6 +44,8 @@ class State(NamedTuple):
     fresh: jax.Array  # the iterate changed: frame, gradient and Hessian must be formed again
     frame: tg.Frame  # tangent bases at ``it``
     blocked: jax.Array  # the last trials were feasible at the nodes but crossed a barrier between them
+    newton_next: jax.Array  # the next turn tries the pure Newton step (else the damped one, same iteration)
+    between_newton: jax.Array  # this iteration's Newton trial crossed a barrier between nodes
 
 
 def _linearise(prob, it):
@@ -76,6 +78,8 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         jnp.asarray(True),
         jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda it: tg.frame(prob, it), it0)),
         jnp.asarray(False),
+        jnp.asarray(True),
+        jnp.asarray(False),
     )
 
     def cond(s):
@@ -88,21 +92,19 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         history = s.history.at[s.iteration, 1].set(gn).at[s.iteration, 0].set(s.energy)
         return s._replace(frame=fr, grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
 
-    def candidates(s, fr, lam, scale, size):
-        """The pure Newton step (λ = 0) and the damped one, solved, capped, tried and scored
-        together (one vmapped copy of the solve, the retraction and J_h in the program)."""
+    def candidate(s, fr, lam, scale, size):
+        """The step solving (H + λ s I) p = −g, capped, tried and scored."""
         diag, sub1, sub2 = s.hess
         eye = jnp.eye(diag.shape[-1], dtype=dtype)
-        mats = jnp.stack([diag, diag + (lam * scale) * eye])
-        p, ok = jax.vmap(lambda A: banded_solve(A, sub1, sub2, -s.grad))(mats)
-        p = jnp.where(ok[:, None, None], p, 0.0)
+        p, ok = banded_solve(diag + (lam * scale) * eye, sub1, sub2, -s.grad)
+        p = jnp.where(ok, p, 0.0)
         if max_step is not None:
-            node = jnp.max(jnp.linalg.norm(p.reshape(2, N + 1, n, m), axis=-1), axis=(1, 2))
-            p = p * jnp.minimum(1.0, max_step / jnp.maximum(node, 1e-300))[:, None, None]
-        pred = -jax.vmap(lambda q: jnp.sum(s.grad * q) + 0.5 * jnp.sum(q * banded_matvec(diag, sub1, sub2, q)))(p)
-        trial = jax.vmap(lambda q: tg.retract(prob, s.it, fr, q.reshape(N + 1, n, m)))(p)
-        J_nodes = jax.vmap(lambda it: tg.energy_at(prob, it))(trial)
-        clear = jax.vmap(lambda it: tg.segments_clear(prob, it.path))(trial)
+            node = jnp.max(jnp.linalg.norm(p.reshape(N + 1, n, m), axis=-1))
+            p = p * jnp.minimum(1.0, max_step / jnp.maximum(node, 1e-300))
+        pred = -(jnp.sum(s.grad * p) + 0.5 * jnp.sum(p * banded_matvec(diag, sub1, sub2, p)))
+        trial = tg.retract(prob, s.it, fr, p.reshape(N + 1, n, m))
+        J_nodes = tg.energy_at(prob, trial)
+        clear = tg.segments_clear(prob, trial.path)
         J_t = jnp.where(clear, J_nodes, jnp.inf)
         between = ok & jnp.isfinite(J_nodes) & ~clear
         actual = s.energy - J_t
@@ -120,50 +122,57 @@ def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None):
         fr = s.frame
         size = jnp.maximum(jnp.abs(s.energy), 1.0)
         scale = jnp.mean(jnp.abs(jnp.diagonal(diag, axis1=1, axis2=2)))
-        # Two candidates: the pure Newton step (index 0), taken whenever it is good (ρ > 1/4),
-        # which makes convergence quadratic however large λ became; and the damped step (1).
-        p2, ok2, trial2, J2, rho2, usable2, negl2, between2 = candidates(s, fr, s.lam, scale, size)
-        p_n, ok_n = p2[0], ok2[0]
+        # One candidate per turn: the pure Newton step (λ = 0), taken whenever it is good
+        # (ρ > 1/4), which makes convergence quadratic however large λ became; when it is
+        # not and λ > 0, the damped step at the same iterate in the next turn (same
+        # iteration). At λ = 0 the two coincide and the Newton step is judged as the damped.
+        newton_try = s.newton_next
+        lam_try = jnp.where(newton_try, 0.0, s.lam)
+        p, ok, trial, J_t, rho, usable, negl, between = candidate(s, fr, lam_try, scale, size)
         # A pure Newton step at the rounding level with a rounding-level decrement means
         # the iterate is the minimiser to working precision (the gradient's rounding floor,
         # ~ eps / h⁴ in the stopping measure, may lie above a small tol for large N).
         path_scale = 1.0 + jnp.max(jnp.abs(s.it.path))
         done_floor = (
             ~done
-            & ok_n
-            & (jnp.max(jnp.abs(p_n)) <= 1e3 * eps * path_scale)
-            & (jnp.abs(jnp.sum(p_n * s.grad)) <= 1e3 * eps * size)
+            & newton_try
+            & ok
+            & (jnp.max(jnp.abs(p)) <= 1e3 * eps * path_scale)
+            & (jnp.abs(jnp.sum(p * s.grad)) <= 1e3 * eps * size)
         )
         # The iteration limit is checked here, after the linearisation, so that the final
         # gradient is always the one at the returned iterate.
         limit = ~done & ~done_floor & (s.iteration >= max_iter)
         go = ~done & ~done_floor & ~limit
-        take_n = go & usable2[0] & ((rho2[0] > 0.25) | negl2[0])
-        take_d = go & ~take_n & usable2[1] & ((rho2[1] > 1e-4) | negl2[1])
+        take_n = go & newton_try & usable & ((rho > 0.25) | negl)
+        take_d = go & ~take_n & (~newton_try | (s.lam == 0)) & usable & ((rho > 1e-4) | negl)
         accept = take_n | take_d
-        pick = jnp.where(take_n, 0, 1)
-        rho, p = rho2[pick], p2[pick]
+        fall_through = go & ~accept & newton_try & (s.lam > 0)  # the damped step next turn
+        decided = go & ~fall_through
 
         lam_up = jnp.maximum(s.lam * s.nu, 1e-4)
         lam_down = s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
-        lam = jnp.where(accept, jnp.where(lam_down < 1e-12, 0.0, lam_down), lam_up)
-        nu = jnp.where(accept, 2.0, s.nu * 2.0)
-        trial = jax.tree.map(lambda a: a[pick], trial2)
+        lam = jnp.where(accept, jnp.where(lam_down < 1e-12, 0.0, lam_down), jnp.where(decided, lam_up, s.lam))
+        nu = jnp.where(accept, 2.0, jnp.where(decided, s.nu * 2.0, s.nu))
         it = jax.tree.map(lambda a, c: jnp.where(accept, a, c), trial, s.it)
-        J = jnp.where(accept, J2[pick], s.energy)
+        J = jnp.where(accept, J_t, s.energy)
         stop = done | done_floor | limit
-        k = jnp.where(stop, s.iteration, s.iteration + 1)
+        k = jnp.where(stop | fall_through, s.iteration, s.iteration + 1)
         status = jnp.where(done, CONVERGED, jnp.where(done_floor, AT_FLOOR, jnp.where(limit, MAX_ITER, RUNNING)))
         status = jnp.where(~jnp.isfinite(s.gnorm), NON_FINITE, status)
         # Either trial of this iteration was feasible at the nodes but crossed a barrier between
         # them: when the solve then stalls (λ runs away, or max_iter), that is the reason.
-        blocked = jnp.where(go, between2[0] | between2[1], s.blocked)
+        between_iter = between | (~newton_try & s.between_newton)
+        blocked = jnp.where(decided, between_iter, s.blocked)
         failed = (status == RUNNING) & (lam > 1e12)
         status = jnp.where(failed, STEP_FAILED, status)
         status = jnp.where(((status == STEP_FAILED) | (status == MAX_ITER)) & blocked, BLOCKED, status)
         step_len = jnp.where(accept, jnp.sqrt(jnp.sum(p * p)), 0.0)
-        history = jnp.where(stop, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
-        return State(it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept, s.frame, blocked)
+        history = jnp.where(stop | fall_through, s.history, s.history.at[k].set(jnp.stack([J, jnp.nan, step_len])))
+        return State(
+            it, J, s.grad, s.hess, s.gnorm, lam, nu, k, status, history, accept, s.frame, blocked,
+            ~fall_through, fall_through & between,
+        )  # fmt: skip
 
     state = jax.lax.while_loop(cond, body, state)
     # Every exit happens right after a linearisation at the final iterate (or after rejected
