@@ -166,8 +166,23 @@ def _obstacle_clearance(prob, pts):
 
 
 def obstacles_clear(prob, path, samples: int = SEGMENT_SAMPLES_DEFAULT):
-    """Traceable: every dense point of every segment is outside every obstacle (NaN: not clear)."""
-    return jnp.all(_obstacle_clearance(prob, _dense(prob.manifold, path, samples)) > 0)
+    """Traceable: every dense point of every segment is outside every obstacle (NaN: not clear).
+
+    Sampling runs only where the end-point Lipschitz bound (``_settled``) does not settle
+    every segment."""
+
+    def sampled():
+        return jnp.all(_obstacle_clearance(prob, _dense(prob.manifold, path, samples)) > 0)
+
+    if not prob.obstacles:
+        return jnp.all(jnp.isfinite(path))
+    from .potentials import obstacles_segment_bound
+
+    lb = obstacles_segment_bound(prob.manifold, prob.obstacles, path)
+    if lb is None:
+        return sampled()
+    settled = jnp.all(lb > bound_margin(path))
+    return jnp.all(jnp.isfinite(path)) & jax.lax.cond(settled, lambda: jnp.asarray(True), sampled)
 
 
 def _pairs_listed(prob) -> bool:

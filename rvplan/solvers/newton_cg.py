@@ -203,7 +203,9 @@ def factor_agents(bands):
         def attempt(k):
             return banded_factor(d + shifts[k] * eye, s1, s2)
 
-        L0, C0, ok0 = attempt(0)
+        # one traced factorisation: the loop starts before the first shift
+        L0, C0, _ = jax.eval_shape(attempt, 0)
+        init = (jnp.asarray(-1), jnp.zeros(L0.shape, L0.dtype), jnp.zeros(C0.shape, C0.dtype), jnp.asarray(False))
 
         def cond(c):
             return ~c[3] & (c[0] < len(_SHIFTS) - 1)
@@ -213,7 +215,7 @@ def factor_agents(bands):
             L, C, ok = attempt(k)
             return k, L, C, ok
 
-        _, L, C, _ = jax.lax.while_loop(cond, body, (jnp.asarray(0), L0, C0, ok0))
+        _, L, C, _ = jax.lax.while_loop(cond, body, init)
         return L, C
 
     return jax.vmap(one)(diag, sub1, sub2)
