@@ -365,6 +365,22 @@ def _default_max_step(prob):
     return None if isinstance(prob.manifold, (SE2, Euclidean)) else 0.5 * np.pi
 
 
+@program
+def _init_checked(prob, path):
+    """A user's initial path in one program: whether it is finite, on M and starts at the
+    start, and the path with its end node set (projected onto S when free) and its end
+    velocities."""
+    M = prob.manifold
+    finite = jnp.all(jnp.isfinite(path))
+    on = jnp.all(jax.vmap(jax.vmap(lambda x: M.belongs(x, atol=1e-6)))(path))
+    start_gap = jnp.max(jax.vmap(M.dist)(path[:, 0], prob.start))
+    if prob.case in (1, 2):
+        path = path.at[:, -1].set(prob.end)
+    else:
+        path = path.at[:, -1].set(jax.vmap(lambda s, x: s.project(M, x, iterations=30))(prob.end_set, path[:, -1]))
+    return finite, on, start_gap, path, _end_velocity_guess(prob, path)
+
+
 def _initial_iterate(prob, init):
     if init is None:
         return feasible_start(prob)
@@ -372,19 +388,14 @@ def _initial_iterate(prob, init):
     expected = (prob.n_agents, prob.steps + 1, *prob.manifold.point_shape)
     if path.shape != expected:
         raise ValueError(f"init: expected shape {expected}, got {path.shape}")
-    if not bool(jnp.all(jnp.isfinite(path))):
+    finite, on, start_gap, path, v_end = _init_checked(prob, path)
+    if not bool(finite):
         raise ValueError("init: contains NaN or inf")
-    M = prob.manifold
-    on = jax.vmap(jax.vmap(lambda x: M.belongs(x, atol=1e-6)))(path)
-    if not bool(jnp.all(on)):
-        raise ValueError(f"init: some nodes are not points of {M!r}")
-    if float(jnp.max(jax.vmap(M.dist)(path[:, 0], prob.start))) > 1e-8:
+    if not bool(on):
+        raise ValueError(f"init: some nodes are not points of {prob.manifold!r}")
+    if float(start_gap) > 1e-8:
         raise ValueError("init: the first node of every agent must be its start")
-    if prob.case in (1, 2):
-        path = path.at[:, -1].set(prob.end)
-    else:
-        path = path.at[:, -1].set(jax.vmap(lambda s, x: s.project(M, x, iterations=30))(prob.end_set, path[:, -1]))
-    it = tg.Iterate(path, _end_velocity_guess(prob, path))
+    it = tg.Iterate(path, v_end)
     if not _is_feasible(prob, it.path, it.v_end):
         raise ValueError(
             "init: the path is infeasible (a node, or a segment between nodes, is inside an obstacle or in collision)"
