@@ -139,7 +139,12 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--child", nargs=2)
     parser.add_argument("--out", default="many_agents", help="results/<out>.json and .png")
+    parser.add_argument("--replot", action="store_true", help="redraw the PNG from the JSON only")
     args = parser.parse_args()
+    if args.replot:
+        meta = json.loads((HERE / "results" / f"{args.out}.json").read_text())
+        plot(meta["rows"], meta["steps"], HERE / "results" / f"{args.out}.png")
+        return
     if args.child:
         kind, n = args.child[0], int(args.child[1])
         row = (_rvplan if kind == "rvplan" else _ipopt)(n, args.steps, args.seed)
@@ -173,6 +178,10 @@ def main():
             f"{a['first_call_s']:>8.2f} {a['compile_s']:>9.2f} {a['solve_s']:>8.2f} {a['peak_rss_mb']:>7.0f}  "
             f"{ip}  {je}  {a['status']}"
         )
+    plot(rows, args.steps, HERE / "results" / f"{args.out}.png")
+
+
+def plot(rows, steps, path):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -194,14 +203,17 @@ def main():
     ax[0].set_xlabel("agents n")
     ax[0].set_ylabel("seconds")
     ax[0].legend()
-    ax[0].set_title(f"flights on S², N = {args.steps}")
-    ax[1].loglog(ns, [r["rvplan"]["peak_rss_mb"] for r in ok], "o-", label="peak RSS (MB)")
+    ax[0].set_title(f"flights on S², N = {steps}")
+    # linear axes: linear growth in n reads as a straight line
+    ax[1].plot(ns, [r["rvplan"]["peak_rss_mb"] for r in ok], "o-", label="rvplan peak RSS (MB)")
     ax[1].set_xlabel("agents n")
     ax[1].set_ylabel("MB")
+    ax[1].set_ylim(0, None)
+    ax[1].grid(True, alpha=0.3)
     ax[1].legend()
-    ax[1].set_title("memory")
+    ax[1].set_title("memory (linear axes)")
     fig.tight_layout()
-    fig.savefig(HERE / "results" / f"{args.out}.png", dpi=110)
+    fig.savefig(path, dpi=110)
 
 
 if __name__ == "__main__":

@@ -52,7 +52,13 @@ def main():
     parser.add_argument("--steps", type=int, nargs="+", default=[32, 64, 128, 256, 512, 1024, 2048, 4096])
     parser.add_argument("--agents", type=int, nargs="+", default=[2, 4, 8, 16])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--replot", action="store_true", help="redraw the PNG from the JSON only")
     args = parser.parse_args()
+    out = pathlib.Path(__file__).parent / "results"
+    if args.replot:
+        data = json.loads((out / "newton_scaling.json").read_text())
+        plot(data["steps"], data["agents"], out)
+        return
     by_n, by_agents = [], []
     for N in args.steps:
         r = dict(steps=N, agents=2, **measure(sphere_example(steps=N), args.repeats))
@@ -70,7 +76,6 @@ def main():
             f"compile={r['compile_s']:.1f}s  solve={r['solve_median_s'] * 1e3:8.1f}ms  "
             f"per iteration={r['per_iteration_s'] * 1e3:.2f}ms"
         )
-    out = pathlib.Path(__file__).parent / "results"
     out.mkdir(exist_ok=True)
     meta = dict(
         machine=platform.processor() or platform.machine(),
@@ -79,7 +84,12 @@ def main():
         backend=jax.default_backend(),
     )
     (out / "newton_scaling.json").write_text(json.dumps(dict(meta=meta, steps=by_n, agents=by_agents), indent=2))
+    plot(by_n, by_agents, out)
+
+
+def plot(by_n, by_agents, out):
     import matplotlib
+    from _plotting import label_ticks
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -105,6 +115,9 @@ def main():
     axes[2].set_title("rings around a cap: time vs agents")
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
+    label_ticks(axes[0], Ns)
+    label_ticks(axes[1], Ns)
+    label_ticks(axes[2], ns)
     axes[0].legend()
     axes[2].legend()
     fig.savefig(out / "newton_scaling.png", dpi=110)

@@ -115,7 +115,12 @@ def main():
     parser.add_argument("--steps", type=int, nargs="+", default=[32, 64, 128, 256, 512])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--lbfgs-max-iter", type=int, default=20000)
+    parser.add_argument("--replot", action="store_true", help="redraw the PNG from the JSON only")
     args = parser.parse_args()
+    out = pathlib.Path(__file__).parent / "results"
+    if args.replot:
+        plot(json.loads((out / "vs_ipopt.json").read_text())["rows"], out)
+        return
     rows = []
     for N in args.steps:
         prob = sphere_example(steps=N)
@@ -187,7 +192,6 @@ def main():
             f"J={ip['energy']:.10f} | L-BFGS {lbr['iterations']:6d} it {lbr['solve_s']:7.2f} s J={lbr['energy']:.10f} "
             f"| speed-up vs IPOPT {ip['solve_s'] / rp['solve_s']:.0f}x"
         )
-    out = pathlib.Path(__file__).parent / "results"
     out.mkdir(exist_ok=True)
     meta = dict(
         machine=platform.processor() or platform.machine(),
@@ -197,7 +201,12 @@ def main():
         backend=jax.default_backend(),
     )
     (out / "vs_ipopt.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
+    plot(rows, out)
+
+
+def plot(rows, out):
     import matplotlib
+    from _plotting import label_ticks
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -220,6 +229,7 @@ def main():
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
+        label_ticks(ax, Ns)
     fig.suptitle("Paper's S² example, same J_h, same feasible start")
     fig.savefig(out / "vs_ipopt.png", dpi=110)
     print(f"wrote {out / 'vs_ipopt.json'} and vs_ipopt.png")
