@@ -3,7 +3,15 @@
 import os
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_force_host_platform_device_count" not in _flags:
+    _flags += " --xla_force_host_platform_device_count=4"
+# rvplan compiles its own programs with XLA:CPU's legacy kernel emitters (rvplan._programs);
+# the tests' own jax.jit programs (implicit derivatives, notebooks) get them here: measured
+# ~20 % less compile time (90 -> 70 s for two implicit tests, cold cache), same results.
+if "xla_cpu_use_fusion_emitters" not in _flags:
+    _flags += " --xla_cpu_use_fusion_emitters=false"
+os.environ["XLA_FLAGS"] = _flags.strip()
 
 import jax  # noqa: E402
 
