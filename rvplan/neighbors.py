@@ -90,10 +90,23 @@ def _node_slots(M, col, X, reach, capacity):
     r2 = reach**2
     tol = 1e-9 * r2 + 1e-14  # the matrix distances' rounding: list a little more, never less
 
+    if isinstance(M, Sphere):
+        # θ < ρ ⟺ chord < 2 sin(ρ/2) for ρ ≤ π: the squared chords decide, with no arcsine per
+        # pair (ρ ≥ π lists every pair)
+        rho = jnp.sqrt(r2 + tol)
+        chord_max2 = jnp.where(rho < jnp.pi, (2.0 * jnp.sin(0.5 * jnp.minimum(rho, jnp.pi))) ** 2, jnp.inf)
+
+        def within(A):
+            c2 = jnp.sum(A * A, -1)[:, None] + jnp.sum(X * X, -1)[None, :] - 2.0 * A @ X.T
+            return c2 < chord_max2
+    else:
+
+        def within(A):
+            return pair_sqdist_matrix(M, col, A, X) < r2 + tol
+
     def rows(idx):
-        D2 = pair_sqdist_matrix(M, col, X[jnp.minimum(idx, n - 1)], X)
         j = jnp.arange(n)
-        mask = (D2 < r2 + tol) & (j[None, :] > idx[:, None]) & (idx[:, None] < n)
+        mask = within(X[jnp.minimum(idx, n - 1)]) & (j[None, :] > idx[:, None]) & (idx[:, None] < n)
         count = jnp.sum(mask, axis=1)
         nbr = jax.vmap(lambda m, i: jnp.nonzero(m, size=capacity, fill_value=i)[0])(mask, jnp.minimum(idx, n - 1))
         return nbr.astype(jnp.int32), count

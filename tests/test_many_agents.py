@@ -68,6 +68,8 @@ def test_neighbour_lists_hold_exactly_the_pairs_within_reach():
     assert want <= got and all(D[i, j] < 0.3 + 1e-6 for i, j in got)
     small = nbm.build(S2, col, path, 0.3, 1)
     assert bool(small.overflow())  # a full slot table is reported, never silently truncated
+    every = nbm.build(S2, col, path[:40], 3.5, 64)  # a reach beyond π lists every pair
+    np.testing.assert_array_equal(np.asarray(every.count[0]), 39 - np.arange(40))
 
 
 def test_list_energy_equals_the_all_pairs_energy_with_a_cutoff():
