@@ -8,8 +8,9 @@ non-finite energy or a segment that crosses an obstacle or another agent between
 (``tangent.trial_energy``) is rejected and λ raised; accepted iterates therefore stay
 feasible along their segments, not only at their nodes.
 λ starts at 0 and is updated from the ratio ρ of actual to predicted decrease (Nielsen's
-rule). Every iteration first tries the pure Newton step (taken when ρ > 1/4) and only then
-the damped one, so the tail is quadratic however large λ grew far from the solution. When
+rule). Every iteration first tries the pure Newton step (taken when ρ > 1/4) and only then,
+in the next turn of the loop and only if λ > 0, the damped one: one linear solve and one trial
+per turn. The tail is quadratic however large λ grew far from the solution. When
 the Newton step and its decrement are at the rounding level the iterate is the minimiser
 to working precision and the loop stops (status AT_FLOOR). The gradient and Hessian are
 formed at one place in the program, after accepted steps only. The whole loop is one
