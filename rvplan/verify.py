@@ -270,18 +270,45 @@ def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES):
     finite = jnp.all(jnp.isfinite(path))
     if not prob.obstacles and prob.collision is None:
         return finite
-
-    def sampled():
-        obs, dist, radius = _clearance_arrays(prob, path, samples)
-        ok = jnp.all(obs > 0)  # False on NaN
-        if prob.collision is not None and prob.n_agents > 1:
-            ok = ok & jnp.all(dist - 2.0 * radius > 0)
-        return ok
-
     settled = _settled(prob, path)
     if settled is None:
-        return sampled()
-    return finite & jax.lax.cond(settled, lambda: jnp.asarray(True), sampled)
+        return _sampled_clear(prob, path, samples)
+    # a yes/no answer: no derivative flows through it (and custom_vmap has no reverse mode)
+    prob, path, settled = jax.lax.stop_gradient((prob, path, settled))
+    return finite & _sampled_unless_settled(samples)(settled, prob, path)
+
+
+def _sampled_clear(prob, path, samples):
+    obs, dist, radius = _clearance_arrays(prob, path, samples)
+    ok = jnp.all(obs > 0)  # False on NaN
+    if prob.collision is not None and prob.n_agents > 1:
+        ok = ok & jnp.all(dist - 2.0 * radius > 0)
+    return ok
+
+
+@functools.cache
+def _sampled_unless_settled(samples: int):
+    """True where settled, else the sampled test; batched (``vmap``), the sampling runs for
+    the whole batch only when some member is not settled (a plain ``lax.cond`` would become
+    a select and sample every time)."""
+
+    @jax.custom_batching.custom_vmap
+    def test(settled, prob, path):
+        return jax.lax.cond(settled, lambda: jnp.asarray(True), lambda: _sampled_clear(prob, path, samples))
+
+    @test.def_vmap
+    def rule(axis_size, in_batched, settled, prob, path):
+        settled_b, prob_b, path_b = in_batched
+        settled = settled if settled_b else jnp.broadcast_to(settled, (axis_size,))
+        axes = (jax.tree.map(lambda b: 0 if b else None, prob_b), 0 if path_b else None)
+
+        def sample_all():
+            sampled = jax.vmap(lambda pr, p: _sampled_clear(pr, p, samples), in_axes=axes)(prob, path)
+            return settled | sampled
+
+        return jax.lax.cond(jnp.all(settled), lambda: jnp.ones(axis_size, bool), sample_all), True
+
+    return test
 
 
 def clearance(prob, path, samples: int = SEGMENT_SAMPLES) -> Clearance:
