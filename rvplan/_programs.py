@@ -50,6 +50,16 @@ def clear() -> None:
     _CACHE.clear()
 
 
+def memory_mappings() -> int:
+    """This process's memory mappings (Linux ``/proc/self/maps``; 0 where unavailable): what
+    XLA:CPU's compiled kernels use up and ``vm.max_map_count`` caps."""
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 0
+
+
 def _trim():
     while len(_CACHE) > _MAX[0]:
         _CACHE.popitem(last=False)

@@ -34,19 +34,11 @@ import pytest  # noqa: E402
 MAX_MAPPINGS = 40_000
 
 
-def _mappings():
-    try:
-        with open("/proc/self/maps") as f:
-            return sum(1 for _ in f)
-    except OSError:
-        return 0
-
-
 @pytest.fixture(autouse=True)
 def _bounded_compiled_code():
     yield
-    if _mappings() > MAX_MAPPINGS:
-        from rvplan import _programs
+    from rvplan import _programs
 
+    if _programs.memory_mappings() > MAX_MAPPINGS:
         _programs.clear()
         jax.clear_caches()

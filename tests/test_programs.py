@@ -26,11 +26,6 @@ def small_cache():
     rv.set_max_programs(size)
 
 
-def maps():
-    with open("/proc/self/maps") as f:
-        return sum(1 for _ in f)
-
-
 def test_programs_beyond_the_bound_are_dropped_and_rebuilt_on_demand(small_cache):
     f = _programs.program(many_kernels)
     expected = {n: float(jax.jit(many_kernels)(jnp.linspace(0.0, 1.0, n))) for n in range(3, 9)}
@@ -55,11 +50,11 @@ def test_programs_beyond_the_bound_are_dropped_and_rebuilt_on_demand(small_cache
 def test_memory_mappings_stay_bounded_over_many_program_structures(small_cache):
     f = _programs.program(many_kernels)
     _programs.clear()
-    base = maps()
+    base = _programs.memory_mappings()
     f(np.linspace(0.0, 1.0, 20))
-    per_program = maps() - base
+    per_program = _programs.memory_mappings() - base
     assert per_program > 10  # the measurement can see a program
     for n in range(21, 41):
         f(np.linspace(0.0, 1.0, n))  # numpy inputs: no eager jax programs per shape
     # 21 structures compiled, 2 alive (measured: +177 mappings; with plain jax.jit +1,131)
-    assert maps() - base < 3 * per_program
+    assert _programs.memory_mappings() - base < 3 * per_program
