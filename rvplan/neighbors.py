@@ -129,6 +129,13 @@ def segment_lengths(M, col, path):
     return jax.vmap(jax.vmap(lambda x, y: jnp.sqrt(jnp.maximum(_sqdist(M, col, x, y), 0.0))))(path[:, :-1], path[:, 1:])
 
 
+def pair_segment_bound(d0, d1, length_i, length_j):
+    """Lower bound of a pair's distance along a segment from the distances d0, d1 at its ends
+    and the agents' segment lengths: (d0 + d1 − δ_i − δ_j) / 2 (triangle inequality from both
+    ends, constant-speed segments)."""
+    return 0.5 * (d0 + d1 - length_i - length_j)
+
+
 def solver_reach(prob, path):
     """Reach of the solvers' lists: the cutoff, and at least 2d + twice the longest segment,
     so that a pair not listed at node k cannot come within 2d during segment k (nor
@@ -188,8 +195,9 @@ def segments_clear(prob, path, nb: Neighbors, samples: int):
         j = nb.nbr[k]
         d0 = jax.vmap(lambda x, ys: jax.vmap(lambda y: _sqdist(M, col, x, y))(ys))(X0, X0[j])
         d1 = jax.vmap(lambda x, ys: jax.vmap(lambda y: _sqdist(M, col, x, y))(ys))(X1, X1[j])
-        ends = jnp.sqrt(jnp.maximum(d0, 0.0)) + jnp.sqrt(jnp.maximum(d1, 0.0))
-        lb = 0.5 * (ends - lengths[:, k, None] - lengths[j, k])
+        lb = pair_segment_bound(
+            jnp.sqrt(jnp.maximum(d0, 0.0)), jnp.sqrt(jnp.maximum(d1, 0.0)), lengths[:, k, None], lengths[j, k]
+        )
         settled = lb > 2.0 * col.radius + margin
         return jnp.all(settled | ~nb.valid[k])
 

@@ -237,8 +237,8 @@ def obstacles_segment_bound(M, obstacles, path):
     best = jnp.full(path.shape[:1] + (path.shape[1] - 1,), jnp.inf, path.dtype)
     for g in _groups(obstacles):
         gaps = jax.vmap(lambda ob: jax.vmap(jax.vmap(lambda x: ob.lipschitz_gap(M, x)))(path))(g)  # (o, n, N + 1)
-        first = jax.tree.map(lambda a: a[0], g)
-        lengths = jax.vmap(jax.vmap(lambda x, y: first.segment_length(M, x, y)))(path[:, :-1], path[:, 1:])
+        length = type(g).segment_length  # one per kind: it depends on the space only
+        lengths = jax.vmap(jax.vmap(lambda x, y: length(M, x, y)))(path[:, :-1], path[:, 1:])
         bound = 0.5 * (gaps[:, :, :-1] + gaps[:, :, 1:] - lengths[None])
         best = jnp.minimum(best, jnp.min(bound, axis=0))
     return best

@@ -168,21 +168,24 @@ def _obstacle_clearance(prob, pts):
 def obstacles_clear(prob, path, samples: int = SEGMENT_SAMPLES_DEFAULT):
     """Traceable: every dense point of every segment is outside every obstacle (NaN: not clear).
 
-    Sampling runs only where the end-point Lipschitz bound (``_settled``) does not settle
-    every segment."""
-
-    def sampled():
-        return jnp.all(_obstacle_clearance(prob, _dense(prob.manifold, path, samples)) > 0)
-
+    Sampling runs only where the end-point Lipschitz bound (``_obstacles_settled``) does not
+    settle every segment."""
     if not prob.obstacles:
         return jnp.all(jnp.isfinite(path))
+    return _unless_settled(_obstacles_sampled, _obstacles_settled(prob, path), prob, path, samples)
+
+
+def _obstacles_sampled(prob, path, samples):
+    return jnp.all(_obstacle_clearance(prob, _dense(prob.manifold, path, samples)) > 0)
+
+
+def _obstacles_settled(prob, path):
+    """Traceable: every segment proven clear of every obstacle by the Lipschitz bound
+    (``potentials.obstacles_segment_bound``), or None where an obstacle has none."""
     from .potentials import obstacles_segment_bound
 
     lb = obstacles_segment_bound(prob.manifold, prob.obstacles, path)
-    if lb is None:
-        return sampled()
-    settled = jnp.all(lb > bound_margin(path))
-    return jnp.all(jnp.isfinite(path)) & jax.lax.cond(settled, lambda: jnp.asarray(True), sampled)
+    return None if lb is None else jnp.all(lb > bound_margin(path))
 
 
 def _pairs_listed(prob) -> bool:
@@ -238,24 +241,21 @@ def _settled(prob, path):
     not settle is sampled).
     """
     M = prob.manifold
-    margin = bound_margin(path)
     settled = jnp.asarray(True)
     if prob.obstacles:
-        from .potentials import obstacles_segment_bound
-
-        lb = obstacles_segment_bound(M, prob.obstacles, path)
-        if lb is None:
+        obstacles = _obstacles_settled(prob, path)
+        if obstacles is None:
             return None
-        settled = settled & jnp.all(lb > margin)
+        settled = settled & obstacles
     if prob.collision is not None and prob.n_agents > 1:
-        from .neighbors import segment_lengths
+        from .neighbors import pair_segment_bound, segment_lengths
 
         col = prob.collision
         i, j = np.triu_indices(prob.n_agents, 1)
         d = jnp.sqrt(jnp.maximum(jax.vmap(jax.vmap(lambda a, b: col.sqdist(M, a, b)))(path[i], path[j]), 0.0))
         lengths = segment_lengths(M, col, path)
-        lb = 0.5 * (d[:, :-1] + d[:, 1:] - lengths[i] - lengths[j])
-        settled = settled & jnp.all(lb > 2.0 * col.radius + margin)
+        lb = pair_segment_bound(d[:, :-1], d[:, 1:], lengths[i], lengths[j])
+        settled = settled & jnp.all(lb > 2.0 * col.radius + bound_margin(path))
     return settled
 
 
@@ -267,15 +267,19 @@ def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES):
     Segments proven clear by Lipschitz bounds from their ends (``_settled``) are not
     sampled: the sampled test runs only when some segment is not settled that way.
     """
-    finite = jnp.all(jnp.isfinite(path))
     if not prob.obstacles and prob.collision is None:
-        return finite
-    settled = _settled(prob, path)
+        return jnp.all(jnp.isfinite(path))
+    return _unless_settled(_sampled_clear, _settled(prob, path), prob, path, samples)
+
+
+def _unless_settled(sampled, settled, prob, path, samples):
+    """``sampled(prob, path, samples)`` unless ``settled`` (None: always sampled); a NaN in
+    the path is never clear."""
     if settled is None:
-        return _sampled_clear(prob, path, samples)
+        return sampled(prob, path, samples)
     # a yes/no answer: no derivative flows through it (and custom_vmap has no reverse mode)
     prob, path, settled = jax.lax.stop_gradient((prob, path, settled))
-    return finite & _sampled_unless_settled(samples)(settled, prob, path)
+    return jnp.all(jnp.isfinite(path)) & _sampled_unless_settled(sampled, samples)(settled, prob, path)
 
 
 def _sampled_clear(prob, path, samples):
@@ -287,14 +291,14 @@ def _sampled_clear(prob, path, samples):
 
 
 @functools.cache
-def _sampled_unless_settled(samples: int):
+def _sampled_unless_settled(sampled, samples: int):
     """True where settled, else the sampled test; batched (``vmap``), the sampling runs for
     the whole batch only when some member is not settled (a plain ``lax.cond`` would become
     a select and sample every time)."""
 
     @jax.custom_batching.custom_vmap
     def test(settled, prob, path):
-        return jax.lax.cond(settled, lambda: jnp.asarray(True), lambda: _sampled_clear(prob, path, samples))
+        return jax.lax.cond(settled, lambda: jnp.asarray(True), lambda: sampled(prob, path, samples))
 
     @test.def_vmap
     def rule(axis_size, in_batched, settled, prob, path):
@@ -303,8 +307,7 @@ def _sampled_unless_settled(samples: int):
         axes = (jax.tree.map(lambda b: 0 if b else None, prob_b), 0 if path_b else None)
 
         def sample_all():
-            sampled = jax.vmap(lambda pr, p: _sampled_clear(pr, p, samples), in_axes=axes)(prob, path)
-            return settled | sampled
+            return settled | jax.vmap(lambda pr, p: sampled(pr, p, samples), in_axes=axes)(prob, path)
 
         return jax.lax.cond(jnp.all(settled), lambda: jnp.ones(axis_size, bool), sample_all), True
 
