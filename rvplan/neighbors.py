@@ -136,10 +136,12 @@ def pair_segment_bound(d0, d1, length_i, length_j):
     return 0.5 * (d0 + d1 - length_i - length_j)
 
 
+@program
 def solver_reach(prob, path):
     """Reach of the solvers' lists: the cutoff, and at least 2d + twice the longest segment,
     so that a pair not listed at node k cannot come within 2d during segment k (nor
-    interact through the potential at node k)."""
+    interact through the potential at node k). A program: called on concrete arrays it runs
+    compiled (no op-by-op dispatch, each op of which would compile on its first use)."""
     col = prob.collision
     lengths = segment_lengths(prob.manifold, col, path)
     cover = 2.0 * col.radius + 2.0 * 1.01 * jnp.max(lengths) + 1e-9
@@ -218,7 +220,7 @@ def build_complete(M, col, path, reach, capacity: int = 16) -> Neighbors:
     """``build`` with the capacity grown (doubling) until no agent overflows (concrete use)."""
     while True:
         nb = _build_jit(M, col, path, reach, capacity)
-        worst = int(jnp.max(nb.count))
+        worst = int(np.max(np.asarray(nb.count)))
         if worst <= capacity:
             return nb
         capacity = int(2 ** np.ceil(np.log2(worst)))
@@ -249,11 +251,16 @@ def certificate_lists(M, col, path) -> Neighbors:
     segment; listing the pairs within D_k + 2δ (+ a margin for the matrix distances' rounding)
     makes the listed minimum the exact minimum over all pairs.
     """
+    return build_complete(M, col, path, _certificate_reach(M, col, path))
+
+
+@program
+def _certificate_reach(M, col, path):
+    """Reach per node of ``certificate_lists``: (K,)."""
     D = _node_min(M, col, path)
     seg = jnp.max(segment_lengths(M, col, path), axis=0)  # (N,)
     reach = jnp.minimum(D[:-1], D[1:]) + 2.0 * seg + 1e-6
-    reach = jnp.concatenate([reach, reach[-1:]])
-    return build_complete(M, col, path, reach)
+    return jnp.concatenate([reach, reach[-1:]])
 
 
 @program(static_argnames=("samples",))
@@ -268,12 +275,16 @@ def sparse_pair_clearance(M, col, path, samples: int):
     radius = 0.0 if col is None else float(col.radius)
     k, i, slot = np.unravel_index(np.argmin(gaps), gaps.shape)
     j = int(np.asarray(nb.nbr)[k, i, slot])
-    # the sample index of the minimum, for the report
+    q = int(_closest_sample(M, col, path, i, j, k, samples))  # the sample index of the minimum
+    return float(gaps[k, i, slot]) + 2.0 * radius, (int(min(i, j)), int(max(i, j)), int(k), q)
+
+
+@program(static_argnames=("samples",))
+def _closest_sample(M, col, path, i, j, k, samples):
+    """Index of the sample of segment k at which agents i and j are closest."""
     P = _segment_points(M, path[i, k], path[i, k + 1], samples)
     Q = _segment_points(M, path[j, k], path[j, k + 1], samples)
-    d = np.sqrt(np.maximum(np.asarray(jax.vmap(lambda a, b: _sqdist(M, col, a, b))(P, Q)), 0.0))
-    q = int(np.argmin(d))
-    return float(gaps[k, i, slot]) + 2.0 * radius, (int(min(i, j)), int(max(i, j)), int(k), q)
+    return jnp.argmin(jax.vmap(lambda a, b: _sqdist(M, col, a, b))(P, Q))
 
 
 def closest_pair(M, col, X):

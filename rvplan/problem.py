@@ -225,7 +225,11 @@ class Problem:
 
     @property
     def times(self):
-        return jnp.linspace(0.0, 1.0, self.steps + 1, dtype=self.horizon.dtype) * self.horizon
+        if isinstance(self.horizon, jax.core.Tracer):
+            return jnp.linspace(0.0, 1.0, self.steps + 1, dtype=self.horizon.dtype) * self.horizon
+        # concrete: on the host (an op-by-op linspace would compile two small programs)
+        dtype = self.horizon.dtype
+        return jax.device_put(np.linspace(0.0, 1.0, self.steps + 1).astype(dtype) * np.asarray(self.horizon))
 
     @property
     def end_dim(self) -> int:

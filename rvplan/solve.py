@@ -282,7 +282,7 @@ def feasible_start(prob: Problem) -> tg.Iterate:
         tried = len(energies)
         if ok.any():
             best = int(np.argmin(np.where(ok, energies, np.inf)))
-            return tg.Iterate(paths[best], v_ends[best])
+            return tg.Iterate(jax.device_put(np.asarray(paths)[best]), jax.device_put(np.asarray(v_ends)[best]))
     # every agent its own best detour (the many-agent start, and a last resort for few)
     path = _agent_detours(prob, it)
     own = tg.Iterate(path, _end_velocity_guess(prob, path))
@@ -354,7 +354,7 @@ def _check_solver_args(method, tol, max_iter):
 def _outcome(prob, code, path, energy):
     """(converged, status) of a finished solve: a stopping code of success, finite values,
     and a path certified clear along its segments."""
-    finite = bool(jnp.all(jnp.isfinite(path))) and bool(jnp.isfinite(energy))
+    finite = bool(np.all(np.isfinite(np.asarray(path)))) and bool(np.isfinite(np.asarray(energy)))
     converged = (code in _CONVERGED_CODES) and finite
     if converged and not _certified(prob, path):
         return False, UNCERTIFIED
@@ -500,10 +500,14 @@ def _solve_cg(prob, it0, tol_arr, max_iter, max_step):
     capacity = None
     if _newton_cg.uses_lists(prob):
         reach = nbm.solver_reach(prob, it0.path)
-        capacity = _capacity_for(int(jnp.max(nbm.build_complete(prob.manifold, prob.collision, it0.path, reach).count)))
+        nb = nbm.build_complete(prob.manifold, prob.collision, it0.path, reach)
+        capacity = _capacity_for(int(np.max(np.asarray(nb.count))))
     dtype = prob.start.dtype
-    it, delta, k = it0, jnp.asarray(-1.0, dtype), jnp.asarray(0)
-    history = jnp.full((int(max_iter) + 1, 4), jnp.nan, dtype)
+    # host arrays put on the device (jnp constructors would each compile a small program)
+    delta = jax.device_put(np.asarray(-1.0, dtype))
+    k = jax.device_put(np.asarray(0, jax.dtypes.canonicalize_dtype(np.int64)))
+    history = jax.device_put(np.full((int(max_iter) + 1, 4), np.nan, dtype))
+    it = it0
     compile_time = solve_time = 0.0
     cg_total, grown = 0, []
     while True:
