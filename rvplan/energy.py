@@ -13,11 +13,12 @@ Notation and shapes (n agents, N steps, manifold of dimension m, points ``ps``):
 
     J_h = Σ_i [ Σ_k w_k ½‖a_{i,k}‖² + Σ_{k<N} κ/(2h) d(x_{i,k}, x_{i,k+1})² ] + Σ_k w_k V(x_{·,k}).
 
-J_h is organised as a sum of *windows*: window c (1 ≤ c ≤ N) holds the terms centred on
-node c — its acceleration term, the κ term of the segment (c − 1, c) and the potential at
-node c — and depends on nodes c − 1, c, c + 1 only (window N on x_{N−1}, x_N, v_N; window 1
-also holds a_0). The solver differentiates windows separately, which gives the Hessian's
-block-pentadiagonal structure for free.
+For its derivatives J_h is organised as a sum of *windows*: window c (1 ≤ c ≤ N) holds the
+terms centred on node c — its acceleration term, the κ term of the segment (c − 1, c) and
+the potential at node c — and depends on nodes c − 1, c, c + 1 only (window N on x_{N−1},
+x_N, v_N; window 1 also holds a_0). The banded Newton differentiates windows separately,
+which gives the Hessian's block-pentadiagonal structure for free; ``energy_of_path`` sums
+the same terms as kinetic terms per agent plus the trapezoid sum of V.
 """
 
 from __future__ import annotations
@@ -51,41 +52,47 @@ def node_potential(prob, X, pairs=None):
     return total
 
 
-def agent_window(M, h, kappa, xp, x, xn):
-    """One agent's share of window c (1 ≤ c < N): h ½‖a_c‖² + κ/(2h) d(x_{c−1}, x_c)²."""
+def _half_squares(M, x, terms):
+    """Σ ½ w ‖v‖² over the terms ((w, v), …), v ∈ T_x M."""
+    return sum(0.5 * w * M.inner(x, v, v) for w, v in terms)
+
+
+def agent_window_terms(M, h, kappa, xp, x, xn):
+    """One agent's share of window c (1 ≤ c < N) as weighted squares ((w, v), …) of tangent
+    vectors at x_c: h ½‖a_c‖² + κ/(2h) d(x_{c−1}, x_c)² (the form Gauss–Newton uses)."""
     back = M.log(x, xp)
     acc = (M.log(x, xn) + back) / h**2
     # d(x_{c−1}, x_c)² = ‖log_{x_c} x_{c−1}‖²: the log is already at hand
-    return 0.5 * h * M.inner(x, acc, acc) + kappa / (2.0 * h) * M.inner(x, back, back)
+    return (h, acc), (kappa / h, back)
+
+
+def agent_window(M, h, kappa, xp, x, xn):
+    """One agent's share of window c (1 ≤ c < N): h ½‖a_c‖² + κ/(2h) d(x_{c−1}, x_c)²."""
+    return _half_squares(M, x, agent_window_terms(M, h, kappa, xp, x, xn))
+
+
+def agent_start_terms(M, h, x0, v0, x1):
+    """One agent's w_0 ½‖a_0‖² as weighted squares of tangent vectors at x_0."""
+    return ((0.5 * h, 2.0 * (M.log(x0, x1) - h * v0) / h**2),)
 
 
 def agent_start(M, h, x0, v0, x1):
     """One agent's w_0 ½‖a_0‖² with the ghost node eliminated (depends on x_1 only)."""
-    acc = 2.0 * (M.log(x0, x1) - h * v0) / h**2
-    return 0.25 * h * M.inner(x0, acc, acc)
+    return _half_squares(M, x0, agent_start_terms(M, h, x0, v0, x1))
+
+
+def agent_end_terms(M, h, kappa, xp, x, v, with_acc: bool):
+    """One agent's share of window N as weighted squares of tangent vectors at x_N."""
+    back = M.log(x, xp)
+    terms = ((kappa / h, back),)
+    if with_acc:
+        terms = terms + ((0.5 * h, 2.0 * (back + h * v) / h**2),)
+    return terms
 
 
 def agent_end(M, h, kappa, xp, x, v, with_acc: bool):
     """One agent's share of window N: w_N ½‖a_N‖² (``with_acc``) + κ/(2h) d(x_{N−1}, x_N)²."""
-    back = M.log(x, xp)
-    total = kappa / (2.0 * h) * M.inner(x, back, back)
-    if with_acc:
-        acc = 2.0 * (back + h * v) / h**2
-        total = total + 0.25 * h * M.inner(x, acc, acc)
-    return total
-
-
-def interior_window(prob, Xp, X, Xn, pairs=None):
-    """Window c for 1 ≤ c < N: the agents' shares + h V(X_c)."""
-    M, h = prob.manifold, prob.h
-    kin = jax.vmap(lambda a, b, c: agent_window(M, h, prob.kappa, a, b, c))(Xp, X, Xn)
-    return jnp.sum(kin) + h * node_potential(prob, X, pairs)
-
-
-def start_term(prob, X1):
-    """w_0 ½‖a_0‖² of all agents."""
-    M, h = prob.manifold, prob.h
-    return jnp.sum(jax.vmap(lambda x0, v0, x1: agent_start(M, h, x0, v0, x1))(prob.start, prob.start_velocity, X1))
+    return _half_squares(M, x, agent_end_terms(M, h, kappa, xp, x, v, with_acc))
 
 
 def end_window(prob, Xp, X, V, pairs=None):
@@ -95,9 +102,21 @@ def end_window(prob, Xp, X, V, pairs=None):
     return jnp.sum(kin) + 0.5 * h * node_potential(prob, X, pairs)
 
 
-def constant_term(prob, pairs=None):
-    """w_0 V(X_0): fixed by the data."""
-    return 0.5 * prob.h * node_potential(prob, prob.start, pairs)
+def has_potential(prob) -> bool:
+    """Whether V is not identically zero (obstacles, a collision between agents, a user V)."""
+    return bool(prob.obstacles) or prob.potential is not None or (prob.collision is not None and prob.n_agents > 1)
+
+
+def kinetic(prob, path, v_end):
+    """Σ_i of every agent's kinetic terms: windows 1 … N − 1, a_0 and window N's."""
+    M, h, N, kappa = prob.manifold, prob.h, prob.steps, prob.kappa
+
+    def agent(x0, v0, p, v):
+        windows = jax.vmap(lambda a, b, c: agent_window(M, h, kappa, a, b, c))(p[: N - 1], p[1:N], p[2:])
+        ends = agent_start(M, h, x0, v0, p[1]) + agent_end(M, h, kappa, p[N - 1], p[N], v, prob.case != 4)
+        return jnp.sum(windows) + ends
+
+    return jnp.sum(jax.vmap(agent)(prob.start, prob.start_velocity, path, v_end))
 
 
 def energy_of_path(prob, path, v_end, nb=None):
@@ -105,26 +124,22 @@ def energy_of_path(prob, path, v_end, nb=None):
 
     ``nb``: None (every agent pair at every node) or ``rvplan.neighbors.Neighbors`` of this
     path holding every pair within the collision's cutoff.
+
+    The kinetic terms and the trapezoid sum of V over the nodes are each one vmapped
+    expression (V at the fixed start X_0 included, from ``prob.start``), so that every
+    program holding J_h or its derivatives holds V's code once.
     """
-    nodes = jnp.moveaxis(path, 1, 0)  # (N + 1, n, *ps)
-    N = prob.steps
+    J = kinetic(prob, path, v_end)
+    if not has_potential(prob):
+        return J
+    N, h = prob.steps, prob.h
+    nodes = jnp.concatenate([prob.start[None], jnp.moveaxis(path, 1, 0)[1:]])  # (N + 1, n, *ps)
+    w = jnp.concatenate([jnp.full(1, 0.5), jnp.ones(N - 1), jnp.full(1, 0.5)]).astype(path.dtype) * h
     if nb is None:
-        inner = jax.vmap(lambda a, b, c: interior_window(prob, a, b, c))(nodes[: N - 1], nodes[1:N], nodes[2:])
-        return (
-            constant_term(prob)
-            + start_term(prob, nodes[1])
-            + jnp.sum(inner)
-            + end_window(prob, nodes[N - 1], nodes[N], v_end)
-        )
-    inner = jax.vmap(lambda a, b, c, q, w: interior_window(prob, a, b, c, (q, w)))(
-        nodes[: N - 1], nodes[1:N], nodes[2:], nb.nbr[1:N], nb.valid[1:N]
-    )
-    return (
-        constant_term(prob, (nb.nbr[0], nb.valid[0]))
-        + start_term(prob, nodes[1])
-        + jnp.sum(inner)
-        + end_window(prob, nodes[N - 1], nodes[N], v_end, (nb.nbr[N], nb.valid[N]))
-    )
+        V = jax.vmap(lambda X: node_potential(prob, X))(nodes)
+    else:
+        V = jax.vmap(lambda X, q, v: node_potential(prob, X, (q, v)))(nodes, nb.nbr, nb.valid)
+    return J + jnp.sum(w * V)
 
 
 def energy(prob, path, end_velocity=None):

@@ -195,12 +195,15 @@ class Collision:
         ok = s > 0
         return jnp.where(ok, self.sigma / jnp.where(ok, s, 1.0) ** self.power, jnp.inf)
 
-    def value(self, M, x, y):
-        s = self.gap(M, x, y)
+    def of_gap(self, s):
+        """V as a function of the gap s = d_ij² − (2d)² (convex and decreasing for s > 0)."""
         if self.cutoff is None:
             return self._profile(s)
         s0 = jnp.asarray(self.cutoff, dtype=s.dtype) ** 2 - (2.0 * self.radius) ** 2
         return jnp.where(s > 0, c2_cutoff(self._profile, s, s0), jnp.inf)
+
+    def value(self, M, x, y):
+        return self.of_gap(self.gap(M, x, y))
 
 
 Collision = _pytree(Collision, ["sigma", "radius"], ["power", "cutoff"])

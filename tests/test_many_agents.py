@@ -141,7 +141,8 @@ def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):
 
     solve_mod = importlib.import_module("rvplan.solve")
 
-    prob = _cg_ring()
+    # a reach of 1.1 lists two partners for some agent at the start: one slot overflows at once
+    prob = _cg_ring().replace(collision=rv.Collision(sigma=0.01, cutoff=1.1))
     ref = rv.solve(prob, method="newton-cg")
     calls = []
     real = solve_mod._capacity_for

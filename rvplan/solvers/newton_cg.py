@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import neighbors as nbm
-from ..energy import agent_end, agent_start, energy_of_path
+from ..energy import agent_end_terms, agent_start_terms, agent_window_terms, energy_of_path
 from ..potentials import obstacles_value
 from ..verify import SEGMENT_SAMPLES, obstacles_clear
 from . import tangent as tg
@@ -77,8 +77,9 @@ def trial_energy(prob, it: tg.Iterate, nb):
 # -- the per-agent preconditioner ---------------------------------------------------------
 
 
-def _agent_end_z(prob, z, xp, xN, v, Bp, Bs, S):
-    """One agent's share of window N in the coordinates z (3, m) of x_{N−1}, x_N, v_N."""
+def _agent_end_terms_z(prob, z, xp, xN, v, Bp, Bs, S):
+    """One agent's share of window N as weighted squares (``energy.agent_end_terms``) in the
+    coordinates z (3, m) of x_{N−1}, x_N, v_N."""
     M, ms = prob.manifold, Bs.shape[0]
     Xp = M.retraction(xp, jnp.tensordot(z[0], Bp, axes=1))
     if prob.case in (3, 4):
@@ -91,11 +92,39 @@ def _agent_end_z(prob, z, xp, xN, v, Bp, Bs, S):
         V = v
     else:
         V = jnp.zeros_like(v)
-    return agent_end(M, prob.h, prob.kappa, Xp, XN, V, prob.case != 4)
+    return agent_end_terms(M, prob.h, prob.kappa, Xp, XN, V, prob.case != 4)
+
+
+def gauss_newton(M, x, B, terms_of_z, z):
+    """Gauss–Newton Hessian Σ w Jᵀ J at z of Σ ½ w ‖v(z)‖², v ∈ T_x M (``terms_of_z`` gives
+    the terms ((w, v), …)); J: the Jacobian of v's coordinates in the orthonormal basis B
+    of T_x M. Positive semidefinite, shaped (*z.shape, *z.shape), forward mode only."""
+
+    def vectors(zz):
+        terms = terms_of_z(zz)
+        return tuple(v for _, v in terms), tuple(w for w, _ in terms)
+
+    jacs, weights = jax.jacfwd(vectors, has_aux=True)(z)
+    q, nz = z.size, z.ndim
+    H = jnp.zeros((q, q), z.dtype)
+    for w, J in zip(weights, jacs):
+        cols = jnp.moveaxis(J.reshape(J.shape[: J.ndim - nz] + (q,)), -1, 0)  # (q, *ps)
+        C = jax.vmap(lambda b: jax.vmap(lambda u: M.inner(x, b, u))(cols))(B)  # (m, q) coordinates
+        H = H + w * (C.T @ C)
+    return H.reshape(z.shape + z.shape)
 
 
 def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
-    """Each agent's own block-pentadiagonal Hessian: (diag, sub1, sub2), each (n, K, m, m)."""
+    """Each agent's own block-pentadiagonal Hessian: (diag, sub1, sub2), each (n, K, m, m).
+
+    The kinetic terms (accelerations, velocity term, start and end) enter by their
+    Gauss–Newton blocks: the part they drop, Σ w ⟨v, ∇²v⟩, is O(h²) relative to the kept
+    one (the residuals are accelerations of size O(1), their derivatives O(1/h²)), and a
+    forward-mode Jacobian is a much smaller program than a second derivative. The agent's
+    own blocks of its pair terms V = G(s_ij) enter by their Gauss–Newton part G''(s) ∇s ∇sᵀ
+    (first derivatives of the gap only). Obstacles enter by their exact Hessians, where
+    indefiniteness can come from (``factor_agents`` shifts it away).
+    """
     M, h = prob.manifold, prob.h
     n, N, m = prob.n_agents, prob.steps, M.dim
     dtype = it.path.dtype
@@ -104,7 +133,11 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
 
     def agent(xs_a, bs_a, end_set, b_end):
         def one(x, B, fr_, on):
-            return hess(lambda z: tg._agent_window_z(prob, z, x, B, fr_, on, end_set, b_end))(jnp.zeros((3, m), dtype))
+            def terms(z):
+                X = tg.agent_window_points(prob, z, x, B, fr_, on, end_set, b_end)
+                return agent_window_terms(M, h, prob.kappa, *X)
+
+            return gauss_newton(M, x[1], B[1], terms, jnp.zeros((3, m), dtype))
 
         return jax.vmap(one)(xs_a, bs_a, free, on_set)
 
@@ -128,13 +161,19 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
         col = prob.collision
 
         def pair(x, y, Bx, By):
-            def f(z):
+            # V = G(s), s the pair's gap: its Gauss–Newton blocks G''(s) ∇s ∇sᵀ (G'' ≥ 0: the
+            # profile is convex in s, its C² cut-off too); the dropped G'(s) ∇²s is small
+            # near contact, where the barrier's stiffness is, and negative curvature elsewhere
+            def gap(z):
                 a = M.retraction(x, jnp.tensordot(z[0], Bx, axes=1))
                 b = M.retraction(y, jnp.tensordot(z[1], By, axes=1))
-                return h * col.value(M, a, b)
+                return col.gap(M, a, b)
 
-            H = hess(f)(jnp.zeros((2, m), dtype))
-            return H[0, :, 0, :], H[1, :, 1, :]
+            s, g = jax.value_and_grad(gap)(jnp.zeros((2, m), dtype))
+            apart = s > 0
+            G2 = jax.grad(jax.grad(col.of_gap))(jnp.where(apart, s, 1.0))
+            G2 = jnp.where(apart & jnp.isfinite(G2), h * G2, 0.0)
+            return G2 * jnp.outer(g[0], g[0]), G2 * jnp.outer(g[1], g[1])
 
         def node_pairs(X, B, nbr, valid):
             Hi, Hj = jax.vmap(lambda x, bx, ys, bys: jax.vmap(lambda y, by: pair(x, y, bx, by))(ys, bys))(
@@ -148,26 +187,31 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
     H_w[1, 1] = H_w[1, 1] + jnp.moveaxis(pot, 0, 1)
 
     # the start term a_0 (node 1 only)
-    def start(x0, v0, x1, B1):
-        return hess(lambda z: agent_start(M, h, x0, v0, M.retraction(x1, jnp.tensordot(z, B1, axes=1))))(
-            jnp.zeros(m, dtype)
-        )
+    def start(x0, B0, v0, x1, B1):
+        def terms(z):
+            return agent_start_terms(M, h, x0, v0, M.retraction(x1, jnp.tensordot(z, B1, axes=1)))
 
-    H_s = jax.vmap(start)(prob.start, prob.start_velocity, nodes[1], fr.nodes[1])
+        return gauss_newton(M, x0, B0, terms, jnp.zeros(m, dtype))
+
+    H_s = jax.vmap(start)(prob.start, fr.nodes[0], prob.start_velocity, nodes[1], fr.nodes[1])
     H_w[1, 1] = H_w[1, 1].at[:, 0].add(H_s)
 
-    # window N, each agent's share
+    # window N, each agent's share (its terms are tangent vectors at the moving end node; their
+    # coordinates are taken in the basis at the current end node)
     if prob.case == 2:
         S_all, Bs = None, jnp.zeros((n, 0, *M.point_shape), dtype)
     else:
         S_all, Bs = prob.end_set, fr.end
 
-    def end(xp, xN, v, Bp, bs_, S):
-        return hess(lambda z: _agent_end_z(prob, z, xp, xN, v, Bp, bs_, S))(jnp.zeros((3, m), dtype))
+    def end(xp, xN, v, Bp, BN, bs_, S):
+        def terms(z):
+            return _agent_end_terms_z(prob, z, xp, xN, v, Bp, bs_, S)
+
+        return gauss_newton(M, xN, BN, terms, jnp.zeros((3, m), dtype))
 
     in_S = None if S_all is None else 0
-    H_e = jax.vmap(end, in_axes=(0, 0, 0, 0, 0, in_S))(
-        nodes[N - 1], nodes[N], it.v_end, fr.nodes[N - 1], Bs, S_all
+    H_e = jax.vmap(end, in_axes=(0, 0, 0, 0, 0, 0, in_S))(
+        nodes[N - 1], nodes[N], it.v_end, fr.nodes[N - 1], fr.nodes[N], Bs, S_all
     )  # (n, 3, m, 3, m)
     H_all = {ij: jnp.concatenate([H, H_e[:, None, ij[0], :, ij[1], :]], axis=1) for ij, H in H_w.items()}
 

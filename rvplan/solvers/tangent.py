@@ -22,7 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..energy import agent_start, agent_window, end_window, energy_of_path, node_potential
+from ..energy import agent_start, agent_window, end_window, energy_of_path, has_potential, node_potential
 from ..verify import segments_clear  # noqa: F401  (re-exported for the solvers)
 
 
@@ -108,15 +108,21 @@ def _window_data(prob, it: Iterate, fr: Frame):
     return xs, bs, free, on_set
 
 
-def _agent_window_z(prob, z, xs, bs, free, on_set, end_set, b_end):
-    """One agent's share of window c in its tangent coordinates z (3, m)."""
+def agent_window_points(prob, z, xs, bs, free, on_set, end_set, b_end):
+    """One agent's nodes x_{c−1}, x_c, x_{c+1} of window c at its tangent coordinates z (3, m)."""
     M = prob.manifold
     X = [M.retraction(xs[i], jnp.tensordot(free[i] * z[i], bs[i], axes=1)) for i in range(3)]
     if prob.case in (3, 4):
         ms = b_end.shape[0]
         on = end_set.project(M, M.exp(xs[2], jnp.tensordot(z[2, :ms], b_end, axes=1)))
         X[2] = jnp.where(on_set, on, X[2])
-    return agent_window(M, prob.h, prob.kappa, *X)
+    return X
+
+
+def _agent_window_z(prob, z, xs, bs, free, on_set, end_set, b_end):
+    """One agent's share of window c in its tangent coordinates z (3, m)."""
+    X = agent_window_points(prob, z, xs, bs, free, on_set, end_set, b_end)
+    return agent_window(prob.manifold, prob.h, prob.kappa, *X)
 
 
 def _start_z(prob, z, x1, B1):
@@ -148,10 +154,6 @@ def _grad_and_hessian(f, z, *args):
 
     H, gz = jax.jacfwd(g, has_aux=True)(z)
     return gz, H
-
-
-def _has_potential(prob):
-    return bool(prob.obstacles) or prob.potential is not None or (prob.collision is not None and prob.n_agents > 1)
 
 
 def _place(blocks, before, after):
@@ -194,7 +196,7 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame):
     g_w = jnp.moveaxis(g_a, 0, 2).reshape(N - 1, 3, b)
     H_w = {(i, j): blockdiag(i, j) for (i, j) in ((0, 0), (1, 1), (2, 2), (1, 0), (2, 1), (2, 0))}
     nodes = jnp.moveaxis(it.path, 1, 0)
-    if _has_potential(prob):
+    if has_potential(prob):
         g_p, H_p = jax.vmap(
             lambda x, B: _grad_and_hessian(lambda z: _node_potential_z(prob, z, x, B), jnp.zeros((n, m), dtype))
         )(nodes[1:N], fr.nodes[1:N])
