@@ -243,48 +243,48 @@ def _node_min(M, col, path):
     return jax.lax.map(node, jnp.moveaxis(path, 1, 0))
 
 
-def certificate_lists(M, col, path) -> Neighbors:
-    """Lists that contain every pair which can attain a segment's smallest pair distance.
+def certificate_reach(M, col, path):
+    """Per-node reach (K,) of lists that contain every pair which can attain a segment's
+    smallest pair distance.
 
     For segment k, with D_k the smallest node distance at its two ends and δ its longest
     agent segment, a pair with d_ij(t_k) > D_k + 2δ stays farther than D_k along the whole
     segment; listing the pairs within D_k + 2δ (+ a margin for the matrix distances' rounding)
     makes the listed minimum the exact minimum over all pairs.
     """
-    return build_complete(M, col, path, _certificate_reach(M, col, path))
-
-
-@program
-def _certificate_reach(M, col, path):
-    """Reach per node of ``certificate_lists``: (K,)."""
     D = _node_min(M, col, path)
     seg = jnp.max(segment_lengths(M, col, path), axis=0)  # (N,)
     reach = jnp.minimum(D[:-1], D[1:]) + 2.0 * seg + 1e-6
     return jnp.concatenate([reach, reach[-1:]])
 
 
-@program(static_argnames=("samples",))
-def _sparse_gaps(M, col, path, nb, samples):
-    return pair_segment_gaps(M, col, path, nb, samples)
-
-
-def sparse_pair_clearance(M, col, path, samples: int):
-    """(d_min, (i, j, k, s_index)) over dense points of all segments, via certificate lists."""
-    nb = certificate_lists(M, col, path)
-    gaps = np.asarray(_sparse_gaps(M, col, path, nb, samples))  # (N, n, capacity): d − 2d
-    radius = 0.0 if col is None else float(col.radius)
-    k, i, slot = np.unravel_index(np.argmin(gaps), gaps.shape)
-    j = int(np.asarray(nb.nbr)[k, i, slot])
-    q = int(_closest_sample(M, col, path, i, j, k, samples))  # the sample index of the minimum
-    return float(gaps[k, i, slot]) + 2.0 * radius, (int(min(i, j)), int(max(i, j)), int(k), q)
-
-
-@program(static_argnames=("samples",))
-def _closest_sample(M, col, path, i, j, k, samples):
-    """Index of the sample of segment k at which agents i and j are closest."""
+@program(static_argnames=("capacity", "samples"))
+def _sparse_clearance(M, col, path, capacity, samples):
+    """The certificate's pair part in one program: the lists' largest count, the smallest
+    gap d − 2d over ``samples`` points of every segment, and where it is (i, j, k, sample)."""
+    nb = build(M, col, path, certificate_reach(M, col, path), capacity)
+    gaps = pair_segment_gaps(M, col, path, nb, samples)  # (N, n, capacity)
+    k, i, slot = jnp.unravel_index(jnp.argmin(gaps), gaps.shape)
+    j = nb.nbr[k, i, slot]
     P = _segment_points(M, path[i, k], path[i, k + 1], samples)
     Q = _segment_points(M, path[j, k], path[j, k + 1], samples)
-    return jnp.argmin(jax.vmap(lambda a, b: _sqdist(M, col, a, b))(P, Q))
+    q = jnp.argmin(jax.vmap(lambda a, b: _sqdist(M, col, a, b))(P, Q))
+    return jnp.max(nb.count), gaps[k, i, slot], jnp.stack([i, j, k, q])
+
+
+def sparse_pair_clearance(M, col, path, samples: int, capacity: int = 16):
+    """(d_min, (i, j, k, s_index)) over dense points of all segments, via lists of the pairs
+    that can attain the minimum (``certificate_reach``; the capacity grows until none
+    overflows)."""
+    while True:
+        worst, gap, where = _sparse_clearance(M, col, path, capacity, samples)
+        worst = int(worst)
+        if worst <= capacity:
+            break
+        capacity = int(2 ** np.ceil(np.log2(worst)))
+    i, j, k, q = (int(v) for v in np.asarray(where))
+    radius = 0.0 if col is None else float(col.radius)
+    return float(gap) + 2.0 * radius, (min(i, j), max(i, j), k, q)
 
 
 def closest_pair(M, col, X):
@@ -310,7 +310,7 @@ __all__ = [
     "Neighbors",
     "build",
     "build_complete",
-    "certificate_lists",
+    "certificate_reach",
     "closest_pair",
     "pair_potential",
     "pair_sqdist_matrix",

@@ -60,8 +60,12 @@ class _Obstacle:
     influence distance from the obstacle (``c2_cutoff``); each shape says in which units.
     """
 
+    def of_clearance(self, b):
+        """V as a function of the clearance b (convex and decreasing for b > 0)."""
+        return _cut_barrier(lambda c: barrier_potential(self.tau, c), b, self.cutoff_level())
+
     def value(self, M, x):
-        return _cut_barrier(lambda b: barrier_potential(self.tau, b), self.clearance(M, x), self.cutoff_level())
+        return self.of_clearance(self.clearance(M, x))
 
     def cutoff_level(self):
         return self.cutoff
@@ -154,9 +158,7 @@ class Cap(_Obstacle):
     def segment_length(M, x, y):
         return M.dist(x, y)
 
-    def value(self, M, x):
-        gap = self.clearance(M, x)
-
+    def of_clearance(self, gap):
         def paper(g):
             return barrier_potential(self.tau, jnp.where(g > 0, g, 0.0) ** 2)
 
@@ -209,7 +211,7 @@ class Collision:
 Collision = _pytree(Collision, ["sigma", "radius"], ["power", "cutoff"])
 
 
-def _groups(obstacles):
+def obstacle_groups(obstacles):
     """Obstacles of one kind (same type and static fields) stacked leaf by leaf, so that each
     kind is evaluated by one vmapped expression however many obstacles it has (smaller
     programs, faster compiles)."""
@@ -222,7 +224,7 @@ def _groups(obstacles):
 def obstacles_value(M, obstacles, x):
     """Σ over obstacles of their potential at x (+∞ inside any)."""
     total = jnp.zeros((), x.dtype)
-    for g in _groups(obstacles):
+    for g in obstacle_groups(obstacles):
         total = total + jnp.sum(jax.vmap(lambda ob: ob.value(M, x))(g))
     return total
 
@@ -238,7 +240,7 @@ def obstacles_segment_bound(M, obstacles, path):
     if not all(hasattr(ob, "lipschitz_gap") for ob in obstacles):
         return None
     best = jnp.full(path.shape[:1] + (path.shape[1] - 1,), jnp.inf, path.dtype)
-    for g in _groups(obstacles):
+    for g in obstacle_groups(obstacles):
         gaps = jax.vmap(lambda ob: jax.vmap(jax.vmap(lambda x: ob.lipschitz_gap(M, x)))(path))(g)  # (o, n, N + 1)
         length = type(g).segment_length  # one per kind: it depends on the space only
         lengths = jax.vmap(jax.vmap(lambda x, y: length(M, x, y)))(path[:, :-1], path[:, 1:])
@@ -250,7 +252,7 @@ def obstacles_segment_bound(M, obstacles, path):
 def obstacles_clearance(M, obstacles, x):
     """The smallest clearance of x over the obstacles (+∞ without any)."""
     best = jnp.asarray(jnp.inf, x.dtype)
-    for g in _groups(obstacles):
+    for g in obstacle_groups(obstacles):
         best = jnp.minimum(best, jnp.min(jax.vmap(lambda ob: ob.clearance(M, x))(g)))
     return best
 

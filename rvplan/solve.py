@@ -169,9 +169,20 @@ def _feasible_listed(prob, path, v_end, nb):
 
 
 def _is_feasible(prob, path, v_end) -> bool:
-    """Finite J_h at the nodes and clear along dense points of every segment (many agents:
-    through neighbour lists, so memory stays linear in the number of agents)."""
+    """Finite J_h at the nodes and clear along dense points of every segment.
+
+    Many agents: the certificate itself (``rv.clearance``, through neighbour lists, so memory
+    stays linear in the number of agents), whose programs the solution's certificate reuses.
+    Clear at the nodes means finite obstacle and collision barriers; only a user potential
+    needs J_h evaluated.
+    """
     if _pairs_listed(prob):
+        from .verify import clearance
+
+        if not clearance(prob, path).feasible:
+            return False
+        if prob.potential is None:
+            return True
         from . import neighbors as nbm
 
         nb = nbm.build_complete(prob.manifold, prob.collision, path, nbm.solver_reach(prob, path))

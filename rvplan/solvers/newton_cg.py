@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from .. import neighbors as nbm
 from ..energy import agent_end_terms, agent_start_terms, agent_window_terms, energy_of_path
-from ..potentials import obstacles_value
+from ..potentials import obstacle_groups
 from ..verify import SEGMENT_SAMPLES, obstacles_clear
 from . import tangent as tg
 from .linalg import banded_factor, banded_factor_solve
@@ -114,22 +114,34 @@ def gauss_newton(M, x, B, terms_of_z, z):
     return H.reshape(z.shape + z.shape)
 
 
+def barrier_gauss_newton(potential_of_gap, gap_of_z, z):
+    """(G''(s), ∇s) at z for a barrier V = G(s(z)): its Gauss–Newton part is G'' ∇s ∇sᵀ.
+
+    G'' ≥ 0 for rvplan's barriers (convex in the gap, their C² cut-offs too); the dropped
+    G'(s) ∇²s is small near contact, where the barrier's stiffness is. Zero where s ≤ 0.
+    """
+    s, g = jax.value_and_grad(gap_of_z)(z)
+    apart = s > 0
+    G2 = jax.grad(jax.grad(potential_of_gap))(jnp.where(apart, s, 1.0))
+    return jnp.where(apart & jnp.isfinite(G2), G2, 0.0), g
+
+
 def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
     """Each agent's own block-pentadiagonal Hessian: (diag, sub1, sub2), each (n, K, m, m).
 
     The kinetic terms (accelerations, velocity term, start and end) enter by their
     Gauss–Newton blocks: the part they drop, Σ w ⟨v, ∇²v⟩, is O(h²) relative to the kept
     one (the residuals are accelerations of size O(1), their derivatives O(1/h²)), and a
-    forward-mode Jacobian is a much smaller program than a second derivative. The agent's
-    own blocks of its pair terms V = G(s_ij) enter by their Gauss–Newton part G''(s) ∇s ∇sᵀ
-    (first derivatives of the gap only). Obstacles enter by their exact Hessians, where
-    indefiniteness can come from (``factor_agents`` shifts it away).
+    forward-mode Jacobian is a much smaller program than a second derivative. Obstacles and
+    the agent's own blocks of its pair terms, barriers V = G(s) of a gap s, enter by their
+    Gauss–Newton parts G''(s) ∇s ∇sᵀ (``barrier_gauss_newton``: first derivatives of the
+    gap only). Every block is positive semidefinite; ``factor_agents`` still shifts a band
+    that is numerically singular.
     """
     M, h = prob.manifold, prob.h
     n, N, m = prob.n_agents, prob.steps, M.dim
     dtype = it.path.dtype
     xs, bs, free, on_set = tg._window_data(prob, it, fr)
-    hess = jax.hessian
 
     def agent(xs_a, bs_a, end_set, b_end):
         def one(x, B, fr_, on):
@@ -150,30 +162,29 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
     if prob.obstacles:
 
         def obs(x, B):
-            def f(z):
-                y = M.retraction(x, jnp.tensordot(z, B, axes=1))
-                return h * obstacles_value(M, prob.obstacles, y)
+            H = jnp.zeros((m, m), dtype)
+            for group in obstacle_groups(prob.obstacles):
 
-            return hess(f)(jnp.zeros(m, dtype))
+                def one(ob):
+                    c = lambda z: ob.clearance(M, M.retraction(x, jnp.tensordot(z, B, axes=1)))  # noqa: E731
+                    G2, g = barrier_gauss_newton(ob.of_clearance, c, jnp.zeros(m, dtype))
+                    return G2 * jnp.outer(g, g)
+
+                H = H + h * jnp.sum(jax.vmap(one)(group), axis=0)
+            return H
 
         pot = pot + jax.vmap(jax.vmap(obs))(nodes[1:N], fr.nodes[1:N])
     if nb is not None:
         col = prob.collision
 
         def pair(x, y, Bx, By):
-            # V = G(s), s the pair's gap: its Gauss–Newton blocks G''(s) ∇s ∇sᵀ (G'' ≥ 0: the
-            # profile is convex in s, its C² cut-off too); the dropped G'(s) ∇²s is small
-            # near contact, where the barrier's stiffness is, and negative curvature elsewhere
             def gap(z):
                 a = M.retraction(x, jnp.tensordot(z[0], Bx, axes=1))
                 b = M.retraction(y, jnp.tensordot(z[1], By, axes=1))
                 return col.gap(M, a, b)
 
-            s, g = jax.value_and_grad(gap)(jnp.zeros((2, m), dtype))
-            apart = s > 0
-            G2 = jax.grad(jax.grad(col.of_gap))(jnp.where(apart, s, 1.0))
-            G2 = jnp.where(apart & jnp.isfinite(G2), h * G2, 0.0)
-            return G2 * jnp.outer(g[0], g[0]), G2 * jnp.outer(g[1], g[1])
+            G2, g = barrier_gauss_newton(col.of_gap, gap, jnp.zeros((2, m), dtype))
+            return h * G2 * jnp.outer(g[0], g[0]), h * G2 * jnp.outer(g[1], g[1])
 
         def node_pairs(X, B, nbr, valid):
             Hi, Hj = jax.vmap(lambda x, bx, ys, bys: jax.vmap(lambda y, by: pair(x, y, bx, by))(ys, bys))(
