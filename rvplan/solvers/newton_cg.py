@@ -8,12 +8,13 @@ inexactly by conjugate gradients (Steihaug–Toint) inside a trust region:
   once per iteration, then one linear pass per CG step. The collision term is summed over
   neighbour lists (``rvplan.neighbors``; exact when the collision has a cutoff, since pairs
   beyond it contribute nothing), so a product costs O(N n · capacity).
-* The preconditioner is block-diagonal over agents: each agent's own block-banded Hessian
-  (its acceleration and velocity windows, the start and end terms, its obstacles, and the
-  diagonal blocks of its pair terms at the interior nodes), factored by the banded Cholesky
-  of ``linalg`` (vmapped over agents, an m-sized band), shifted by a multiple of its mean
-  diagonal where it is not positive definite. It removes the O(N⁴) conditioning of J_h,
-  leaving CG to resolve the coupling between agents.
+* The preconditioner is block-diagonal over agents: each agent's own block-banded
+  Gauss–Newton Hessian (its acceleration and velocity windows, the start and end terms as
+  weighted squares; its obstacles and the diagonal blocks of its pair terms as G'' ∇s ∇sᵀ of
+  their barriers G(s); ``agent_bands``), factored by the banded Cholesky of ``linalg``
+  (vmapped over agents, an m-sized band), shifted by a multiple of its mean diagonal where it
+  is numerically singular. It removes the O(N⁴) conditioning of J_h, leaving CG to resolve
+  the coupling between agents; the Hessian-vector products themselves are exact.
 * Steihaug's truncated PCG measures the trust region in the preconditioner's norm, stops at
   negative curvature or on the boundary, and otherwise at the forcing tolerance
   η = min(0.1, √(‖g‖ / ‖g₀‖)) (superlinear). The radius follows the ratio ρ of actual to
