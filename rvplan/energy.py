@@ -107,16 +107,24 @@ def has_potential(prob) -> bool:
     return bool(prob.obstacles) or prob.potential is not None or (prob.collision is not None and prob.n_agents > 1)
 
 
-def kinetic(prob, path, v_end):
-    """Σ_i of every agent's kinetic terms: windows 1 … N − 1, a_0 and window N's."""
+def trapezoid_weights(prob, dtype):
+    """w_0 = w_N = h / 2, w_k = h: (N + 1,)."""
+    N = prob.steps
+    return jnp.concatenate([jnp.full(1, 0.5), jnp.ones(N - 1), jnp.full(1, 0.5)]).astype(dtype) * prob.h
+
+
+def agent_kinetic(prob, x0, v0, p, v):
+    """One agent's kinetic terms (its nodes p (N + 1, *ps), start x0, v0, end velocity v):
+    windows 1 … N − 1, a_0 and window N's."""
     M, h, N, kappa = prob.manifold, prob.h, prob.steps, prob.kappa
+    windows = jax.vmap(lambda a, b, c: agent_window(M, h, kappa, a, b, c))(p[: N - 1], p[1:N], p[2:])
+    ends = agent_start(M, h, x0, v0, p[1]) + agent_end(M, h, kappa, p[N - 1], p[N], v, prob.case != 4)
+    return jnp.sum(windows) + ends
 
-    def agent(x0, v0, p, v):
-        windows = jax.vmap(lambda a, b, c: agent_window(M, h, kappa, a, b, c))(p[: N - 1], p[1:N], p[2:])
-        ends = agent_start(M, h, x0, v0, p[1]) + agent_end(M, h, kappa, p[N - 1], p[N], v, prob.case != 4)
-        return jnp.sum(windows) + ends
 
-    return jnp.sum(jax.vmap(agent)(prob.start, prob.start_velocity, path, v_end))
+def kinetic(prob, path, v_end):
+    """Σ_i of every agent's kinetic terms (``agent_kinetic``)."""
+    return jnp.sum(jax.vmap(lambda *a: agent_kinetic(prob, *a))(prob.start, prob.start_velocity, path, v_end))
 
 
 def energy_of_path(prob, path, v_end, nb=None):
@@ -132,9 +140,8 @@ def energy_of_path(prob, path, v_end, nb=None):
     J = kinetic(prob, path, v_end)
     if not has_potential(prob):
         return J
-    N, h = prob.steps, prob.h
     nodes = jnp.concatenate([prob.start[None], jnp.moveaxis(path, 1, 0)[1:]])  # (N + 1, n, *ps)
-    w = jnp.concatenate([jnp.full(1, 0.5), jnp.ones(N - 1), jnp.full(1, 0.5)]).astype(path.dtype) * h
+    w = trapezoid_weights(prob, path.dtype)
     if nb is None:
         V = jax.vmap(lambda X: node_potential(prob, X))(nodes)
     else:

@@ -216,14 +216,30 @@ def _build_jit(M, col, path, reach, capacity):
     return build(M, col, path, reach, capacity)
 
 
-def build_complete(M, col, path, reach, capacity: int = 16) -> Neighbors:
-    """``build`` with the capacity grown (doubling) until no agent overflows (concrete use)."""
+def _until_complete(run, capacity: int):
+    """``run(capacity)`` → (result, largest partner count), run again with the capacity grown
+    to the next power of two until nothing overflows (concrete use). Returns the result."""
     while True:
-        nb = _build_jit(M, col, path, reach, capacity)
-        worst = int(np.max(np.asarray(nb.count)))
+        out, worst = run(capacity)
+        worst = int(worst)
         if worst <= capacity:
-            return nb
+            return out
         capacity = int(2 ** np.ceil(np.log2(worst)))
+
+
+def build_complete(M, col, path, reach, capacity: int = 16) -> Neighbors:
+    """``build`` with the capacity grown until no agent overflows (concrete use)."""
+
+    def run(cap):
+        nb = _build_jit(M, col, path, reach, cap)
+        return nb, np.max(np.asarray(nb.count))
+
+    return _until_complete(run, capacity)
+
+
+def solver_lists(prob, path) -> Neighbors:
+    """The solvers' lists (``solver_reach``) of a concrete path, complete."""
+    return build_complete(prob.manifold, prob.collision, path, solver_reach(prob, path))
 
 
 @program
@@ -276,12 +292,12 @@ def sparse_pair_clearance(M, col, path, samples: int, capacity: int = 16):
     """(d_min, (i, j, k, s_index)) over dense points of all segments, via lists of the pairs
     that can attain the minimum (``certificate_reach``; the capacity grows until none
     overflows)."""
-    while True:
-        worst, gap, where = _sparse_clearance(M, col, path, capacity, samples)
-        worst = int(worst)
-        if worst <= capacity:
-            break
-        capacity = int(2 ** np.ceil(np.log2(worst)))
+
+    def run(cap):
+        worst, gap, where = _sparse_clearance(M, col, path, cap, samples)
+        return (gap, where), worst
+
+    gap, where = _until_complete(run, capacity)
     i, j, k, q = (int(v) for v in np.asarray(where))
     radius = 0.0 if col is None else float(col.radius)
     return float(gap) + 2.0 * radius, (min(i, j), max(i, j), k, q)
@@ -315,6 +331,7 @@ __all__ = [
     "pair_potential",
     "pair_sqdist_matrix",
     "segments_clear",
+    "solver_lists",
     "solver_reach",
     "sparse_pair_clearance",
 ]

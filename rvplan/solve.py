@@ -11,7 +11,7 @@ import numpy as np
 
 from . import _programs
 from ._programs import program
-from .energy import energy_of_path
+from .energy import agent_kinetic, energy_of_path, trapezoid_weights
 from .manifolds import SE2, Euclidean
 from .problem import Problem, _is_concrete
 from .solvers import lbfgs as _lbfgs
@@ -185,8 +185,7 @@ def _is_feasible(prob, path, v_end) -> bool:
             return True
         from . import neighbors as nbm
 
-        nb = nbm.build_complete(prob.manifold, prob.collision, path, nbm.solver_reach(prob, path))
-        return bool(_feasible_listed(prob, path, v_end, nb))
+        return bool(_feasible_listed(prob, path, v_end, nbm.solver_lists(prob, path)))
     return bool(_feasible(prob, path, v_end))
 
 
@@ -214,22 +213,18 @@ def _agent_detours(prob, it):
     are not looked at: the combination is checked as a whole afterwards. Linear in the
     number of agents, so it serves fleets where one side pattern for all cannot.
     """
-    from .energy import agent_end, agent_start, agent_window
     from .potentials import obstacles_value
     from .verify import SEGMENT_SAMPLES, _dense, _obstacle_clearance
 
-    M, N, h = prob.manifold, prob.steps, prob.h
+    M = prob.manifold
     normals = _normals(prob, it.path)
     bump, scale = _bump_scale(prob, it)
     amps = jnp.asarray((0.0,) + _AMPLITUDES, it.path.dtype)
     w = jnp.concatenate([amps, -amps[1:]]) * scale  # (C,)
 
     def score(x0, v0, path, v_end):
-        windows = jax.vmap(lambda a, b, c: agent_window(M, h, prob.kappa, a, b, c))(path[:-2], path[1:-1], path[2:])
-        ends = agent_start(M, h, x0, v0, path[1])
-        ends = ends + agent_end(M, h, prob.kappa, path[-2], path[-1], v_end, prob.case != 4)
-        kin = jnp.sum(windows) + ends
-        wk = jnp.full(N + 1, h).at[0].set(0.5 * h).at[N].set(0.5 * h)
+        kin = agent_kinetic(prob, x0, v0, path, v_end)
+        wk = trapezoid_weights(prob, path.dtype)
         pot = jnp.sum(wk * jax.vmap(lambda x: obstacles_value(M, prob.obstacles, x))(path)) if prob.obstacles else 0.0
         clear = jnp.all(_obstacle_clearance(prob, _dense(M, path[None], SEGMENT_SAMPLES)) > 0)
         return jnp.where(clear, kin + pot, jnp.inf)
@@ -510,9 +505,7 @@ def _solve_cg(prob, it0, tol_arr, max_iter, max_step):
 
     capacity = None
     if _newton_cg.uses_lists(prob):
-        reach = nbm.solver_reach(prob, it0.path)
-        nb = nbm.build_complete(prob.manifold, prob.collision, it0.path, reach)
-        capacity = _capacity_for(int(np.max(np.asarray(nb.count))))
+        capacity = _capacity_for(int(np.max(np.asarray(nbm.solver_lists(prob, it0.path).count))))
     dtype = prob.start.dtype
     # host arrays put on the device (jnp constructors would each compile a small program)
     delta = jax.device_put(np.asarray(-1.0, dtype))
