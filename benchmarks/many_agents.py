@@ -68,7 +68,7 @@ def _ipopt(n, steps, seed):
     jax.config.update("jax_enable_x64", True)
     import rvplan as rv
     from rvplan.examples import flights_example
-    from rvplan.solve import feasible_start
+    from rvplan.starts import feasible_start
 
     sys.path.insert(0, str(HERE))
     from vs_ipopt import _dist, casadi_transcription

@@ -36,7 +36,7 @@ import scipy.optimize  # noqa: E402
 
 import rvplan as rv  # noqa: E402
 from rvplan.examples import sphere_example  # noqa: E402
-from rvplan.solve import feasible_start  # noqa: E402
+from rvplan.starts import feasible_start  # noqa: E402
 
 
 def _log(x, y):

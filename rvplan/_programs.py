@@ -96,7 +96,9 @@ def compile_lowered(lowered):
     return lowered.compile()
 
 
-def _leaf_key(x):
+def leaf_key(x):
+    """What of a leaf makes a program's structure: its abstract value (shape, dtype, weak type)
+    and its sharding."""
     return jax.typeof(x), getattr(x, "sharding", None)
 
 
@@ -124,7 +126,7 @@ def program(fun=None, *, static_argnames=()):
         leaves, treedef = jax.tree.flatten(dynamic)
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
             return jitted(*args, **kwargs)
-        key = (fun, names, treedef, tuple(_leaf_key(x) for x in leaves), statics)
+        key = (fun, names, treedef, tuple(leaf_key(x) for x in leaves), statics)
 
         def build():
             # a fresh function per build: JAX's caches hold compiled code per traced function

@@ -26,6 +26,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .neighbors import pair_potential
+from .potentials import obstacles_value
+from .problem import check_path
+
 
 def node_potential(prob, X, pairs=None):
     """V(x_{1,k}, …, x_{n,k}) at one time: obstacles + collision pairs (once each) + user V.
@@ -36,13 +40,9 @@ def node_potential(prob, X, pairs=None):
     M = prob.manifold
     total = jnp.zeros((), dtype=X.dtype)
     if prob.obstacles:
-        from .potentials import obstacles_value
-
         total = total + jnp.sum(jax.vmap(lambda x: obstacles_value(M, prob.obstacles, x))(X))
     n = X.shape[0]
     if prob.collision is not None and n > 1 and pairs is not None:
-        from .neighbors import pair_potential
-
         total = total + pair_potential(M, prob.collision, X, *pairs)
     elif prob.collision is not None and n > 1:
         i, j = jnp.triu_indices(n, 1)
@@ -161,10 +161,7 @@ def energy(prob, path, end_velocity=None):
     Returns:
       The scalar J_h (+∞ where a node is infeasible).
     """
-    path = jnp.asarray(path)
-    expected = (prob.n_agents, prob.steps + 1, *prob.manifold.point_shape)
-    if path.shape != expected:
-        raise ValueError(f"path: expected shape {expected}, got {path.shape}")
+    path = check_path(prob, path)
     if prob.case == 2:
         v_end = prob.end_velocity
     elif prob.case == 4:

@@ -13,7 +13,8 @@ whose transpose is the same symmetric solve); the Newton iterations are never un
 The energy's derivative is the envelope theorem's ∂_θ J_h at the fixed solution.
 
 The solve itself runs as the same traceable program as ``rv.solve`` (one ``lax.while_loop``)
-on the primal values; its start is chosen as ``feasible_start`` chooses it, in JAX.
+on the primal values; its start is chosen as ``feasible_start`` chooses it, in JAX
+(``starts.traced_initial``).
 """
 
 from __future__ import annotations
@@ -24,33 +25,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .energy import energy_of_path
-from .solvers import lbfgs as _lbfgs
-from .solvers import newton as _newton
+from .clearance import segments_clear
+from .solution import BatchSolution, Solution, converged, result_fields
+from .solvers import minimise
 from .solvers import tangent as tg
 from .solvers.linalg import banded_matvec, banded_solve
-from .verify import segments_clear
-
-
-def _point(prob, it, fr, Z):
-    """P(Z, θ): the iterate with tangent coordinates Z around ``it``, fixed data from ``prob``."""
-    M, N = prob.manifold, prob.steps
-    nodes = jnp.moveaxis(it.path, 1, 0)
-    interior = jax.vmap(lambda x, b, z: tg._free(M, x, b, z))(nodes[1:N], fr.nodes[1:N], Z[: N - 1])
-    end = prob.end if prob.case in (1, 2) else tg._end_node(prob, nodes[N], fr.end, Z[N - 1])
-    v = tg._end_velocity(prob, end, it.v_end, fr.end, Z[N])
-    path = jnp.concatenate([prob.start[None], interior, end[None]])
-    return tg.Iterate(jnp.moveaxis(path, 0, 1), v)
+from .solvers.status import TRACED
+from .starts import traced_initial
 
 
 def _run(config, prob, it0):
-    method, tol, max_iter, max_step = config
-    tol = jnp.asarray(tol, prob.start.dtype)
-    if method == "newton":
-        s = _newton.newton(prob, it0, tol, max_iter, max_step)
-    else:
-        s = _lbfgs.lbfgs(prob, it0, tol, max_iter)
-    return s.it.path, s.it.v_end, s.energy, s.gnorm, s.iteration, s.status, s.history
+    solver, tol, max_iter, max_step = config
+    return minimise(solver, prob, it0, jnp.asarray(tol, prob.start.dtype), max_iter, max_step)
 
 
 def _zero_tangent(x):
@@ -70,7 +56,7 @@ def _solve_arrays_jvp(config, primals, tangents):
     prob, it0 = primals
     dprob, _ = tangents  # the start's own tangent plays no part: the solution does not depend on it
     out = _run(config, prob, it0)
-    it = tg.Iterate(out[0], out[1])
+    it = out.it
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     K = N + 1
     fr = tg.frame(prob, it)
@@ -78,7 +64,7 @@ def _solve_arrays_jvp(config, primals, tangents):
     zero = jnp.zeros((K, n, m), it.path.dtype)
 
     def G(p):
-        g = jax.grad(lambda Z: tg.energy_at(p, _point(p, it, fr, Z)))(zero)
+        g = jax.grad(lambda Z: tg.energy_at(p, tg.retract(p, it, fr, Z)))(zero)
         return g.reshape(K, n * m) * used
 
     _, dG = jax.jvp(G, (prob,), (dprob,))
@@ -88,93 +74,37 @@ def _solve_arrays_jvp(config, primals, tangents):
         solve=lambda _, r: banded_solve(*H, r * used)[0] * used,
         symmetric=True,
     )
-    _, dit = jax.jvp(lambda Z, p: _point(p, it, fr, Z), (zero, prob), (Zdot.reshape(K, n, m), dprob))
-    _, dJ = jax.jvp(lambda p: tg.energy_at(p, _point(p, it, fr, zero)), (prob,), (dprob,))
-    rest = tuple(_zero_tangent(a) for a in out[3:])
-    return out, (dit.path, dit.v_end, dJ, *rest)
-
-
-def traced_start(prob):
-    """``feasible_start`` in JAX: the geodesic start if clear, else the lowest-energy detour."""
-    from .solve import _detours, geodesic_start
-
-    it = geodesic_start(prob)
-    ok = jnp.isfinite(energy_of_path(prob, it.path, it.v_end)) & segments_clear(prob, it.path)
-    paths, v_ends, E = _detours(prob, it)
-    best = jnp.argmin(E)
-    return tg.Iterate(jnp.where(ok, it.path, paths[best]), jnp.where(ok, it.v_end, v_ends[best]))
-
-
-def _initial(prob, init):
-    if init is None:
-        return jax.lax.stop_gradient(traced_start(prob))
-    from .solve import _end_velocity_guess
-
-    M = prob.manifold
-    path = jnp.asarray(init, prob.start.dtype)
-    if prob.case in (1, 2):
-        path = path.at[:, -1].set(prob.end)
-    else:
-        path = path.at[:, -1].set(jax.vmap(lambda s, x: s.project(M, x, iterations=30))(prob.end_set, path[:, -1]))
-    path = path.at[:, 0].set(prob.start)
-    return jax.lax.stop_gradient(tg.Iterate(path, _end_velocity_guess(prob, path)))
+    _, dit = jax.jvp(lambda Z, p: tg.retract(p, it, fr, Z), (zero, prob), (Zdot.reshape(K, n, m), dprob))
+    _, dJ = jax.jvp(lambda p: tg.energy_at(p, tg.retract(p, it, fr, zero)), (prob,), (dprob,))
+    rest = jax.tree.map(_zero_tangent, out._replace(it=None, energy=None))
+    return out, rest._replace(it=dit, energy=dJ)
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
 def _solve_jit(config, prob, init):
-    it0 = _initial(prob, init)
-    path, v_end, J, gn, k, status, history = _solve_arrays(config, prob, it0)
-    good = (status == _newton.CONVERGED) | (status == _newton.AT_FLOOR)
-    converged = good & jnp.isfinite(J) & segments_clear(prob, path)
-    return path, v_end, J, gn, k, status, history, converged
+    out = _solve_arrays(config, prob, traced_initial(prob, init))
+    ok = converged(out.status, out.energy, out.it.path, lambda: segments_clear(prob, out.it.path))
+    return out, ok
 
 
-def solve_traced(prob, init, method, tol, max_iter, max_step):
+def solve_traced(prob, init, solver, tol, max_iter, max_step) -> Solution:
     """``rv.solve`` for a problem (or init) that is being traced (jit, grad, jvp, vmap)."""
-    from .solve import Solution
-
-    config = (method, float(tol), int(max_iter), max_step)
-    path, v_end, J, gn, k, status, history, converged = _solve_jit(config, prob, init)
+    out, ok = _solve_jit((solver, float(tol), int(max_iter), max_step), prob, init)
     return Solution(
-        path=path,
-        times=prob.times,
-        energy=J,
-        converged=converged,
-        iterations=k,
-        grad_norm=gn,
-        status="traced",
-        end_velocity=v_end,
-        history=history,
-        compile_time=0.0,
-        solve_time=0.0,
-        problem=prob,
-        method=method,
-    )
+        **result_fields(out), converged=ok, times=prob.times, status=TRACED, compile_time=0.0, solve_time=0.0,
+        problem=prob, method=solver,
+    )  # fmt: skip
 
 
-def solve_batch_traced(probs, init, method, tol, max_iter, max_step):
+def solve_batch_traced(probs, init, solver, tol, max_iter, max_step) -> BatchSolution:
     """``rv.solve_batch`` for traced problems: the differentiable solve, vmapped."""
-    from .solve import BatchSolution
-
-    config = (method, float(tol), int(max_iter), max_step)
+    config = (solver, float(tol), int(max_iter), max_step)
     prob_b = jax.tree.map(lambda *xs: jnp.stack(xs), *probs)
     if init is None:
-        outs = jax.vmap(lambda p: _solve_jit(config, p, None))(prob_b)
+        out, ok = jax.vmap(lambda p: _solve_jit(config, p, None))(prob_b)
     else:
-        outs = jax.vmap(lambda p, i: _solve_jit(config, p, i))(prob_b, jnp.asarray(init))
-    path, v_end, J, gn, k, status, history, converged = outs
+        out, ok = jax.vmap(lambda p, i: _solve_jit(config, p, i))(prob_b, jnp.asarray(init))
     return BatchSolution(
-        path=path,
-        times=jnp.stack([p.times for p in probs]),
-        energy=J,
-        converged=converged,
-        iterations=k,
-        grad_norm=gn,
-        status=["traced"] * len(probs),
-        end_velocity=v_end,
-        history=history,
-        compile_time=0.0,
-        solve_time=0.0,
-        problems=probs,
-        method=method,
-    )
+        **result_fields(out), converged=ok, times=jnp.stack([p.times for p in probs]), status=(TRACED,) * len(probs),
+        compile_time=0.0, solve_time=0.0, problems=tuple(probs), method=solver,
+    )  # fmt: skip

@@ -3,7 +3,8 @@
 Many-agent problems (DESIGN.md §3) use a collision potential with an influence distance
 ρ0 (``Collision(cutoff=ρ0)``): a pair farther apart than ρ0 costs exactly nothing, so at
 each node only the pairs within reach enter J_h, its gradient and its Hessian. This module
-finds them in a jit-friendly way:
+finds them in a jit-friendly way, and holds the geometry of the lists only (the segment
+tests through lists are ``rvplan.clearance``'s):
 
 * ``build(M, col, path, reach, capacity)``: for every node k and agent i the agents j > i
   with d_ij(t_k) < reach_k, in at most ``capacity`` slots per agent (``Neighbors``). The
@@ -12,10 +13,10 @@ finds them in a jit-friendly way:
   kept, and ``overflow`` says when some agent had more neighbours than slots. Callers grow
   the capacity and rebuild: a pair is never dropped silently.
 * ``pair_potential``: the collision potential of one node summed over its list.
-* ``segments_clear``: no listed pair comes within 2d at the certificate's dense points of
-  a segment (a lower bound on the pair distance along the segment settles most pairs
-  without sampling); pairs not listed are provably clear when the reach covers 2d plus
-  the two agents' segment lengths (``solver_reach``).
+* ``solver_reach``: the solvers' reach, 2d plus both agents' segment lengths at least, so
+  that a pair not listed can neither interact nor collide during a segment;
+  ``certificate_reach``: the reach that holds every pair able to attain a segment's
+  closest approach.
 
 The pair distance is the collision's: geodesic on M, plane distance of positions on SE(2).
 """
@@ -34,6 +35,13 @@ from .manifolds import SE2, Euclidean, Sphere
 #: problems with more agents than this use neighbour lists (pairs within reach) in the
 #: many-agent solver, the feasibility tests and the certificate; up to it, all pairs
 DENSE_MAX_AGENTS = 32
+
+
+def pairs_listed(prob) -> bool:
+    """Whether the feasibility tests and the certificate take their pairs from neighbour
+    lists (more than ``DENSE_MAX_AGENTS`` agents with a collision term)."""
+    return prob.collision is not None and prob.n_agents > DENSE_MAX_AGENTS
+
 
 #: rows of the all-pairs comparison processed at once (bounds the transient memory)
 CHUNK = 256
@@ -70,11 +78,11 @@ def pair_sqdist_matrix(M, col, A, B):
     if isinstance(M, SE2 | Euclidean):
         P, Q = (A[:, :2], B[:, :2]) if isinstance(M, SE2) else (A, B)
         return jnp.maximum(jnp.sum(P * P, -1)[:, None] + jnp.sum(Q * Q, -1)[None, :] - 2.0 * P @ Q.T, 0.0)
-    sq = col.sqdist if col is not None else (lambda M_, x, y: M_.sqdist(x, y))
-    return jax.vmap(lambda a: jax.vmap(lambda b: sq(M, a, b))(B))(A)
+    return jax.vmap(lambda a: jax.vmap(lambda b: pair_sqdist(M, col, a, b))(B))(A)
 
 
-def _sqdist(M, col, x, y):
+def pair_sqdist(M, col, x, y):
+    """Squared collision distance of one pair (the geodesic one without a collision term)."""
     return col.sqdist(M, x, y) if col is not None else M.sqdist(x, y)
 
 
@@ -126,14 +134,9 @@ def build(M, col, path, reach, capacity: int) -> Neighbors:
 
 def segment_lengths(M, col, path):
     """Collision-distance length of every agent's segment k → k + 1: (n, N)."""
-    return jax.vmap(jax.vmap(lambda x, y: jnp.sqrt(jnp.maximum(_sqdist(M, col, x, y), 0.0))))(path[:, :-1], path[:, 1:])
-
-
-def pair_segment_bound(d0, d1, length_i, length_j):
-    """Lower bound of a pair's distance along a segment from the distances d0, d1 at its ends
-    and the agents' segment lengths: (d0 + d1 − δ_i − δ_j) / 2 (triangle inequality from both
-    ends, constant-speed segments)."""
-    return 0.5 * (d0 + d1 - length_i - length_j)
+    return jax.vmap(jax.vmap(lambda x, y: jnp.sqrt(jnp.maximum(pair_sqdist(M, col, x, y), 0.0))))(
+        path[:, :-1], path[:, 1:]
+    )
 
 
 @program
@@ -156,67 +159,12 @@ def pair_potential(M, col, X, nbr_k, valid_k):
     return jnp.sum(jnp.where(valid_k, v, 0.0))
 
 
-def _segment_points(M, x, y, samples):
-    s = jnp.linspace(0.0, 1.0, samples, dtype=x.dtype)
-    v = M.log(x, y)
-    return jax.vmap(lambda t: M.exp(x, t * v))(s)
-
-
-def pair_segment_gaps(M, col, path, nb: Neighbors, samples: int):
-    """Minimum over dense points of d_ij − 2d for every listed pair of every segment:
-    (N, n, capacity) (+∞ in unused slots). Segment k uses the list of node k."""
-    radius = col.radius if col is not None else 0.0
-
-    def segment(k):
-        x0, x1 = path[:, k], path[:, k + 1]
-        P = jax.vmap(lambda a, b: _segment_points(M, a, b, samples))(x0, x1)  # (n, S, *ps)
-        Q = P[nb.nbr[k]]  # (n, capacity, S, *ps)
-        d = jax.vmap(lambda p, qs: jax.vmap(lambda q: jax.vmap(lambda a, b: _sqdist(M, col, a, b))(p, q))(qs))(P, Q)
-        gap = jnp.min(jnp.sqrt(jnp.maximum(d, 0.0)), axis=-1) - 2.0 * radius
-        return jnp.where(nb.valid[k], gap, jnp.inf)
-
-    return jax.lax.map(segment, jnp.arange(path.shape[1] - 1))
-
-
-def segments_clear(prob, path, nb: Neighbors, samples: int):
-    """Traceable: no listed pair comes within 2d at ``samples`` points of any segment.
-
-    A listed pair whose distances d0, d1 at the segment's ends and segment lengths δ_i, δ_j
-    satisfy (d0 + d1 − δ_i − δ_j) / 2 > 2d is clear along the whole segment (triangle
-    inequality, constant-speed geodesics), so sampling runs only when some pair is not
-    settled by that bound; the sampled test is the certificate's.
-    """
-    from .verify import bound_margin
-
-    M, col = prob.manifold, prob.collision
-    lengths = segment_lengths(M, col, path)  # (n, N)
-    margin = bound_margin(path)
-
-    def bound(k):
-        X0, X1 = path[:, k], path[:, k + 1]
-        j = nb.nbr[k]
-        d0 = jax.vmap(lambda x, ys: jax.vmap(lambda y: _sqdist(M, col, x, y))(ys))(X0, X0[j])
-        d1 = jax.vmap(lambda x, ys: jax.vmap(lambda y: _sqdist(M, col, x, y))(ys))(X1, X1[j])
-        lb = pair_segment_bound(
-            jnp.sqrt(jnp.maximum(d0, 0.0)), jnp.sqrt(jnp.maximum(d1, 0.0)), lengths[:, k, None], lengths[j, k]
-        )
-        settled = lb > 2.0 * col.radius + margin
-        return jnp.all(settled | ~nb.valid[k])
-
-    settled = jnp.all(jax.lax.map(bound, jnp.arange(path.shape[1] - 1)))
-
-    def sampled(_):
-        return jnp.all(pair_segment_gaps(M, col, path, nb, samples) > 0)
-
-    return jnp.where(jnp.all(jnp.isfinite(path)), jax.lax.cond(settled, lambda _: True, sampled, None), False)
-
-
 @program(static_argnames=("capacity",))
 def _build_jit(M, col, path, reach, capacity):
     return build(M, col, path, reach, capacity)
 
 
-def _until_complete(run, capacity: int):
+def grow_until_complete(run, capacity: int):
     """``run(capacity)`` → (result, largest partner count), run again with the capacity grown
     to the next power of two until nothing overflows (concrete use). Returns the result."""
     while True:
@@ -234,7 +182,7 @@ def build_complete(M, col, path, reach, capacity: int = 16) -> Neighbors:
         nb = _build_jit(M, col, path, reach, cap)
         return nb, np.max(np.asarray(nb.count))
 
-    return _until_complete(run, capacity)
+    return grow_until_complete(run, capacity)
 
 
 def solver_lists(prob, path) -> Neighbors:
@@ -274,35 +222,6 @@ def certificate_reach(M, col, path):
     return jnp.concatenate([reach, reach[-1:]])
 
 
-@program(static_argnames=("capacity", "samples"))
-def _sparse_clearance(M, col, path, capacity, samples):
-    """The certificate's pair part in one program: the lists' largest count, the smallest
-    gap d − 2d over ``samples`` points of every segment, and where it is (i, j, k, sample)."""
-    nb = build(M, col, path, certificate_reach(M, col, path), capacity)
-    gaps = pair_segment_gaps(M, col, path, nb, samples)  # (N, n, capacity)
-    k, i, slot = jnp.unravel_index(jnp.argmin(gaps), gaps.shape)
-    j = nb.nbr[k, i, slot]
-    P = _segment_points(M, path[i, k], path[i, k + 1], samples)
-    Q = _segment_points(M, path[j, k], path[j, k + 1], samples)
-    q = jnp.argmin(jax.vmap(lambda a, b: _sqdist(M, col, a, b))(P, Q))
-    return jnp.max(nb.count), gaps[k, i, slot], jnp.stack([i, j, k, q])
-
-
-def sparse_pair_clearance(M, col, path, samples: int, capacity: int = 16):
-    """(d_min, (i, j, k, s_index)) over dense points of all segments, via lists of the pairs
-    that can attain the minimum (``certificate_reach``; the capacity grows until none
-    overflows)."""
-
-    def run(cap):
-        worst, gap, where = _sparse_clearance(M, col, path, cap, samples)
-        return (gap, where), worst
-
-    gap, where = _until_complete(run, capacity)
-    i, j, k, q = (int(v) for v in np.asarray(where))
-    radius = 0.0 if col is None else float(col.radius)
-    return float(gap) + 2.0 * radius, (min(i, j), max(i, j), k, q)
-
-
 def closest_pair(M, col, X):
     """(i, j, gap) of the pair with the smallest collision gap d_ij² − (2d)² among points X.
 
@@ -329,9 +248,11 @@ __all__ = [
     "certificate_reach",
     "closest_pair",
     "pair_potential",
+    "grow_until_complete",
+    "pair_sqdist",
     "pair_sqdist_matrix",
-    "segments_clear",
+    "pairs_listed",
+    "segment_lengths",
     "solver_lists",
     "solver_reach",
-    "sparse_pair_clearance",
 ]

@@ -9,7 +9,15 @@ along their paths (matplotlib animation; ``save="x.gif"`` writes it with Pillow)
 
 from __future__ import annotations
 
+import jax
 import numpy as np
+
+from .clearance import SEGMENT_SAMPLES, clearance_profile
+from .manifolds import SE2, Euclidean, Sphere
+from .potentials import Cap, Disk
+from .sets import Circle
+from .study import ConvergenceStudy
+from .verify import residual
 
 _COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2")
 
@@ -25,8 +33,6 @@ def _colour(i):
 
 
 def _kind(M):
-    from .manifolds import SE2, Euclidean, Sphere
-
     if isinstance(M, SE2) or (isinstance(M, Euclidean) and M.dim == 2):
         return "plane"
     if isinstance(M, Sphere) and M.n == 2:
@@ -36,8 +42,6 @@ def _kind(M):
 
 def plot(obj, ax=None, **kwargs):
     """A matplotlib figure of a ``Solution`` or a ``ConvergenceStudy`` (see the module doc)."""
-    from .verify import ConvergenceStudy
-
     if isinstance(obj, ConvergenceStudy):
         return plot_convergence(obj, ax=ax, **kwargs)
     if not hasattr(obj, "problem") or not hasattr(obj, "path"):
@@ -56,9 +60,6 @@ def plot(obj, ax=None, **kwargs):
 def _plane_scene(ax, prob):
     """Obstacles (solid: the disk; dashed: inflated by the agent radius) and end circles."""
     from matplotlib.patches import Circle as CirclePatch
-
-    from .potentials import Disk
-    from .sets import Circle
 
     for ob in prob.obstacles:
         if isinstance(ob, Disk):
@@ -83,8 +84,6 @@ def plot_plane(sol, ax=None, arrows=8, bodies=True, title=None):
     """Paths in the plane; on SE(2) arrows show each body's heading θ at ``arrows`` times."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle as CirclePatch
-
-    from .manifolds import SE2
 
     plt = _plt()
     prob = sol.problem
@@ -179,8 +178,6 @@ def _geodesic_polyline(path, sub=8):
 
 
 def _sphere_scene(ax, prob, view):
-    from .potentials import Cap
-
     u, v = np.mgrid[0 : 2 * np.pi : 60j, 0 : np.pi : 30j]
     xs, ys, zs = np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)
     ax.plot_surface(xs, ys, zs, color="#dfe8f2", alpha=0.35, lw=0, rstride=1, cstride=1, shade=False, zorder=0)
@@ -277,10 +274,6 @@ def plot_sphere(sol, ax=None, views=None, title=None):
 
 def plot_timeseries(sol, title=None):
     """Speed ‖ẋ‖ (from the geodesic segments) and obstacle/pair clearance against time."""
-    import jax
-
-    from .verify import _clearance_arrays
-
     plt = _plt()
     prob = sol.problem
     M = prob.manifold
@@ -293,7 +286,7 @@ def plot_timeseries(sol, title=None):
         axes[0].plot(0.5 * (t[1:] + t[:-1]), speed[i], color=_colour(i), label=f"agent {i + 1}")
     axes[0].set_ylabel("speed ‖ẋ‖")
     axes[0].legend(fontsize=8)
-    obs, dist, _ = (np.asarray(a) for a in _clearance_arrays(prob, path, 8))
+    obs, dist, _ = (np.asarray(a) for a in clearance_profile(prob, path, 8))
     ts = t[:-1, None] + h * np.linspace(0, 1, 8)[None]
     if prob.obstacles:
         axes[1].plot(ts.ravel(), obs.min(axis=0).ravel(), color="0.3", label="min obstacle barrier B")
@@ -312,8 +305,6 @@ def plot_timeseries(sol, title=None):
 
 def plot_diagnostics(sol, report=None):
     """EL residual per node (log scale) and clearance along the segments, against time."""
-    from .verify import _clearance_arrays, residual
-
     plt = _plt()
     rep = residual(sol) if report is None else report
     prob = sol.problem
@@ -327,8 +318,8 @@ def plot_diagnostics(sol, report=None):
     axes[0].set_title(f"EL residual, max {rep.el_max:.2e}")
     axes[0].grid(True, which="both", alpha=0.25)
     axes[0].legend(fontsize=8)
-    samples = 16
-    obs, dist, radius = (np.asarray(a) for a in _clearance_arrays(prob, sol.path, samples))
+    samples = SEGMENT_SAMPLES
+    obs, dist, radius = (np.asarray(a) for a in clearance_profile(prob, sol.path, samples))
     ts = (t[:-1, None] + h * np.linspace(0, 1, samples)[None]).ravel()
     if prob.obstacles:
         for i in range(prob.n_agents):
@@ -361,8 +352,6 @@ def animate(sol, save=None, fps=20, frames=None, trail=True):
     """
     from matplotlib import animation
     from matplotlib.patches import Circle as CirclePatch
-
-    from .manifolds import SE2
 
     plt = _plt()
     prob = sol.problem

@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass as _pytree
+from ._pytree import pytree_dataclass, static_field
 from .manifolds import SE2, Euclidean, Manifold, Sphere
 from .manifolds._numerics import safe_norm as _safe_norm
 
@@ -74,6 +74,7 @@ class _Obstacle:
         pass
 
 
+@pytree_dataclass
 class Obstacle(_Obstacle):
     """A general obstacle {B ≤ 0}: potential τ / B(x), +∞ where B(x) ≤ 0 (paper form).
 
@@ -81,17 +82,15 @@ class Obstacle(_Obstacle):
     """
 
     tau: jax.Array
-    barrier: object
-    cutoff: object = None
+    barrier: object = static_field()
+    cutoff: object = static_field(default=None)
 
     def clearance(self, M, x):
         """The barrier value (> 0 in free space)."""
         return self.barrier(x)
 
 
-Obstacle = _pytree(Obstacle, ["tau"], ["barrier", "cutoff"])
-
-
+@pytree_dataclass
 class Disk(_Obstacle):
     """Disk of radius r at c in the plane; agents of radius d: B = ‖q − c‖² − (d + r)².
 
@@ -103,7 +102,7 @@ class Disk(_Obstacle):
     radius: jax.Array
     tau: jax.Array
     agent_radius: jax.Array = 0.0
-    cutoff: object = None
+    cutoff: object = static_field(default=None)
 
     def cutoff_level(self):
         if self.cutoff is None:
@@ -131,9 +130,7 @@ class Disk(_Obstacle):
             raise ValueError(f"obstacles: Disk needs SE2 or Euclidean({jnp.size(self.center)}), got {M!r}")
 
 
-Disk = _pytree(Disk, ["center", "radius", "tau", "agent_radius"], ["cutoff"])
-
-
+@pytree_dataclass
 class Cap(_Obstacle):
     """Geodesic cap {θ ≤ r}, θ = d(x, centre), on a sphere: paper's V = τ / (θ − r)².
 
@@ -145,7 +142,7 @@ class Cap(_Obstacle):
     center: jax.Array
     radius: jax.Array
     tau: jax.Array
-    cutoff: object = None
+    cutoff: object = static_field(default=None)
 
     def clearance(self, M, x):
         return M.dist(self.center, x) - self.radius
@@ -169,9 +166,7 @@ class Cap(_Obstacle):
             raise ValueError(f"obstacles: Cap needs a Sphere, got {M!r}")
 
 
-Cap = _pytree(Cap, ["center", "radius", "tau"], ["cutoff"])
-
-
+@pytree_dataclass
 class Collision:
     """Pairwise V = σ / (d_ij² − (2d)²)^p; geodesic d_ij (plane distance of positions on SE(2)).
 
@@ -180,8 +175,8 @@ class Collision:
 
     sigma: jax.Array
     radius: jax.Array = 0.0
-    power: float = 1.0
-    cutoff: object = None
+    power: float = static_field(default=1.0)
+    cutoff: object = static_field(default=None)
 
     def sqdist(self, M, x, y):
         if isinstance(M, SE2):
@@ -206,9 +201,6 @@ class Collision:
 
     def value(self, M, x, y):
         return self.of_gap(self.gap(M, x, y))
-
-
-Collision = _pytree(Collision, ["sigma", "radius"], ["power", "cutoff"])
 
 
 def obstacle_groups(obstacles):

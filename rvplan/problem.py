@@ -24,7 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _pytree
+from ._pytree import is_concrete, pytree_dataclass, static_field
 from .manifolds import Manifold, Product
+from .neighbors import closest_pair
 from .potentials import Cap, Collision, Disk, Obstacle
 from .sets import EndSet, Point
 
@@ -68,10 +71,7 @@ def _first_false(ok):
     return int(bad[0]) if bad.size else None
 
 
-def _is_concrete(tree) -> bool:
-    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
-
-
+@pytree_dataclass(init=False, eq=False, repr=False)
 class Problem:
     """The discrete planning problem of DESIGN.md §2.
 
@@ -90,7 +90,7 @@ class Problem:
     unused) and ``end_set`` is the agents' sets stacked leaf by leaf.
     """
 
-    manifold: Manifold
+    manifold: Manifold = static_field()
     start: jax.Array
     start_velocity: jax.Array
     end: jax.Array
@@ -100,9 +100,9 @@ class Problem:
     kappa: jax.Array
     obstacles: tuple
     collision: object
-    steps: int
-    case: int
-    potential: object
+    steps: int = static_field()
+    case: int = static_field()
+    potential: object = static_field()
 
     def __init__(
         self,
@@ -114,8 +114,6 @@ class Problem:
         obstacles=(),
         collision=None,
         potential=None,
-        *,
-        _validate=True,
     ):
         M = manifold
         if not isinstance(M, Manifold):
@@ -139,7 +137,7 @@ class Problem:
                 if v is None:
                     arrs.append(jnp.zeros(M.point_shape, dtype))
                     continue
-                a = jnp.asarray(v, dtype=jnp.result_type(v, dtype) if _is_concrete(v) else None)
+                a = jnp.asarray(v, dtype=jnp.result_type(v, dtype) if is_concrete(v) else None)
                 if a.shape != tuple(M.point_shape):
                     raise ValueError(f"agents[{i}].{name}: expected shape {tuple(M.point_shape)}, got {a.shape}")
                 arrs.append(a)
@@ -162,57 +160,38 @@ class Problem:
         else:
             end_set = None
 
-        self.manifold = M
-        self.start = stack("start", [a.start for a in agents])
-        self.start_velocity = stack("start_velocity", [a.start_velocity for a in agents])
-        self.end = stack("end", [a.end if case in (1, 2) else None for a in agents])
-        self.end_velocity = stack("end_velocity", [a.end_velocity for a in agents])
-        self.end_set = end_set
-        self.horizon = jnp.asarray(horizon, dtype=jnp.result_type(horizon, dtype))
-        self.kappa = jnp.asarray(kappa, dtype=jnp.result_type(kappa, dtype))
-        self.obstacles = tuple(obstacles)
-        self.collision = collision
-        self.steps = int(steps)
-        self.case = case
-        self.potential = potential
-        if _validate and _is_concrete((self.start, self.end, self.horizon, self.kappa, self.obstacles, collision)):
+        _pytree.set_fields(
+            self,
+            manifold=M,
+            start=stack("start", [a.start for a in agents]),
+            start_velocity=stack("start_velocity", [a.start_velocity for a in agents]),
+            end=stack("end", [a.end if case in (1, 2) else None for a in agents]),
+            end_velocity=stack("end_velocity", [a.end_velocity for a in agents]),
+            end_set=end_set,
+            horizon=jnp.asarray(horizon, dtype=jnp.result_type(horizon, dtype)),
+            kappa=jnp.asarray(kappa, dtype=jnp.result_type(kappa, dtype)),
+            obstacles=tuple(obstacles),
+            collision=collision,
+            steps=int(steps),
+            case=case,
+            potential=potential,
+        )
+        if is_concrete((self.start, self.end, self.horizon, self.kappa, self.obstacles, collision)):
             self._validate(agents)
-
-    # -- pytree ---------------------------------------------------------------------------
-    _leaves = (
-        "start",
-        "start_velocity",
-        "end",
-        "end_velocity",
-        "end_set",
-        "horizon",
-        "kappa",
-        "obstacles",
-        "collision",
-    )
-    _static = ("manifold", "steps", "case", "potential")
-
-    def tree_flatten(self):
-        return tuple(getattr(self, f) for f in self._leaves), tuple(getattr(self, f) for f in self._static)
-
-    @classmethod
-    def tree_unflatten(cls, static, leaves):
-        obj = object.__new__(cls)
-        for f, v in zip(cls._leaves, leaves):
-            object.__setattr__(obj, f, v)
-        for f, v in zip(cls._static, static):
-            object.__setattr__(obj, f, v)
-        return obj
 
     def replace(self, **changes):
         """A copy with some array fields replaced (no re-validation)."""
-        leaves, static = self.tree_flatten()
-        obj = Problem.tree_unflatten(static, leaves)
-        for k, v in changes.items():
-            if k not in self._leaves:
+        arrays = {f.name for f in dataclasses.fields(self) if not f.metadata.get("static", False)}
+        for k in changes:
+            if k not in arrays:
                 raise ValueError(f"replace: {k!r} is not an array field of Problem")
-            object.__setattr__(obj, k, v)
-        return obj
+        return _pytree.replace(self, **changes)
+
+    def __repr__(self):
+        return (
+            f"Problem({self.manifold!r}, {self.n_agents} agents, steps={self.steps}, case={self.case}, "
+            f"{len(self.obstacles)} obstacles, collision={'yes' if self.collision is not None else 'no'})"
+        )
 
     # -- derived quantities ---------------------------------------------------------------
     @property
@@ -230,6 +209,11 @@ class Problem:
         # concrete: on the host (an op-by-op linspace would compile two small programs)
         dtype = self.horizon.dtype
         return jax.device_put(np.linspace(0.0, 1.0, self.steps + 1).astype(dtype) * np.asarray(self.horizon))
+
+    @property
+    def path_shape(self) -> tuple:
+        """Shape of a path: (n_agents, steps + 1, *point_shape)."""
+        return (self.n_agents, self.steps + 1, *self.manifold.point_shape)
 
     @property
     def end_dim(self) -> int:
@@ -323,13 +307,19 @@ class Problem:
                 raise ValueError(f"collision.cutoff: must exceed 2 * radius, got {col.cutoff}")
             for name, pts in fixed:
                 if self.n_agents > 1:
-                    from .neighbors import closest_pair
-
                     i, k, gap = closest_pair(M, col, pts)
                     if not gap > 0:
                         raise ValueError(f"agents[{i}].{name} and agents[{k}].{name}: in collision")
 
 
-jax.tree_util.register_pytree_node(Problem, Problem.tree_flatten, Problem.tree_unflatten)
+def check_path(prob, path, name="path", batch=()):
+    """``path`` as an array, or a ValueError naming ``name`` where its shape is not
+    (*batch, n_agents, steps + 1, *point_shape)."""
+    path = jnp.asarray(path)
+    expected = (*batch, *prob.path_shape)
+    if path.shape != expected:
+        raise ValueError(f"{name}: expected shape {expected}, got {path.shape}")
+    return path
 
-__all__ = ["Agent", "Problem"]
+
+__all__ = ["Agent", "Problem", "check_path"]

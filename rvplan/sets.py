@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import pytree_dataclass as _pytree
+from ._pytree import pytree_dataclass, static_field
 from .manifolds import SE2, Euclidean, Manifold, Sphere
 
 
@@ -106,6 +106,7 @@ class EndSet(abc.ABC):
         return jnp.tensordot(coef, basis, axes=1)
 
 
+@pytree_dataclass
 class Point(EndSet):
     """S = {p}: a fixed end position."""
 
@@ -133,17 +134,15 @@ class Point(EndSet):
         return jnp.zeros_like(u)
 
 
-Point = _pytree(Point, ["p"])
-
-
+@pytree_dataclass
 class LevelSet(EndSet):
     """S = {x ∈ M : fn(x) = 0} for fn: point → ℝ^k with a surjective differential on S.
 
     ``fn`` is evaluated on ambient points; it may be any smooth extension.
     """
 
-    manifold: Manifold
-    fn: object
+    manifold: Manifold = static_field()
+    fn: object = static_field()
 
     def codim(self, M):
         shape = jax.eval_shape(lambda p: jnp.atleast_1d(self.fn(p)), jnp.zeros(M.point_shape))
@@ -159,9 +158,6 @@ class LevelSet(EndSet):
         return self.fn(x)
 
 
-LevelSet = _pytree(LevelSet, [], ["manifold", "fn"])
-
-
 def _planar(M):
     if isinstance(M, SE2):
         return True
@@ -170,6 +166,7 @@ def _planar(M):
     raise ValueError(f"end_set: Circle needs SE2 or Euclidean(2), got {M!r}")
 
 
+@pytree_dataclass
 class Circle(EndSet):
     """Positions on a circle in the plane; on SE(2) the angle is free (the paper's S¹ × circle)."""
 
@@ -200,9 +197,7 @@ class Circle(EndSet):
         return x.at[:2].set(self.center + self.radius * unit)
 
 
-Circle = _pytree(Circle, ["center", "radius"])
-
-
+@pytree_dataclass
 class Latitude(EndSet):
     """The circle of colatitude φ on S² (angle from the north pole e_z)."""
 
@@ -233,7 +228,5 @@ class Latitude(EndSet):
         s, c = jnp.sin(self.colatitude), jnp.cos(self.colatitude)
         return jnp.stack([s * hx, s * hy, c * jnp.ones_like(hx)]).astype(x.dtype)
 
-
-Latitude = _pytree(Latitude, ["colatitude"])
 
 __all__ = ["EndSet", "Point", "LevelSet", "Circle", "Latitude"]

@@ -22,15 +22,15 @@ curve and the *continuous* conditions are evaluated on it.
   reported relative to the largest of the four terms over the path, so it reads as an error.
 * Natural boundary conditions at T (DESIGN.md §1 table) from the one-sided derivatives at
   the end node, with the shape operator of S in case 3.
-* Clearance along dense points of every geodesic segment between nodes, so that a path whose
-  nodes are free but whose segments cross an obstacle ("tunnelling") is caught.
+* The report carries the clearance along dense points of every segment
+  (``rvplan.clearance``), so that a path whose nodes are free but whose segments cross an
+  obstacle ("tunnelling") is caught.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import warnings
 
 import jax
@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._programs import program
+from .clearance import SEGMENT_SAMPLES, Clearance, clearance
 from .energy import node_potential
 
 # -- finite-difference interpolants -------------------------------------------------------
@@ -110,242 +111,6 @@ def _node_coefficients(path, h, nodes):
     Wt = jnp.asarray(W[nodes], path.dtype) * scale[None, :, None]  # (K, P coefficients, P nodes)
     windows = path[:, idx[nodes]]  # (n, K, P, *ps)
     return jnp.einsum("kjl,nkl...->nkj...", Wt, windows)
-
-
-# -- clearance ----------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class Clearance:
-    """Minimum clearance over dense points of every segment of a path.
-
-    Attributes:
-      obstacle: min over obstacles of the barrier value B (> 0 in free space; +inf when
-        there are no obstacles). Units are the obstacle's: ‖q − c‖² − (d + r)² for a
-        ``Disk``, θ − r for a ``Cap``, B(x) for an ``Obstacle``.
-      pair_distance: min distance d_ij between two agents at equal times (+inf for one agent).
-      pair_gap: min of d_ij − 2d (d: ``collision.radius``; 0 without a collision term).
-      feasible: obstacle > 0 and (without a collision term, or pair_gap > 0).
-      obstacle_at: (agent, segment k, fraction s along it) of the obstacle minimum, or None.
-      pair_at: (agent i, agent j, segment k, s) of the pair minimum, or None.
-      samples: points per segment (both ends included).
-    """
-
-    obstacle: float
-    pair_distance: float
-    pair_gap: float
-    feasible: bool
-    obstacle_at: tuple | None
-    pair_at: tuple | None
-    samples: int
-
-
-SEGMENT_SAMPLES_DEFAULT = 16
-
-
-def _dense(M, path, samples):
-    """Points along every geodesic segment: (n, N, samples, *ps)."""
-    s = jnp.linspace(0.0, 1.0, samples, dtype=path.dtype)
-
-    def segment(x, y):
-        v = M.log(x, y)
-        return jax.vmap(lambda t: M.exp(x, t * v))(s)
-
-    return jax.vmap(jax.vmap(segment))(path[:, :-1], path[:, 1:])
-
-
-def _obstacle_clearance(prob, pts):
-    """Smallest obstacle clearance at every dense point (n, N, samples) (+∞ without obstacles)."""
-    M = prob.manifold
-    flat = pts.reshape((-1,) + tuple(M.point_shape))
-    if prob.obstacles:
-        from .potentials import obstacles_clearance
-
-        return jax.vmap(lambda x: obstacles_clearance(M, prob.obstacles, x))(flat).reshape(pts.shape[:3])
-    return jnp.full(pts.shape[:3], jnp.inf, pts.dtype)
-
-
-def obstacles_clear(prob, path, samples: int = SEGMENT_SAMPLES_DEFAULT):
-    """Traceable: every dense point of every segment is outside every obstacle (NaN: not clear).
-
-    Sampling runs only where the end-point Lipschitz bound (``_obstacles_settled``) does not
-    settle every segment."""
-    if not prob.obstacles:
-        return jnp.all(jnp.isfinite(path))
-    return _unless_settled(_obstacles_sampled, _obstacles_settled(prob, path), prob, path, samples)
-
-
-def _obstacles_sampled(prob, path, samples):
-    return jnp.all(_obstacle_clearance(prob, _dense(prob.manifold, path, samples)) > 0)
-
-
-def _obstacles_settled(prob, path):
-    """Traceable: every segment proven clear of every obstacle by the Lipschitz bound
-    (``potentials.obstacles_segment_bound``), or None where an obstacle has none."""
-    from .potentials import obstacles_segment_bound
-
-    lb = obstacles_segment_bound(prob.manifold, prob.obstacles, path)
-    return None if lb is None else jnp.all(lb > bound_margin(path))
-
-
-def _pairs_listed(prob) -> bool:
-    """Whether pair tests go through neighbour lists (many agents with a collision term)."""
-    from .neighbors import DENSE_MAX_AGENTS
-
-    return prob.collision is not None and prob.n_agents > DENSE_MAX_AGENTS
-
-
-@program(static_argnames=("samples", "pairs"))
-def _clearance_arrays(prob, path, samples, pairs=True):
-    M = prob.manifold
-    pts = _dense(M, path, samples)
-    n = path.shape[0]
-    obs = _obstacle_clearance(prob, pts)
-    if not pairs:
-        return obs, jnp.full((1,) + pts.shape[1:3], jnp.inf, path.dtype), jnp.zeros((), path.dtype)
-    if n > 1:
-        i, j = np.triu_indices(n, 1)
-        col = prob.collision
-        if col is not None:
-            sq = jax.vmap(jax.vmap(jax.vmap(lambda a, b: col.sqdist(M, a, b))))(pts[i], pts[j])
-            radius = col.radius
-        else:
-            sq = jax.vmap(jax.vmap(jax.vmap(M.sqdist)))(pts[i], pts[j])
-            radius = jnp.zeros((), path.dtype)
-        dist = jnp.sqrt(jnp.maximum(sq, 0.0))
-    else:
-        dist = jnp.full((1,) + pts.shape[1:3], jnp.inf, path.dtype)
-        radius = jnp.zeros((), path.dtype)
-    return obs, dist, radius
-
-
-#: dense points per segment in ``rv.clearance`` and in the solvers' step acceptance (the same
-#: number, so a path the solver accepts is one the certificate passes).
-SEGMENT_SAMPLES = SEGMENT_SAMPLES_DEFAULT
-
-
-def bound_margin(path):
-    """How far above zero a Lipschitz lower bound must be to settle a segment: well above
-    the rounding of the distances it is made of (in the path's precision)."""
-    return 64.0 * jnp.finfo(path.dtype).eps * (1.0 + jnp.max(jnp.abs(path)))
-
-
-def _settled(prob, path):
-    """Traceable: every segment is proven clear by Lipschitz bounds from its two ends (no
-    sampling), or None where an obstacle has no such bound (a general ``Obstacle``).
-
-    Obstacles: ``potentials.obstacles_segment_bound``. Pairs: along constant-speed segments
-    of lengths δ_i, δ_j the pair distance is at least (d0 + d1 − δ_i − δ_j) / 2 (triangle
-    inequality from both ends). Both bounds hold along the whole segment, so a settled path
-    passes the sampled test too (the bound is sufficient, not necessary: a segment it does
-    not settle is sampled).
-    """
-    M = prob.manifold
-    settled = jnp.asarray(True)
-    if prob.obstacles:
-        obstacles = _obstacles_settled(prob, path)
-        if obstacles is None:
-            return None
-        settled = settled & obstacles
-    if prob.collision is not None and prob.n_agents > 1:
-        from .neighbors import pair_segment_bound, segment_lengths
-
-        col = prob.collision
-        i, j = np.triu_indices(prob.n_agents, 1)
-        d = jnp.sqrt(jnp.maximum(jax.vmap(jax.vmap(lambda a, b: col.sqdist(M, a, b)))(path[i], path[j]), 0.0))
-        lengths = segment_lengths(M, col, path)
-        lb = pair_segment_bound(d[:, :-1], d[:, 1:], lengths[i], lengths[j])
-        settled = settled & jnp.all(lb > 2.0 * col.radius + bound_margin(path))
-    return settled
-
-
-def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES):
-    """Traceable: True where ``path`` stays clear of every obstacle and every other agent at
-    ``samples`` points of each geodesic segment (a NaN is never clear). Every pair is
-    tested (O(n²) memory); the many-agent solver uses ``neighbors.segments_clear``.
-
-    Segments proven clear by Lipschitz bounds from their ends (``_settled``) are not
-    sampled: the sampled test runs only when some segment is not settled that way.
-    """
-    if not prob.obstacles and prob.collision is None:
-        return jnp.all(jnp.isfinite(path))
-    return _unless_settled(_sampled_clear, _settled(prob, path), prob, path, samples)
-
-
-def _unless_settled(sampled, settled, prob, path, samples):
-    """``sampled(prob, path, samples)`` unless ``settled`` (None: always sampled); a NaN in
-    the path is never clear."""
-    if settled is None:
-        return sampled(prob, path, samples)
-    # a yes/no answer: no derivative flows through it (and custom_vmap has no reverse mode)
-    prob, path, settled = jax.lax.stop_gradient((prob, path, settled))
-    return jnp.all(jnp.isfinite(path)) & _sampled_unless_settled(sampled, samples)(settled, prob, path)
-
-
-def _sampled_clear(prob, path, samples):
-    obs, dist, radius = _clearance_arrays(prob, path, samples)
-    ok = jnp.all(obs > 0)  # False on NaN
-    if prob.collision is not None and prob.n_agents > 1:
-        ok = ok & jnp.all(dist - 2.0 * radius > 0)
-    return ok
-
-
-@functools.cache
-def _sampled_unless_settled(sampled, samples: int):
-    """True where settled, else the sampled test; batched (``vmap``), the sampling runs for
-    the whole batch only when some member is not settled (a plain ``lax.cond`` would become
-    a select and sample every time)."""
-
-    @jax.custom_batching.custom_vmap
-    def test(settled, prob, path):
-        return jax.lax.cond(settled, lambda: jnp.asarray(True), lambda: sampled(prob, path, samples))
-
-    @test.def_vmap
-    def rule(axis_size, in_batched, settled, prob, path):
-        settled_b, prob_b, path_b = in_batched
-        settled = settled if settled_b else jnp.broadcast_to(settled, (axis_size,))
-        axes = (jax.tree.map(lambda b: 0 if b else None, prob_b), 0 if path_b else None)
-
-        def sample_all():
-            return settled | jax.vmap(lambda pr, p: sampled(pr, p, samples), in_axes=axes)(prob, path)
-
-        return jax.lax.cond(jnp.all(settled), lambda: jnp.ones(axis_size, bool), sample_all), True
-
-    return test
-
-
-def clearance(prob, path, samples: int = SEGMENT_SAMPLES) -> Clearance:
-    """Clearance of ``path`` (n, N + 1, *ps) along ``samples`` points of each segment."""
-    if int(samples) != samples or samples < 2:
-        raise ValueError(f"samples: need an integer >= 2, got {samples!r}")
-    path = jnp.asarray(path)
-    expected = (prob.n_agents, prob.steps + 1, *prob.manifold.point_shape)
-    if path.shape != expected:
-        raise ValueError(f"path: expected shape {expected}, got {path.shape}")
-    listed = _pairs_listed(prob)
-    obs, dist, radius = (np.asarray(a) for a in _clearance_arrays(prob, path, int(samples), pairs=not listed))
-    s = np.linspace(0.0, 1.0, samples)
-    o_min = float(np.min(obs))
-    obstacle_at = None
-    if prob.obstacles:
-        a, k, q = np.unravel_index(np.argmin(obs), obs.shape)
-        obstacle_at = (int(a), int(k), float(s[q]))
-    pair_at, d_min = None, math.inf
-    if listed:  # many agents: the pairs that can attain the minimum, from neighbour lists
-        from .neighbors import sparse_pair_clearance
-
-        d_min, (i, j, k, q) = sparse_pair_clearance(prob.manifold, prob.collision, path, int(samples))
-        pair_at, radius = (i, j, k, float(s[q])), float(prob.collision.radius)
-    elif prob.n_agents > 1:
-        p, k, q = np.unravel_index(np.argmin(dist), dist.shape)
-        i, j = np.triu_indices(prob.n_agents, 1)
-        pair_at = (int(i[p]), int(j[p]), int(k), float(s[q]))
-        d_min = float(dist[p, k, q])
-    gap = d_min - 2.0 * float(radius)
-    feasible = (o_min > 0) and (prob.collision is None or gap > 0)
-    if not (np.all(np.isfinite(obs) | np.isposinf(obs)) and np.all(np.isfinite(dist) | np.isposinf(dist))):
-        feasible = False  # a NaN anywhere is never certified
-    return Clearance(o_min, d_min, gap, bool(feasible), obstacle_at, pair_at, int(samples))
 
 
 # -- the residual report ------------------------------------------------------------------
@@ -452,7 +217,7 @@ def _residual_arrays(prob, path, v_end):
     return out
 
 
-def residual(sol, samples: int = 16) -> Report:
+def residual(sol, samples: int = SEGMENT_SAMPLES) -> Report:
     """Check a ``Solution`` against the continuous EL equation and natural boundary conditions.
 
     Args:
@@ -515,130 +280,4 @@ def residual(sol, samples: int = 16) -> Report:
     )
 
 
-# -- convergence study --------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class ConvergenceStudy:
-    """Solutions of one problem at several N and how their numbers converge.
-
-    Attributes:
-      steps: the N's, increasing.
-      rows: one dict per N: "steps", "h", "energy", "status", "iterations", "grad_norm",
-        "el_max", every key of ``Report.boundary``, and "path_change" / "energy_change"
-        (max node distance / |ΔJ_h| to the next finer N at the common times; None on the
-        last row).
-      orders: fitted slope of log(quantity) against log(h) for "el_max", "path_change",
-        "energy_change" and each boundary residual (None where a quantity is at rounding
-        level or not positive).
-      solutions, reports: the ``Solution`` and ``Report`` of every N.
-    """
-
-    steps: list
-    rows: list
-    orders: dict
-    solutions: list
-    reports: list
-
-    def table(self) -> str:
-        """The rows and the fitted orders as fixed-width text."""
-        keys = ["steps", "energy", "iterations", "grad_norm", "el_max", "path_change", "energy_change"]
-        keys += [k for k in self.rows[0] if k not in keys + ["h", "status"]]
-        width = {k: max(len(k), 12) for k in keys}
-        lines = ["  ".join(k.rjust(width[k]) for k in keys)]
-        for r in self.rows:
-            cells = []
-            for k in keys:
-                v = r.get(k)
-                if v is None:
-                    s = "—"
-                elif k in ("steps", "iterations"):
-                    s = str(v)
-                elif k == "energy":
-                    s = f"{v:.10g}"
-                else:
-                    s = f"{v:.3e}"
-                cells.append(s.rjust(width[k]))
-            lines.append("  ".join(cells))
-        order_cells = []
-        for k in keys:
-            o = self.orders.get(k)
-            order_cells.append(("order" if k == "steps" else ("—" if o is None else f"{o:.2f}")).rjust(width[k]))
-        lines.append("  ".join(order_cells))
-        return "\n".join(lines)
-
-    def __str__(self):
-        return self.table()
-
-    def plot(self, ax=None):
-        """Log-log plot of the residuals and changes against h (see ``rv.plot``)."""
-        from .plot import plot_convergence
-
-        return plot_convergence(self, ax=ax)
-
-
-def _fit(h, values, floor=1e-13):
-    v = np.asarray([np.nan if x is None else x for x in values], dtype=float)
-    ok = np.isfinite(v) & (v > floor)
-    if ok.sum() < 2:
-        return None
-    return float(np.polyfit(np.log(np.asarray(h)[ok]), np.log(v[ok]), 1)[0])
-
-
-def convergence_study(make_problem, steps, **solve_kwargs) -> ConvergenceStudy:
-    """Solve ``make_problem(N)`` for every N in ``steps`` and measure the convergence.
-
-    Args:
-      make_problem: N ↦ ``Problem`` with ``steps=N`` (same continuous problem for all N).
-      steps: increasing N's, each dividing the next (so that paths compare at common nodes).
-      **solve_kwargs: passed to ``rv.solve`` (default ``tol=1e-11``).
-
-    Returns:
-      A ``ConvergenceStudy``; ``print(study)`` shows the table, ``study.plot()`` the figure.
-    """
-    from .solve import solve
-
-    steps = [int(N) for N in steps]
-    if len(steps) < 2:
-        raise ValueError(f"steps: need at least two values of N, got {steps}")
-    for a, b in zip(steps, steps[1:]):
-        if not (b > a and b % a == 0):
-            raise ValueError(f"steps: each N must divide the next and be smaller, got {steps}")
-    solve_kwargs.setdefault("tol", 1e-11)
-    solutions, reports = [], []
-    for N in steps:
-        prob = make_problem(N)
-        if prob.steps != N:
-            raise ValueError(f"make_problem: make_problem({N}) returned a problem with steps={prob.steps}")
-        sol = solve(prob, **solve_kwargs)
-        solutions.append(sol)
-        reports.append(residual(sol))
-    rows = []
-    for i, (N, sol, rep) in enumerate(zip(steps, solutions, reports)):
-        row = {
-            "steps": N,
-            "h": float(sol.problem.h),
-            "energy": float(sol.energy),
-            "status": sol.status,
-            "iterations": sol.iterations,
-            "grad_norm": sol.grad_norm,
-            "el_max": rep.el_max,
-            **rep.boundary,
-            "path_change": None,
-            "energy_change": None,
-        }
-        if i + 1 < len(steps):
-            finer = solutions[i + 1]
-            M = sol.problem.manifold
-            r = steps[i + 1] // N
-            d = jax.vmap(jax.vmap(M.dist))(sol.path, finer.path[:, ::r])
-            row["path_change"] = float(jnp.max(d))
-            row["energy_change"] = abs(float(finer.energy) - float(sol.energy))
-        rows.append(row)
-    h = [r["h"] for r in rows]
-    quantities = ["el_max", "path_change", "energy_change", *reports[0].boundary]
-    orders = {k: _fit(h, [r.get(k) for r in rows]) for k in quantities}
-    return ConvergenceStudy(steps, rows, orders, solutions, reports)
-
-
-__all__ = ["Clearance", "ConvergenceStudy", "Report", "clearance", "convergence_study", "residual"]
+__all__ = ["Report", "residual"]

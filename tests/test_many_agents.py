@@ -9,9 +9,9 @@ import pytest
 
 import rvplan as rv
 from rvplan import neighbors as nbm
+from rvplan.clearance import clearance_profile, listed_segments_clear
 from rvplan.energy import energy_of_path
 from rvplan.examples import flights_example, ring_example, sphere_point
-from rvplan.verify import _clearance_arrays
 
 S2 = rv.Sphere(2)
 
@@ -75,7 +75,7 @@ def test_neighbour_lists_hold_exactly_the_pairs_within_reach():
 def test_list_energy_equals_the_all_pairs_energy_with_a_cutoff():
     prob = ring_example(n_agents=12, steps=10, sigma=0.02).replace(collision=rv.Collision(sigma=0.02, cutoff=0.7))
     key = jax.random.PRNGKey(1)
-    from rvplan.solve import geodesic_start
+    from rvplan.starts import geodesic_start
 
     it = geodesic_start(prob)
     noise = 0.05 * jax.random.normal(key, it.path.shape)
@@ -108,16 +108,16 @@ def _crossing_problem(n, gap):
 @pytest.mark.parametrize("gap", [0.0, 0.05])
 def test_list_certificate_and_segment_test_match_the_all_pairs_ones(gap):
     prob = _crossing_problem(40, gap)  # > DENSE_MAX_AGENTS: rv.clearance goes through lists
-    from rvplan.solve import geodesic_start
-    from rvplan.verify import segments_clear
+    from rvplan.clearance import segments_clear
+    from rvplan.starts import geodesic_start
 
     path = geodesic_start(prob).path
-    _, dist, _ = _clearance_arrays(prob, path, 16)
+    _, dist, _ = clearance_profile(prob, path, 16)
     want = float(jnp.min(dist))
     c = rv.clearance(prob, path)
     assert abs(c.pair_distance - want) <= 1e-12
     nb = nbm.build_complete(S2, prob.collision, path, nbm.solver_reach(prob, path))
-    assert bool(nbm.segments_clear(prob, path, nb, 16)) == bool(segments_clear(prob, path)) == (gap > 0.02)
+    assert bool(listed_segments_clear(prob, path, nb, 16)) == bool(segments_clear(prob, path)) == (gap > 0.02)
     assert c.feasible == (gap > 0.02)
 
 

@@ -7,9 +7,9 @@ import pytest
 from exact import fitted_order, geodesic_problem, harmonic_problem, latitude_problem
 
 import rvplan as rv
-from rvplan.solve import feasible_start
 from rvplan.solvers import tangent as tg
 from rvplan.solvers.linalg import banded_to_dense
+from rvplan.starts import feasible_start
 
 
 def path_error(sol, exact):

@@ -9,9 +9,9 @@ from hypothesis import strategies as st
 
 import rvplan as rv
 from rvplan.examples import sphere_example, sphere_point
-from rvplan.solve import STATUS, UNCERTIFIED
+from rvplan.solvers.status import LABELS, UNCERTIFIED
 
-KNOWN_STATUS = set(STATUS.values()) | {UNCERTIFIED}
+KNOWN_STATUS = set(LABELS.values()) | {UNCERTIFIED}
 
 
 def check_honest(sol):

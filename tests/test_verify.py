@@ -312,8 +312,8 @@ def test_lipschitz_segment_bound_is_sound(name):
     """Segments the end-point bound settles are clear at 257 points of every segment, and
     the solvers' test (bound, else 16 samples) agrees with the certificate's 16 samples
     on random paths, clear and not."""
-    from rvplan.solve import geodesic_start
-    from rvplan.verify import _clearance_arrays, _settled, segments_clear
+    from rvplan.clearance import clearance_profile, segments_clear, segments_settled
+    from rvplan.starts import geodesic_start
 
     prob, largest = _lipschitz_cases()[name]
     M = prob.manifold
@@ -330,10 +330,10 @@ def test_lipschitz_segment_bound_is_sound(name):
 
     def tests(path):
         def clear(samples):
-            obs, dist, radius = _clearance_arrays(prob, path, samples)
+            obs, dist, radius = clearance_profile(prob, path, samples)
             return jnp.all(obs > 0) & jnp.all(dist - 2.0 * radius > 0)
 
-        return _settled(prob, path), segments_clear(prob, path), clear(16), clear(257)
+        return segments_settled(prob, path), segments_clear(prob, path), clear(16), clear(257)
 
     settled, solver, sampled16, sampled257 = (np.asarray(a) for a in jax.jit(jax.vmap(tests))(paths))
     assert np.all(sampled257[settled])  # the bound is sound

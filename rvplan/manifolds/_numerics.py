@@ -39,7 +39,7 @@ def float_dtype(*xs):
     return dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float)
 
 
-def _poly(t2, coeffs):
+def poly(t2, coeffs):
     """Horner evaluation of sum_k coeffs[k] * t2**k."""
     out = jnp.zeros_like(t2) + coeffs[-1]
     for c in coeffs[-2::-1]:
@@ -57,7 +57,7 @@ def guarded(t2, exact, coeffs, threshold=None):
         threshold = series_threshold(t2.dtype)
     small = t2 < threshold
     safe = jnp.where(small, jnp.ones_like(t2), t2)
-    return jnp.where(small, _poly(t2, coeffs), exact(safe))
+    return jnp.where(small, poly(t2, coeffs), exact(safe))
 
 
 # Series of the ratios used by the manifolds, in powers of t2 = t**2.

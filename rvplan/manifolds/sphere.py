@@ -60,7 +60,7 @@ class Sphere(Manifold):
         antipodal = (s2 < nx.tiny_threshold(dtype)) & (c <= 0)
         safe = jnp.where(near | antipodal, jnp.ones_like(s2), s2)
         s = jnp.sqrt(safe)
-        theta_over_s = jnp.where(near, nx._poly(s2, nx.ASIN_OVER_S), jnp.arctan2(s, c) / s)
+        theta_over_s = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(s, c) / s)
         v = theta_over_s * w
         # log is not differentiable at the antipode; the fallback direction is a constant
         # (stop_gradient spares autodiff from differentiating it everywhere else).

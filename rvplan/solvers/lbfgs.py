@@ -13,8 +13,19 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..clearance import segments_clear
+from . import driver
 from . import tangent as tg
-from .newton import BLOCKED, CONVERGED, MAX_ITER, NON_FINITE, RUNNING, STEP_FAILED
+from .status import BLOCKED, CONVERGED, MAX_ITER, NON_FINITE, RUNNING, STEP_FAILED
+
+
+class Pairs(NamedTuple):
+    """The last ``memory`` pairs (s, y) of steps and gradient changes, in tangent coordinates
+    at the current iterate (a ring buffer)."""
+
+    S: jax.Array  # (memory, K, b)
+    Y: jax.Array  # (memory, K, b)
+    count: jax.Array  # pairs stored so far (the newest at (count − 1) % memory)
 
 
 class State(NamedTuple):
@@ -22,9 +33,7 @@ class State(NamedTuple):
     energy: jax.Array
     grad: jax.Array
     gnorm: jax.Array
-    S: jax.Array
-    Y: jax.Array
-    count: jax.Array
+    pairs: Pairs
     iteration: jax.Array
     status: jax.Array
     history: jax.Array
@@ -56,7 +65,9 @@ def _recoord(prob, fr_old, fr_new, it_new, Z):
     return jax.vmap(one)(Z).reshape(shape)
 
 
-def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, memory: int = 20):
+def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None, memory: int = 20) -> driver.Result:
+    """Run L-BFGS from a feasible iterate (``max_step`` is not used: the line search bounds
+    the steps)."""
     dtype = it0.path.dtype
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     K, b = N + 1, n * m
@@ -68,30 +79,37 @@ def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, memory: int = 20):
     status0 = jnp.where((status0 == RUNNING) & (gn0 <= tol), CONVERGED, status0)
     history = jnp.full((max_iter + 1, 3), jnp.nan, dtype).at[0].set(jnp.array([J0, gn0, 0.0], dtype))
     zeros = jnp.zeros((memory, K, b), dtype)
-    state = State(it0, J0, g0, gn0, zeros, zeros, jnp.asarray(0), jnp.asarray(0), status0, history)
+    state = State(
+        it=it0,
+        energy=J0,
+        grad=g0,
+        gnorm=gn0,
+        pairs=Pairs(zeros, zeros, jnp.asarray(0)),
+        iteration=jnp.asarray(0),
+        status=status0,
+        history=history,
+    )
 
     def direction(s):
-        q = s.grad
-        idx = (s.count - 1 - jnp.arange(memory)) % memory  # newest first
-        valid = jnp.arange(memory) < jnp.minimum(s.count, memory)
+        q, (S, Y, count) = s.grad, s.pairs
+        idx = (count - 1 - jnp.arange(memory)) % memory  # newest first
+        valid = jnp.arange(memory) < jnp.minimum(count, memory)
 
         def first_loop(q, i):
-            si, yi = s.S[idx[i]], s.Y[idx[i]]
+            si, yi = S[idx[i]], Y[idx[i]]
             rho = 1.0 / jnp.where(valid[i], jnp.sum(yi * si), 1.0)
             a = jnp.where(valid[i], rho * jnp.sum(si * q), 0.0)
             return q - a * yi, a
 
         q, alphas = jax.lax.scan(first_loop, q, jnp.arange(memory))
         newest = idx[0]
-        sy, yy = jnp.sum(s.S[newest] * s.Y[newest]), jnp.sum(s.Y[newest] ** 2)
-        gamma = jnp.where(
-            s.count > 0, sy / jnp.where(yy > 0, yy, 1.0), 1.0 / jnp.maximum(jnp.max(jnp.abs(s.grad)), 1.0)
-        )
+        sy, yy = jnp.sum(S[newest] * Y[newest]), jnp.sum(Y[newest] ** 2)
+        gamma = jnp.where(count > 0, sy / jnp.where(yy > 0, yy, 1.0), 1.0 / jnp.maximum(jnp.max(jnp.abs(s.grad)), 1.0))
         r = gamma * q
 
         def second_loop(r, i):
             j = memory - 1 - i
-            si, yi = s.S[idx[j]], s.Y[idx[j]]
+            si, yi = S[idx[j]], Y[idx[j]]
             rho = 1.0 / jnp.where(valid[j], jnp.sum(yi * si), 1.0)
             beta = rho * jnp.sum(yi * r)
             return r + jnp.where(valid[j], si * (alphas[j] - beta), 0.0), None
@@ -126,13 +144,13 @@ def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, memory: int = 20):
         step = alpha * p
         s_new = _recoord(prob, fr, fr_t, trial, step)
         y_new = g_t - _recoord(prob, fr, fr_t, trial, s.grad)
-        S_old = _recoord(prob, fr, fr_t, trial, s.S)
-        Y_old = _recoord(prob, fr, fr_t, trial, s.Y)
+        S_old = _recoord(prob, fr, fr_t, trial, s.pairs.S)
+        Y_old = _recoord(prob, fr, fr_t, trial, s.pairs.Y)
         good_pair = jnp.sum(s_new * y_new) > 1e-12 * jnp.sqrt(jnp.sum(s_new**2) * jnp.sum(y_new**2))
-        slot = s.count % memory
+        slot = s.pairs.count % memory
         S = jnp.where(good_pair, S_old.at[slot].set(s_new), S_old)
         Y = jnp.where(good_pair, Y_old.at[slot].set(y_new), Y_old)
-        count = s.count + good_pair.astype(s.count.dtype)
+        count = s.pairs.count + good_pair.astype(s.pairs.count.dtype)
         it = jax.tree.map(lambda a, c: jnp.where(ok, a, c), trial, s.it)
         J = jnp.where(ok, J_t, s.energy)
         g = jnp.where(ok, g_t, s.grad)
@@ -141,10 +159,12 @@ def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, memory: int = 20):
         status = jnp.where(gn <= tol, CONVERGED, RUNNING)
         status = jnp.where(~(jnp.isfinite(J) & jnp.isfinite(gn)), NON_FINITE, status)
         # a failed line search whose last trial was feasible at the nodes but not between them
-        between = jnp.isfinite(tg.energy_at(prob, trial)) & ~tg.segments_clear(prob, trial.path)
+        between = jnp.isfinite(tg.energy_at(prob, trial)) & ~segments_clear(prob, trial.path)
         status = jnp.where((status == RUNNING) & ~ok, jnp.where(between, BLOCKED, STEP_FAILED), status)
         status = jnp.where((status == RUNNING) & (k >= max_iter), MAX_ITER, status)
         history = s.history.at[k].set(jnp.stack([J, gn, jnp.sqrt(jnp.sum(step**2))]))
-        return State(it, J, g, gn, S, Y, count, k, status, history)
+        return State(
+            it=it, energy=J, grad=g, gnorm=gn, pairs=Pairs(S, Y, count), iteration=k, status=status, history=history
+        )
 
-    return jax.lax.while_loop(lambda s: s.status == RUNNING, body, state)
+    return driver.result(driver.run(body, state))

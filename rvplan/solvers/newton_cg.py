@@ -19,14 +19,14 @@ inexactly by conjugate gradients (Steihaug–Toint) inside a trust region:
   negative curvature or on the boundary, and otherwise at the forcing tolerance
   η = min(0.1, √(‖g‖ / ‖g₀‖)) (superlinear). The radius follows the ratio ρ of actual to
   predicted decrease; a trial whose nodes or segments are infeasible (the certificate's
-  dense points: obstacles, and listed pairs, ``neighbors.segments_clear``) has J = +∞ and
+  dense points: obstacles, and listed pairs, ``clearance.listed_segments_clear``) has J = +∞ and
   is rejected.
 * Neighbour lists are built at every trial (so its J_h is exact) with the solver's reach
   (``neighbors.solver_reach``); when an agent has more partners than slots the loop stops
   with status OVERFLOW and the driver (``rvplan.solve``) grows the capacity and resumes from
   the last accepted iterate with the same radius: no pair is ever dropped.
 
-The whole loop is one ``lax.while_loop``; status codes are those of ``newton.py``.
+The loop is ``driver.run``'s (one ``lax.while_loop``); status codes are ``status.py``'s.
 """
 
 from __future__ import annotations
@@ -37,15 +37,14 @@ import jax
 import jax.numpy as jnp
 
 from .. import neighbors as nbm
+from ..clearance import listed_segments_clear, obstacles_clear
 from ..energy import agent_end_terms, agent_start_terms, agent_window_terms, energy_of_path
 from ..potentials import obstacle_groups
-from ..verify import SEGMENT_SAMPLES, obstacles_clear
+from . import driver
 from . import tangent as tg
 from .linalg import banded_factor, banded_factor_solve
-from .newton import AT_FLOOR, BLOCKED, CONVERGED, MAX_ITER, NON_FINITE, RUNNING, STEP_FAILED
+from .status import NON_FINITE, OVERFLOW, RUNNING
 
-#: the neighbour list of an iterate or a trial overflowed its capacity: grow and resume
-OVERFLOW = 7
 #: consecutive rejected trials after which the solve reports "step failed"
 MAX_REJECTS = 40
 _SHIFTS = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1e-1, 1.0, 10.0, 100.0)
@@ -68,9 +67,9 @@ def energy(prob, it: tg.Iterate, nb):
 
 def trial_energy(prob, it: tg.Iterate, nb):
     """J_h, +∞ unless clear of obstacles and of the listed pairs along every segment."""
-    clear = obstacles_clear(prob, it.path, SEGMENT_SAMPLES)
+    clear = obstacles_clear(prob, it.path)
     if nb is not None:
-        clear = clear & nbm.segments_clear(prob, it.path, nb, SEGMENT_SAMPLES)
+        clear = clear & listed_segments_clear(prob, it.path, nb)
     J = energy(prob, it, nb)
     return jnp.where(clear, J, jnp.inf), jnp.isfinite(J) & ~clear
 
@@ -81,18 +80,10 @@ def trial_energy(prob, it: tg.Iterate, nb):
 def _agent_end_terms_z(prob, z, xp, xN, v, Bp, Bs, S):
     """One agent's share of window N as weighted squares (``energy.agent_end_terms``) in the
     coordinates z (3, m) of x_{N−1}, x_N, v_N."""
-    M, ms = prob.manifold, Bs.shape[0]
+    M = prob.manifold
     Xp = M.retraction(xp, jnp.tensordot(z[0], Bp, axes=1))
-    if prob.case in (3, 4):
-        XN = S.project(M, M.exp(xN, jnp.tensordot(z[1, :ms], Bs, axes=1)))
-    else:
-        XN = xN
-    if prob.case in (1, 3):
-        V = S.tangent_proj(M, XN, v + jnp.tensordot(z[2, :ms], Bs, axes=1))
-    elif prob.case == 2:
-        V = v
-    else:
-        V = jnp.zeros_like(v)
+    XN = tg.agent_end_node(prob, S, xN, Bs, z[1])
+    V = tg.agent_end_velocity(prob, S, XN, v, Bs, z[2])
     return agent_end_terms(M, prob.h, prob.kappa, Xp, XN, V, prob.case != 4)
 
 
@@ -142,7 +133,7 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
     M, h = prob.manifold, prob.h
     n, N, m = prob.n_agents, prob.steps, M.dim
     dtype = it.path.dtype
-    xs, bs, free, on_set = tg._window_data(prob, it, fr)
+    xs, bs, free, on_set = tg.window_data(prob, it, fr)
 
     def agent(xs_a, bs_a, end_set, b_end):
         def one(x, B, fr_, on):
@@ -360,146 +351,127 @@ class State(NamedTuple):
     g0: jax.Array  # ‖g‖_{P⁻¹} at the first iteration (forcing sequence)
 
 
-def newton_cg(prob, it0: tg.Iterate, tol, max_iter: int, max_step, capacity: int, delta0, iter0, history0):
-    """Run trust-region Newton–CG from a feasible iterate. Returns the final ``State``.
+class Resume(NamedTuple):
+    """Where a solve stopped on OVERFLOW resumes: the radius, the iteration, the history
+    (a fresh solve: radius −1, iteration 0, NaN history)."""
 
-    ``delta0``, ``iter0``, ``history0`` resume a solve that stopped on OVERFLOW.
-    """
+    delta: jax.Array
+    iteration: jax.Array
+    history: jax.Array
+
+
+def _init(prob, it0: tg.Iterate, capacity, resume: Resume) -> State:
     dtype = it0.path.dtype
+    n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
+    nb0 = neighbour_lists(prob, it0.path, capacity)
+    J0 = energy(prob, it0, nb0)
+    over0 = jnp.asarray(False) if nb0 is None else nb0.overflow()
+    return State(
+        it=it0,
+        energy=J0,
+        nb=nb0,
+        grad=jnp.zeros((N + 1, n, m), dtype),
+        gnorm=jnp.asarray(jnp.inf, dtype),
+        delta=jnp.asarray(resume.delta, dtype),
+        iteration=jnp.asarray(resume.iteration),
+        status=jnp.where(over0, OVERFLOW, jnp.where(jnp.isfinite(J0), RUNNING, NON_FINITE)),
+        history=resume.history,
+        blocked=jnp.asarray(False),
+        rejects=jnp.asarray(0),
+        cg_total=jnp.asarray(0),
+        need=jnp.asarray(0) if nb0 is None else jnp.max(nb0.count),
+        g0=jnp.asarray(-1.0, dtype),
+    )
+
+
+def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
+    """One trust-region iteration: linearise, truncated PCG, one trial."""
+    dtype = s.it.path.dtype
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     K = N + 1
     eps = jnp.finfo(dtype).eps
     max_cg = int(min(250, 2 * K * m + 10))
-    nb0 = neighbour_lists(prob, it0.path, capacity)
-    J0 = energy(prob, it0, nb0)
-    over0 = jnp.asarray(False) if nb0 is None else nb0.overflow()
-    status0 = jnp.where(over0, OVERFLOW, jnp.where(jnp.isfinite(J0), RUNNING, NON_FINITE))
-    need0 = jnp.asarray(0) if nb0 is None else jnp.max(nb0.count)
-    state = State(
-        it0,
-        J0,
-        nb0,
-        jnp.zeros((K, n, m), dtype),
-        jnp.asarray(jnp.inf, dtype),
-        jnp.asarray(delta0, dtype),
-        jnp.asarray(iter0),
-        status0,
-        history0,
-        jnp.asarray(False),
-        jnp.asarray(0),
-        jnp.asarray(0),
-        need0,
-        jnp.asarray(-1.0, dtype),
+    it, nb = s.it, s.nb
+    fr = tg.frame(prob, it)
+    used = _used(prob, fr, dtype)
+    Z0 = jnp.zeros((K, n, m), dtype)
+
+    def grad_fn(Z):
+        return jax.grad(lambda z: energy(prob, tg.retract(prob, it, fr, z), nb))(Z) * used
+
+    g, lin = jax.linearize(grad_fn, Z0)
+    gn = tg.node_gradient_norm(prob, g.reshape(K, n * m))
+    history = driver.record(s.history, s.iteration, s.energy, gn)
+    factors = factor_agents(agent_bands(prob, it, fr, nb))
+
+    def prec(r):
+        return precondition(factors, r) * used
+
+    def hvp(v):
+        return lin(v * used) * used + v * (1.0 - used)
+
+    gP = jnp.sqrt(jnp.maximum(_dot(g, prec(g)), 0.0))
+    g0 = jnp.where(s.g0 > 0, s.g0, jnp.maximum(gP, 1e-300))
+    delta = jnp.where(s.delta > 0, s.delta, jnp.maximum(gP, 1e-12))
+    eta = jnp.minimum(0.1, jnp.sqrt(gP / g0))
+    p, Hp, k_cg, boundary = steihaug(g, hvp, prec, delta, eta, max_cg)
+    if max_step is not None:
+        c = driver.cap_step(p, max_step, p.shape)
+        p, Hp = c * p, c * Hp
+    pred = -(_dot(g, p) + 0.5 * _dot(p, Hp))
+    pP = jnp.sqrt(jnp.maximum(_dot(p, _apply_P(factors, p, used)), 0.0))
+    stop = driver.stopping(
+        gn, tol, ~boundary & driver.at_rounding_floor(p, g, it.path, s.energy), s.iteration, max_iter
     )
 
-    def cond(s):
-        return s.status == RUNNING
-
-    def body(s):
-        it, nb = s.it, s.nb
-        fr = tg.frame(prob, it)
-        used = _used(prob, fr, dtype)
-        Z0 = jnp.zeros((K, n, m), dtype)
-
-        def grad_fn(Z):
-            return jax.grad(lambda z: energy(prob, tg.retract(prob, it, fr, z), nb))(Z) * used
-
-        g, lin = jax.linearize(grad_fn, Z0)
-        gn = tg.node_gradient_norm(prob, g.reshape(K, n * m))
-        history = s.history.at[s.iteration, 1].set(gn).at[s.iteration, 0].set(s.energy)
-        factors = factor_agents(agent_bands(prob, it, fr, nb))
-
-        def prec(r):
-            return precondition(factors, r) * used
-
-        def hvp(v):
-            return lin(v * used) * used + v * (1.0 - used)
-
-        gP = jnp.sqrt(jnp.maximum(_dot(g, prec(g)), 0.0))
-        g0 = jnp.where(s.g0 > 0, s.g0, jnp.maximum(gP, 1e-300))
-        delta = jnp.where(s.delta > 0, s.delta, jnp.maximum(gP, 1e-12))
-        eta = jnp.minimum(0.1, jnp.sqrt(gP / g0))
-        p, Hp, k_cg, boundary = steihaug(g, hvp, prec, delta, eta, max_cg)
-        if max_step is not None:
-            node = jnp.max(jnp.linalg.norm(p, axis=-1))
-            c = jnp.minimum(1.0, max_step / jnp.maximum(node, 1e-300))
-            p, Hp = c * p, c * Hp
-        pred = -(_dot(g, p) + 0.5 * _dot(p, Hp))
-        pP = jnp.sqrt(jnp.maximum(_dot(p, _apply_P(factors, p, used)), 0.0))
-
-        done = gn <= tol
-        size = jnp.maximum(jnp.abs(s.energy), 1.0)
-        path_scale = 1.0 + jnp.max(jnp.abs(it.path))
-        done_floor = (
-            ~done
-            & ~boundary
-            & (jnp.max(jnp.abs(p)) <= 1e3 * eps * path_scale)
-            & (jnp.abs(_dot(p, g)) <= 1e3 * eps * size)
-        )
-        limit = ~done & ~done_floor & (s.iteration >= max_iter)
-        go = ~done & ~done_floor & ~limit
-
-        trial = tg.retract(prob, it, fr, p)
-        nb_t = neighbour_lists(prob, trial.path, capacity)
-        over = jnp.asarray(False) if nb_t is None else nb_t.overflow()
-        J_t, between = trial_energy(prob, trial, nb_t)
-        actual = s.energy - J_t
-        rho = actual / jnp.where(pred > 0, pred, 1.0)
-        negligible = (pred <= 100.0 * eps * size) & (actual >= -1e4 * eps * size)
-        usable = jnp.isfinite(J_t) & ~over
-        accept = go & usable & ((rho > 1e-4) | negligible)
-        shrink = ~usable | (rho < 0.25)
-        grow = usable & (rho > 0.75) & boundary
-        delta_new = jnp.where(shrink, 0.25 * jnp.minimum(delta, pP), jnp.where(grow, 2.0 * delta, delta))
-
-        it_new = jax.tree.map(lambda a, b: jnp.where(accept, a, b), trial, it)
-        nb_new = None if nb is None else jax.tree.map(lambda a, b: jnp.where(accept, a, b), nb_t, nb)
-        J = jnp.where(accept, J_t, s.energy)
-        stop = done | done_floor | limit
-        kk = jnp.where(stop, s.iteration, s.iteration + 1)
-        status = jnp.where(done, CONVERGED, jnp.where(done_floor, AT_FLOOR, jnp.where(limit, MAX_ITER, RUNNING)))
-        status = jnp.where(~jnp.isfinite(gn), NON_FINITE, status)
-        status = jnp.where(go & over, OVERFLOW, status)
-        rejects = jnp.where(accept, 0, s.rejects + 1)
-        # a trial feasible at the nodes but not between them since the last real decrease:
-        # when the solve then stalls, that is the reason
-        real = accept & ~negligible
-        blocked = jnp.where(go, jnp.where(real, between, s.blocked | between), s.blocked)
-        # the radius at the rounding level of the path: no step can change anything any more
-        tiny = delta_new <= 1e3 * eps * path_scale
-        failed = (status == RUNNING) & ((rejects >= MAX_REJECTS) | (go & tiny & ~real))
-        status = jnp.where(failed, STEP_FAILED, status)
-        status = jnp.where(((status == STEP_FAILED) | (status == MAX_ITER)) & blocked, BLOCKED, status)
-        # an overflowing trial is not an iteration: it is redone with more capacity
-        kk = jnp.where(status == OVERFLOW, s.iteration, kk)
-        step_len = jnp.where(accept, jnp.sqrt(_dot(p, p)), 0.0)
-        row = jnp.stack([J, jnp.nan, step_len, k_cg.astype(dtype)])
-        history = jnp.where(stop | (status == OVERFLOW), history, history.at[kk].set(row))
-        need = s.need if nb_t is None else jnp.maximum(s.need, jnp.max(nb_t.count))
-        return State(
-            it_new,
-            J,
-            nb_new,
-            g,
-            gn,
-            jnp.where(go, delta_new, delta),
-            kk,
-            status,
-            history,
-            blocked,
-            rejects,
-            s.cg_total + jnp.where(go, k_cg, 0),
-            need,
-            g0,
-        )
-
-    state = jax.lax.while_loop(cond, body, state)
-    final = jnp.where(
-        (state.status != OVERFLOW) & ~(jnp.isfinite(state.energy) & jnp.isfinite(state.gnorm)),
-        NON_FINITE,
-        state.status,
+    trial = tg.retract(prob, it, fr, p)
+    nb_t = neighbour_lists(prob, trial.path, capacity)
+    over = jnp.asarray(False) if nb_t is None else nb_t.overflow()
+    J_t, between = trial_energy(prob, trial, nb_t)
+    rho, negligible = driver.model_ratio(s.energy, J_t, pred)
+    usable = jnp.isfinite(J_t) & ~over
+    accept = stop.go & usable & ((rho > 1e-4) | negligible)
+    shrink = ~usable | (rho < 0.25)
+    grow = usable & (rho > 0.75) & boundary
+    delta_new = jnp.where(shrink, 0.25 * jnp.minimum(delta, pP), jnp.where(grow, 2.0 * delta, delta))
+    J = jnp.where(accept, J_t, s.energy)
+    rejects = jnp.where(accept, 0, s.rejects + 1)
+    # a trial feasible at the nodes but not between them since the last real decrease:
+    # when the solve then stalls, that is the reason
+    real = accept & ~negligible
+    blocked = jnp.where(stop.go, jnp.where(real, between, s.blocked | between), s.blocked)
+    # the radius at the rounding level of the path: no step can change anything any more
+    tiny = delta_new <= 1e3 * eps * (1.0 + jnp.max(jnp.abs(it.path)))
+    failing = (rejects >= MAX_REJECTS) | (stop.go & tiny & ~real)
+    status = driver.next_status(stop, gn, failing, blocked, overflow=over)
+    # an overflowing trial is not an iteration: it is redone with more capacity
+    step_len = jnp.where(accept, jnp.sqrt(_dot(p, p)), 0.0)
+    row = jnp.stack([J, jnp.nan, step_len, k_cg.astype(dtype)])
+    k, history = driver.advance(s.iteration, history, stop.any | (status == OVERFLOW), row)
+    return State(
+        it=driver.select(accept, trial, it),
+        energy=J,
+        nb=None if nb is None else driver.select(accept, nb_t, nb),
+        grad=g,
+        gnorm=gn,
+        delta=jnp.where(stop.go, delta_new, delta),
+        iteration=k,
+        status=status,
+        history=history,
+        blocked=blocked,
+        rejects=rejects,
+        cg_total=s.cg_total + jnp.where(stop.go, k_cg, 0),
+        need=s.need if nb_t is None else jnp.maximum(s.need, jnp.max(nb_t.count)),
+        g0=g0,
     )
-    return state._replace(status=final)
+
+
+def newton_cg(prob, it0: tg.Iterate, tol, max_iter: int, max_step, capacity: int, resume: Resume) -> driver.Result:
+    """Run trust-region Newton–CG from a feasible iterate (``resume``: where a solve that
+    stopped on OVERFLOW goes on). The result's stats: "delta" (the radius to resume with),
+    "need" (the largest partner count seen) and "cg_steps"."""
+    state = driver.run(lambda s: _step(prob, tol, max_iter, max_step, capacity, s), _init(prob, it0, capacity, resume))
+    return driver.result(state, delta=state.delta, need=state.need, cg_steps=state.cg_total)
 
 
 def _apply_P(factors, p, used):

@@ -22,8 +22,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..clearance import segments_clear
 from ..energy import agent_start, agent_window, end_window, energy_of_path, has_potential, node_potential
-from ..verify import segments_clear  # noqa: F401  (re-exported for the solvers)
 
 
 class Iterate(NamedTuple):
@@ -58,38 +58,54 @@ def _free(M, xbar, B, z, second_order=False):
     return jax.vmap(lambda x, b, zz: step(x, jnp.tensordot(zz, b, axes=1)))(xbar, B, z)
 
 
+def agent_end_node(prob, S, x, B, z):
+    """One agent's end node at coordinates z (the first dim S used) around x: where it is free
+    on S (cases 3, 4) proj_S(exp(x, B z)), B (dim S, *ps) a basis of T_x S; else x."""
+    if prob.case not in (3, 4):
+        return x
+    M = prob.manifold
+    return S.project(M, M.exp(x, jnp.tensordot(z[: B.shape[0]], B, axes=1)))
+
+
+def agent_end_velocity(prob, S, x, v, B, z):
+    """One agent's end velocity at coordinates z around v: free in T S (cases 1, 3)
+    P_{T S}(v + B z) at the end node x; the given v (case 2); none, 0 (case 4)."""
+    if prob.case == 2:
+        return v
+    if prob.case == 4:
+        return jnp.zeros_like(v)
+    return S.tangent_proj(prob.manifold, x, v + jnp.tensordot(z[: B.shape[0]], B, axes=1))
+
+
 def _end_node(prob, xbar, Bs, z):
     if prob.case not in (3, 4):
         return xbar
-    M, ms = prob.manifold, Bs.shape[1]
-    return jax.vmap(lambda s, x, b, zz: s.project(M, M.exp(x, jnp.tensordot(zz[:ms], b, axes=1))))(
-        prob.end_set, xbar, Bs, z
-    )
+    return jax.vmap(lambda s, x, b, zz: agent_end_node(prob, s, x, b, zz))(prob.end_set, xbar, Bs, z)
 
 
 def _end_velocity(prob, X, vbar, Bs, z):
-    if prob.case == 2:
+    if prob.case == 2:  # from the problem, so that it carries its own derivative
         return prob.end_velocity
-    if prob.case == 4:
-        return jnp.zeros_like(vbar)
-    M, ms = prob.manifold, Bs.shape[1]
-    return jax.vmap(lambda s, x, v, b, zz: s.tangent_proj(M, x, v + jnp.tensordot(zz[:ms], b, axes=1)))(
-        prob.end_set, X, vbar, Bs, z
-    )
+    return jax.vmap(lambda s, x, v, b, zz: agent_end_velocity(prob, s, x, v, b, zz))(prob.end_set, X, vbar, Bs, z)
 
 
 def retract(prob, it: Iterate, fr: Frame, Z) -> Iterate:
-    """The iterate with tangent coordinates Z (K, n, m) around ``it``."""
+    """P(Z, θ): the iterate with tangent coordinates Z (K, n, m) around ``it``.
+
+    The fixed data, the start and a fixed end (cases 1, 2), are read from ``prob`` (the
+    iterate holds the same values), so that the path carries their derivatives with respect
+    to the problem's arrays θ (``rvplan.implicit``).
+    """
     M, N = prob.manifold, prob.steps
     nodes = jnp.moveaxis(it.path, 1, 0)
     interior = jax.vmap(lambda x, b, z: _free(M, x, b, z))(nodes[1:N], fr.nodes[1:N], Z[: N - 1])
-    end = _end_node(prob, nodes[N], fr.end, Z[N - 1])
+    end = prob.end if prob.case in (1, 2) else _end_node(prob, nodes[N], fr.end, Z[N - 1])
     v = _end_velocity(prob, end, it.v_end, fr.end, Z[N])
-    path = jnp.concatenate([nodes[:1], interior, end[None]])
+    path = jnp.concatenate([prob.start[None], interior, end[None]])
     return Iterate(jnp.moveaxis(path, 0, 1), v)
 
 
-def _window_data(prob, it: Iterate, fr: Frame):
+def window_data(prob, it: Iterate, fr: Frame):
     """Per-window data of the windows c = 1 … N − 1 (blocks c − 1, c, c + 1).
 
     All of them share one code path (so one Hessian is compiled): a node that is fixed
@@ -113,9 +129,7 @@ def agent_window_points(prob, z, xs, bs, free, on_set, end_set, b_end):
     M = prob.manifold
     X = [M.retraction(xs[i], jnp.tensordot(free[i] * z[i], bs[i], axes=1)) for i in range(3)]
     if prob.case in (3, 4):
-        ms = b_end.shape[0]
-        on = end_set.project(M, M.exp(xs[2], jnp.tensordot(z[2, :ms], b_end, axes=1)))
-        X[2] = jnp.where(on_set, on, X[2])
+        X[2] = jnp.where(on_set, agent_end_node(prob, end_set, xs[2], b_end, z[2]), X[2])
     return X
 
 
@@ -177,7 +191,7 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame):
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     b = n * m
     dtype = it.path.dtype
-    xs, bs, free, on_set = _window_data(prob, it, fr)
+    xs, bs, free, on_set = window_data(prob, it, fr)
 
     def agent(xs_a, bs_a, end_set, b_end):
         def one(x, B, fr_, on):
@@ -251,7 +265,7 @@ def energy_at(prob, it: Iterate):
 
 def trial_energy(prob, it: Iterate):
     """J_h of a trial iterate, +∞ unless its path is clear of obstacles and of the other
-    agents at dense points of every segment (``verify.segments_clear``, the certificate's
+    agents at dense points of every segment (``clearance.segments_clear``, the certificate's
     test): the solvers accept no step that tunnels between nodes."""
     return jnp.where(segments_clear(prob, it.path), energy_at(prob, it), jnp.inf)
 

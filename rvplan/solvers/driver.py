@@ -1,0 +1,136 @@
+"""The iteration driver every solver runs on: one loop, one set of stopping and acceptance rules.
+
+A solver is a state (a NamedTuple with at least ``it``, ``energy``, ``gnorm``, ``iteration``,
+``status`` and ``history``) and a ``step`` that maps a state to the next; ``run`` iterates
+the step in one ``lax.while_loop`` while the status is RUNNING (the way optimistix keeps one
+loop and small solver steps). The rules the two Newton methods share are written here once:
+
+* ``stopping``: tol reached, the rounding floor (a step and its decrement at the rounding
+  level), the iteration limit;
+* ``model_ratio``: the ratio ρ of actual to predicted decrease, and when a decrease is
+  negligible (at the rounding floor ρ is noise: J_h is known to ~1e-13 relative only);
+* ``next_status``: the status after a step, from the stop tests, the solver's own failure
+  test and whether its trials were blocked between nodes;
+* ``record`` / ``advance``: the history rows and the iteration counter.
+
+Each solver returns a ``Result``, what its compiled program hands back to ``rv.solve``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .status import AT_FLOOR, BLOCKED, CONVERGED, MAX_ITER, NON_FINITE, OVERFLOW, RUNNING, STEP_FAILED
+
+
+class Result(NamedTuple):
+    """What a solver's program returns."""
+
+    it: object  # tangent.Iterate: the final path and end velocities
+    energy: jax.Array  # J_h at ``it``
+    gnorm: jax.Array  # max_k ‖grad at node k‖ / h at ``it``
+    iterations: jax.Array
+    status: jax.Array  # a code of ``status``
+    history: jax.Array  # (max_iter + 1, columns): energy, gradient measure, step length, ...
+    stats: dict  # solver-specific counters (Newton–CG: "delta", "need", "cg_steps")
+
+
+def run(step, state):
+    """Iterate ``state = step(state)`` while its status is RUNNING (one ``lax.while_loop``).
+
+    A solve that ends with a non-finite energy or gradient measure ends NON_FINITE (an
+    OVERFLOW stop is left as it is: the driver resumes it with more capacity).
+    """
+    state = jax.lax.while_loop(lambda s: s.status == RUNNING, step, state)
+    bad = (state.status != OVERFLOW) & ~(jnp.isfinite(state.energy) & jnp.isfinite(state.gnorm))
+    return state._replace(status=jnp.where(bad, NON_FINITE, state.status))
+
+
+def result(state, **stats) -> Result:
+    """The ``Result`` of a final state."""
+    return Result(state.it, state.energy, state.gnorm, state.iteration, state.status, state.history, stats)
+
+
+def at_rounding_floor(p, grad, path, energy):
+    """A step p whose size and decrement ⟨p, g⟩ are at the rounding level of the path and of
+    J_h: the iterate is the minimiser to working precision (the gradient's rounding floor,
+    ~ eps / h⁴ in the stopping measure, may lie above a small tol for large N)."""
+    eps = jnp.finfo(path.dtype).eps
+    size = jnp.maximum(jnp.abs(energy), 1.0)
+    path_scale = 1.0 + jnp.max(jnp.abs(path))
+    return (jnp.max(jnp.abs(p)) <= 1e3 * eps * path_scale) & (jnp.abs(jnp.sum(p * grad)) <= 1e3 * eps * size)
+
+
+class Stop(NamedTuple):
+    """The stop tests of one iteration (mutually exclusive; ``go``: none holds)."""
+
+    done: jax.Array  # the gradient measure reached tol
+    floor: jax.Array  # the rounding floor (``at_rounding_floor``)
+    limit: jax.Array  # the iteration limit
+    go: jax.Array
+
+    @property
+    def any(self):
+        return self.done | self.floor | self.limit
+
+
+def stopping(gnorm, tol, floor, iteration, max_iter) -> Stop:
+    """The stop tests, checked after the linearisation at the iterate (so that the final
+    gradient is always the one at the returned iterate)."""
+    done = gnorm <= tol
+    floor = ~done & floor
+    limit = ~done & ~floor & (iteration >= max_iter)
+    return Stop(done, floor, limit, ~done & ~floor & ~limit)
+
+
+def model_ratio(energy, trial_energy, predicted):
+    """(ρ, negligible): actual over predicted decrease, and whether the step is one the model
+    calls negligible and J_h does not rise beyond its rounding noise (acceptable at the
+    rounding floor, where ρ is noise)."""
+    eps = jnp.finfo(energy.dtype).eps
+    size = jnp.maximum(jnp.abs(energy), 1.0)
+    actual = energy - trial_energy
+    rho = actual / jnp.where(predicted > 0, predicted, 1.0)
+    negligible = (predicted <= 100.0 * eps * size) & (actual >= -1e4 * eps * size)
+    return rho, negligible
+
+
+def next_status(stop: Stop, gnorm, failing, blocked, overflow=False):
+    """The status after an iteration: CONVERGED, AT_FLOOR, MAX_ITER or RUNNING by the stop
+    tests; NON_FINITE for a non-finite gradient measure; OVERFLOW where a list overflowed;
+    STEP_FAILED where a running solve is ``failing``; BLOCKED for a failure or the limit
+    reached while the trials were ``blocked`` between nodes (the reason it stalled)."""
+    status = jnp.where(stop.done, CONVERGED, jnp.where(stop.floor, AT_FLOOR, jnp.where(stop.limit, MAX_ITER, RUNNING)))
+    status = jnp.where(~jnp.isfinite(gnorm), NON_FINITE, status)
+    if overflow is not False:
+        status = jnp.where(stop.go & overflow, OVERFLOW, status)
+    status = jnp.where((status == RUNNING) & failing, STEP_FAILED, status)
+    return jnp.where(((status == STEP_FAILED) | (status == MAX_ITER)) & blocked, BLOCKED, status)
+
+
+def record(history, iteration, energy, gnorm):
+    """History row ``iteration`` gets the energy and the gradient measure at the iterate."""
+    return history.at[iteration, 1].set(gnorm).at[iteration, 0].set(energy)
+
+
+def advance(iteration, history, hold, row):
+    """The next iteration's counter and history: unchanged where ``hold`` (a stop, or a turn
+    that did not end an iteration), else counted and its ``row`` written."""
+    k = jnp.where(hold, iteration, iteration + 1)
+    return k, jnp.where(hold, history, history.at[k].set(row))
+
+
+def select(pred, new, old):
+    """``new`` where ``pred`` else ``old``, leaf by leaf."""
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), new, old)
+
+
+def cap_step(p, max_step, node_shape):
+    """The factor (≤ 1) that caps the tangent step of every node at ``max_step`` (None: 1)."""
+    if max_step is None:
+        return jnp.ones((), p.dtype)
+    node = jnp.max(jnp.linalg.norm(p.reshape(node_shape), axis=-1))
+    return jnp.minimum(1.0, max_step / jnp.maximum(node, 1e-300))

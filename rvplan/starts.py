@@ -1,0 +1,333 @@
+"""Initial paths: the geodesic start, sideways detours, the feasible start, multistart
+starts, a user's init checked, and the start of a traced (differentiated) solve.
+
+Every solver starts from an iterate that is feasible along its segments
+(``clearance.segments_clear``): the solvers accept no step that leaves the feasible set, so
+a start that is not feasible could never become so.
+
+* ``geodesic_start``: every agent on the geodesic from its start to its end (the end
+  projected onto S where it is free);
+* ``detours``: the geodesic start bent by sine bumps along a normal of the path, at several
+  amplitudes and side patterns (all left, all right, alternating), scored by J_h;
+* ``agent_detours``: each agent's own best detour, scored by its own terms (linear in the
+  number of agents: the many-agent start);
+* ``feasible_start``: the first feasible of these (the lowest-energy one of its kind);
+* ``multistart_inits``: one start per side pattern, for ``init="multistart"``;
+* ``initial``: ``feasible_start`` or a user's init, checked and completed;
+* ``traced_start`` / ``traced_initial``: the same choices in JAX, for the traced solve.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import neighbors as nbm
+from ._programs import program
+from .clearance import (
+    SEGMENT_SAMPLES,
+    certified,
+    dense_points,
+    listed_segments_clear,
+    obstacle_clearance,
+    obstacles_clear,
+    segments_clear,
+)
+from .energy import agent_kinetic, energy_of_path, trapezoid_weights
+from .manifolds import SE2, Euclidean
+from .potentials import obstacles_value
+from .problem import check_path
+from .solvers.tangent import Iterate
+
+#: detour amplitudes (× the bump scale: 1 on curved spaces, the start–end distance on flat ones)
+AMPLITUDES = (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.4)
+#: starts of a multistart solve: the geodesic one (where feasible) and the best detour of
+#: each side pattern; a fixed count, so one compiled program serves every problem of a structure
+MULTISTARTS = 5
+
+
+def project_end(prob, X):
+    """The end nodes (n, *ps) for guesses X: the fixed end (cases 1, 2), else X projected onto S."""
+    if prob.case in (1, 2):
+        return prob.end
+    M = prob.manifold
+    return jax.vmap(lambda s, x: s.project(M, x, iterations=30))(prob.end_set, X)
+
+
+def end_velocity_guess(prob, path):
+    """End velocities for a path: the given ones (case 2), zeros (case 4), else the last
+    segment's velocity projected onto T S (cases 1, 3)."""
+    M = prob.manifold
+    if prob.case == 2:
+        return prob.end_velocity
+    if prob.case == 4:
+        return jnp.zeros_like(prob.end_velocity)
+    v = -jax.vmap(M.log)(path[:, -1], path[:, -2]) / prob.h
+    return jax.vmap(lambda s, x, w: s.tangent_proj(M, x, w))(prob.end_set, path[:, -1], v)
+
+
+def _completed(prob, path) -> Iterate:
+    """The iterate of ``path`` with its first node the start, its end node on the end data
+    and its end velocities guessed."""
+    path = path.at[:, 0].set(prob.start).at[:, -1].set(project_end(prob, path[:, -1]))
+    return Iterate(path, end_velocity_guess(prob, path))
+
+
+@program
+def geodesic_start(prob) -> Iterate:
+    """Geodesic interpolation consistent with the boundary data (end projected onto S)."""
+    M, N, T = prob.manifold, prob.steps, prob.horizon
+    x0 = prob.start
+    xN = project_end(prob, jax.vmap(M.exp)(x0, T * prob.start_velocity))
+    s = jnp.linspace(0.0, 1.0, N + 1, dtype=x0.dtype)
+    direction = jax.vmap(M.log)(x0, xN)
+    path = jax.vmap(lambda x, d: jax.vmap(lambda t: M.exp(x, t * d))(s))(x0, direction)
+    path = path.at[:, 0].set(x0).at[:, -1].set(xN)
+    return Iterate(path, end_velocity_guess(prob, path))
+
+
+def _normals(prob, path):
+    """A unit tangent direction at every node, orthogonal to the path's direction."""
+    M = prob.manifold
+
+    def at(x, y):
+        u = M.log(x, y)
+        nu = M.norm(x, u)
+        u = u / jnp.where(nu > 0, nu, 1.0)
+        basis = M.tangent_basis(x)
+        cand = jax.vmap(lambda b: b - M.inner(x, b, u) * u)(basis)
+        if isinstance(M, SE2):
+            cand = cand[:2]  # push positions, not the angle
+        norms = jax.vmap(lambda c: M.norm(x, c))(cand)
+        best = jnp.argmax(norms)
+        return cand[best] / norms[best]
+
+    target = jnp.concatenate([path[:, 1:], path[:, -2:-1]], axis=1)
+    return jax.vmap(jax.vmap(at))(path, target)
+
+
+def _bump_scale(prob, it):
+    M, N = prob.manifold, prob.steps
+    dtype = it.path.dtype
+    bump = jnp.sin(jnp.pi * jnp.arange(N + 1) / N).astype(dtype)
+    if isinstance(M, (SE2, Euclidean)):
+        scale = jnp.maximum(jnp.max(jax.vmap(M.dist)(prob.start, it.path[:, -1])), 1e-3)
+    else:
+        scale = jnp.ones((), dtype)
+    return bump, scale
+
+
+@program
+def detours(prob, it: Iterate):
+    """All sideways detours of the geodesic start ``it`` and their J_h (+∞ where a segment is
+    not clear): paths (C, n, N + 1, *ps), end velocities (C, n, *ps), energies (C,); C runs
+    over amplitudes (slow) and side patterns (fast)."""
+    M, n = prob.manifold, prob.n_agents
+    dtype = it.path.dtype
+    normals = _normals(prob, it.path)
+    bump, scale = _bump_scale(prob, it)
+    alt = (-1.0) ** np.arange(n)
+    patterns = jnp.asarray(np.stack([np.ones(n), -np.ones(n), alt, -alt]), dtype)  # (P, n)
+    amps = jnp.asarray(AMPLITUDES, dtype)
+    w = (amps[:, None, None, None] * patterns[None, :, :, None]).reshape(-1, n, 1) * scale * bump  # (C, n, N + 1)
+
+    def candidate(wc):
+        tangent = normals * wc.reshape(wc.shape + (1,) * (normals.ndim - 2))
+        path = jax.vmap(jax.vmap(M.exp))(it.path, tangent)
+        path = path.at[:, 0].set(it.path[:, 0]).at[:, -1].set(it.path[:, -1])
+        v_end = end_velocity_guess(prob, path)
+        J = jnp.where(segments_clear(prob, path), energy_of_path(prob, path, v_end), jnp.inf)
+        return path, v_end, J
+
+    return jax.vmap(candidate)(w)
+
+
+@program
+def agent_detours(prob, it: Iterate):
+    """Every agent's own best sideways detour: (n, N + 1, *ps).
+
+    For each agent separately, the geodesic start and its sine-bump detours to both sides
+    at every amplitude are scored by the agent's own terms of J_h (accelerations, velocity
+    term, obstacles; +∞ where a segment crosses an obstacle) and the lowest is kept. Pairs
+    are not looked at: the combination is checked as a whole afterwards. Linear in the
+    number of agents, so it serves fleets where one side pattern for all cannot.
+    """
+    M = prob.manifold
+    normals = _normals(prob, it.path)
+    bump, scale = _bump_scale(prob, it)
+    amps = jnp.asarray((0.0,) + AMPLITUDES, it.path.dtype)
+    w = jnp.concatenate([amps, -amps[1:]]) * scale  # (C,)
+
+    def score(x0, v0, path, v_end):
+        kin = agent_kinetic(prob, x0, v0, path, v_end)
+        wk = trapezoid_weights(prob, path.dtype)
+        pot = jnp.sum(wk * jax.vmap(lambda x: obstacles_value(M, prob.obstacles, x))(path)) if prob.obstacles else 0.0
+        clear = jnp.all(obstacle_clearance(prob, dense_points(M, path[None], SEGMENT_SAMPLES)) > 0)
+        return jnp.where(clear, kin + pot, jnp.inf)
+
+    def agent(x0, v0, path, nrm, v_end):
+        def cand(wc):
+            tangent = nrm * (wc * bump).reshape((-1,) + (1,) * (nrm.ndim - 1))
+            p = jax.vmap(M.exp)(path, tangent)
+            p = p.at[0].set(path[0]).at[-1].set(path[-1])
+            return p, score(x0, v0, p, v_end)
+
+        ps, J = jax.vmap(cand)(w)
+        return ps[jnp.argmin(jnp.where(jnp.isfinite(J), J, jnp.inf))]
+
+    return jax.vmap(agent)(prob.start, prob.start_velocity, it.path, normals, it.v_end)
+
+
+@program
+def _feasible(prob, path, v_end):
+    """Finite J_h at the nodes and clear along dense points of every segment."""
+    return jnp.isfinite(energy_of_path(prob, path, v_end)) & segments_clear(prob, path)
+
+
+@program
+def _feasible_listed(prob, path, v_end, nb):
+    J = energy_of_path(prob, path, v_end, nb)
+    return jnp.isfinite(J) & obstacles_clear(prob, path) & listed_segments_clear(prob, path, nb)
+
+
+def is_feasible(prob, path, v_end) -> bool:
+    """Finite J_h at the nodes and clear along dense points of every segment.
+
+    Many agents: the certificate itself (``rv.clearance``, through neighbour lists, so memory
+    stays linear in the number of agents), whose programs the solution's certificate reuses.
+    Clear at the nodes means finite obstacle and collision barriers; only a user potential
+    needs J_h evaluated.
+    """
+    if nbm.pairs_listed(prob):
+        if not certified(prob, path):
+            return False
+        if prob.potential is None:
+            return True
+        return bool(_feasible_listed(prob, path, v_end, nbm.solver_lists(prob, path)))
+    return bool(_feasible(prob, path, v_end))
+
+
+def feasible_start(prob) -> Iterate:
+    """The geodesic start if feasible; otherwise the lowest-energy feasible sideways detour.
+
+    Detours bend every agent's geodesic by a sine bump along a normal of the path, with
+    several amplitudes and several side patterns (all left, all right, alternating); among
+    the feasible ones the one with the lowest J_h is returned, which keeps the start away
+    from the barriers (a start that only just clears them makes the first Newton steps tiny).
+    All candidates are built and evaluated in one compiled, vmapped program. Many agents
+    (and a last resort for few): every agent its own best detour (``agent_detours``).
+    """
+    it = geodesic_start(prob)
+    if is_feasible(prob, it.path, it.v_end):
+        return it
+    tried = 0
+    if not nbm.pairs_listed(prob):
+        paths, v_ends, energies = detours(prob, it)
+        energies = np.asarray(energies)
+        ok = np.isfinite(energies)
+        tried = len(energies)
+        if ok.any():
+            best = int(np.argmin(np.where(ok, energies, np.inf)))
+            return Iterate(jax.device_put(np.asarray(paths)[best]), jax.device_put(np.asarray(v_ends)[best]))
+    path = agent_detours(prob, it)
+    own = Iterate(path, end_velocity_guess(prob, path))
+    if is_feasible(prob, own.path, own.v_end):
+        return own
+    raise ValueError(
+        "init: the geodesic start crosses an obstacle or a collision and none of the "
+        f"{tried + 1} sideways detours is clear along its segments; pass a feasible init= path"
+    )
+
+
+@program
+def _checked(prob, path):
+    """A user's initial path in one program: whether it is finite, on M and starts at the
+    start, and its completed iterate (``_completed``)."""
+    M = prob.manifold
+    finite = jnp.all(jnp.isfinite(path))
+    on = jnp.all(jax.vmap(jax.vmap(lambda x: M.belongs(x, atol=1e-6)))(path))
+    start_gap = jnp.max(jax.vmap(M.dist)(path[:, 0], prob.start))
+    return finite, on, start_gap, _completed(prob, path)
+
+
+def initial(prob, init) -> Iterate:
+    """The solver's first iterate: ``feasible_start`` (init None) or the user's ``init``
+    (a path shaped like ``sol.path``), checked (finite, on M, starting at the start, feasible
+    along its segments; a ``ValueError`` naming what is wrong) and completed: its end node
+    set on the end data (projected onto S where free) and its end velocities guessed."""
+    if init is None:
+        return feasible_start(prob)
+    path = check_path(prob, jnp.asarray(init, dtype=prob.start.dtype), "init")
+    finite, on, start_gap, it = _checked(prob, path)
+    if not bool(finite):
+        raise ValueError("init: contains NaN or inf")
+    if not bool(on):
+        raise ValueError(f"init: some nodes are not points of {prob.manifold!r}")
+    if float(start_gap) > 1e-8:
+        raise ValueError("init: the first node of every agent must be its start")
+    if not is_feasible(prob, it.path, it.v_end):
+        raise ValueError(
+            "init: the path is infeasible (a node, or a segment between nodes, is inside an obstacle or in collision)"
+        )
+    return it
+
+
+def multistart_inits(prob) -> np.ndarray:
+    """Feasible starts that pass obstacles and each other on different sides: (5, *sol.path.shape).
+
+    The geodesic start where it is feasible, and for each side pattern of the detours (all
+    agents left, all right, alternating, the opposite alternation) its lowest-energy
+    feasible detour. Missing ones are filled with repeats (solved, then merged).
+    """
+    it = geodesic_start(prob)
+    paths, _, energies = detours(prob, it)
+    E = np.asarray(energies).reshape(len(AMPLITUDES), -1)  # (amplitude, pattern)
+    starts = []
+    if bool(_feasible(prob, it.path, it.v_end)):
+        starts.append(np.asarray(it.path))
+    for p in range(E.shape[1]):
+        col = np.where(np.isfinite(E[:, p]), E[:, p], np.inf)
+        if np.isfinite(col).any():
+            starts.append(np.asarray(paths[int(np.argmin(col)) * E.shape[1] + p]))
+    if not starts:
+        raise ValueError(
+            "init: no feasible start for a multistart: the geodesic start and every sideways detour cross an "
+            "obstacle or a collision; pass a feasible init= path"
+        )
+    starts = starts[:MULTISTARTS]
+    starts += [starts[0]] * (MULTISTARTS - len(starts))
+    return np.stack(starts)
+
+
+def traced_start(prob) -> Iterate:
+    """``feasible_start`` in JAX: the geodesic start if clear, else the lowest-energy detour."""
+    it = geodesic_start(prob)
+    ok = jnp.isfinite(energy_of_path(prob, it.path, it.v_end)) & segments_clear(prob, it.path)
+    paths, v_ends, E = detours(prob, it)
+    best = jnp.argmin(E)
+    return Iterate(jnp.where(ok, it.path, paths[best]), jnp.where(ok, it.v_end, v_ends[best]))
+
+
+def traced_initial(prob, init) -> Iterate:
+    """``initial`` in JAX (no checks), with no derivative: the solution does not depend on
+    its start."""
+    it = traced_start(prob) if init is None else _completed(prob, jnp.asarray(init, prob.start.dtype))
+    return jax.lax.stop_gradient(it)
+
+
+__all__ = [
+    "AMPLITUDES",
+    "MULTISTARTS",
+    "agent_detours",
+    "detours",
+    "end_velocity_guess",
+    "feasible_start",
+    "geodesic_start",
+    "initial",
+    "is_feasible",
+    "multistart_inits",
+    "project_end",
+    "traced_initial",
+    "traced_start",
+]
