@@ -37,7 +37,15 @@ import numpy as np
 
 from . import neighbors as nbm
 from ._programs import program
-from .potentials import obstacles_clearance, obstacles_segment_bound
+from .manifolds import SE2, Euclidean, Sphere
+from .manifolds._numerics import safe_norm
+from .potentials import (
+    group_segment_bounds,
+    obstacle_groups,
+    obstacles_clearance,
+    obstacles_segment_bound,
+    position,
+)
 from .problem import check_path
 
 #: dense points per segment in the solvers' step acceptance, the starts and ``rv.clearance``
@@ -70,6 +78,15 @@ def pair_segment_bound(d0, d1, length_i, length_j):
     return 0.5 * (d0 + d1 - length_i - length_j)
 
 
+def _pieces_proven(gaps, lengths, margin):
+    """Whether samples ``gaps`` (..., S) of a gap that is Lipschitz with constant ``lengths``
+    (...) per unit fraction, at S equally spaced fractions of each segment, prove it
+    positive on the whole segment: every sample > 0 and every piece between two samples
+    settled by ``pair_segment_bound`` (False on NaN)."""
+    piece = lengths[..., None] / (gaps.shape[-1] - 1)
+    return jnp.all(gaps > 0) & jnp.all(pair_segment_bound(gaps[..., :-1], gaps[..., 1:], piece, 0.0) > margin)
+
+
 # -- obstacles ----------------------------------------------------------------------------
 
 
@@ -90,12 +107,24 @@ def obstacles_settled(prob, path):
 
 
 def _obstacles_sampled(prob, path, samples):
-    return jnp.all(obstacle_clearance(prob, dense_points(prob.manifold, path, samples)) > 0)
+    """Every obstacle clear at the samples, and proven clear between them where it has a
+    1-Lipschitz gap (the smallest gap of a group of one kind is 1-Lipschitz too)."""
+    M = prob.manifold
+    pts = dense_points(M, path, samples)
+    ok = jnp.all(obstacle_clearance(prob, pts) > 0)  # False on NaN
+    margin = bound_margin(path)
+    for group in obstacle_groups(prob.obstacles):
+        if not group.has_bound():
+            continue
+        gap = jax.vmap(lambda ob: jax.vmap(jax.vmap(jax.vmap(lambda x: ob.lipschitz_gap(M, x))))(pts))(group)
+        length = jax.vmap(jax.vmap(lambda x, y: type(group).segment_length(M, x, y)))(path[:, :-1], path[:, 1:])
+        ok = ok & _pieces_proven(jnp.min(gap, axis=0), length, margin)
+    return ok
 
 
 def obstacles_clear(prob, path, samples: int = SEGMENT_SAMPLES):
-    """Traceable: every dense point of every segment is outside every obstacle (a NaN is
-    never clear); sampled only where the Lipschitz bound does not settle every segment."""
+    """Traceable: every segment proven clear of every obstacle, as ``segments_clear`` proves
+    (a NaN is never clear)."""
     if not prob.obstacles:
         return jnp.all(jnp.isfinite(path))
     return _unless_settled(_obstacles_sampled, obstacles_settled(prob, path), samples, prob, path)
@@ -104,11 +133,67 @@ def obstacles_clear(prob, path, samples: int = SEGMENT_SAMPLES):
 # -- all pairs (few agents) ---------------------------------------------------------------
 
 
+def pair_gap(M, col, x, y):
+    """A gap of two agents' positions that is positive exactly where they are apart
+    (d_ij > 2d): on spheres the chord ‖x − y‖ minus 2 sin d (the chord of the geodesic
+    distance 2d), elsewhere d_ij − 2d."""
+    if isinstance(M, Sphere):
+        return safe_norm(jnp.sum((x - y) ** 2)) - 2.0 * jnp.sin(col.radius)
+    return jnp.sqrt(jnp.maximum(nbm.pair_sqdist(M, col, x, y), 0.0)) - 2.0 * col.radius
+
+
+def pair_rate(M, col, xi, yi, xj, yj):
+    """A Lipschitz constant, per unit fraction of the segments x_i → y_i and x_j → y_j
+    (traversed together at constant speed), of ``pair_gap`` along them: their relative motion.
+
+    Flat positions (ℝⁿ, SE(2)): the difference of the positions moves on a straight line,
+    so the constant is ‖Δq_i − Δq_j‖. Spheres: the chord's derivative is r' = θ_i u_i − θ_j u_j
+    (θ: segment lengths, u: unit velocities) and ‖r''‖ ≤ θ_i² + θ_j², so ‖r'‖ is at most
+    (‖r'(0)‖ + ‖r'(1)‖ + θ_i² + θ_j²) / 2 along the segments. Elsewhere δ_i + δ_j (triangle
+    inequality). Agents flying side by side thus get a bound of their relative speed, not
+    of their speeds.
+    """
+    if isinstance(M, Sphere):
+        vi, vj = M.log(xi, yi), M.log(xj, yj)
+        wi, wj = M.log(yi, xi), M.log(yj, xj)
+        start, end = safe_norm(jnp.sum((vi - vj) ** 2)), safe_norm(jnp.sum((wi - wj) ** 2))
+        return 0.5 * (start + end + jnp.sum(vi * vi) + jnp.sum(vj * vj))
+    if isinstance(M, SE2 | Euclidean):
+        rel = (position(M, yi) - position(M, xi)) - (position(M, yj) - position(M, xj))
+        return safe_norm(jnp.sum(rel**2))
+    length = lambda x, y: jnp.sqrt(jnp.maximum(nbm.pair_sqdist(M, col, x, y), 0.0))  # noqa: E731
+    return length(xi, yi) + length(xj, yj)
+
+
+def over_points(M, f, *xs):
+    """``f`` of single points over the leading axes of ``xs`` (each (*batch, *point_shape),
+    batch shapes broadcast)."""
+    ps = tuple(M.point_shape)
+    batch = jnp.broadcast_shapes(*(x.shape[: x.ndim - len(ps)] for x in xs))
+    xs = [jnp.broadcast_to(x, batch + ps) for x in xs]
+    for _ in batch:
+        f = jax.vmap(f)
+    return f(*xs)
+
+
+def _pair_bounds(M, col, X0, X1, Y0, Y1):
+    """Lower bounds of ``pair_gap`` along segments X0 → X1 and Y0 → Y1."""
+    gap = lambda a, b: pair_gap(M, col, a, b)  # noqa: E731
+    rate = over_points(M, lambda a, b, c, d: pair_rate(M, col, a, b, c, d), X0, X1, Y0, Y1)
+    return pair_segment_bound(over_points(M, gap, X0, Y0), over_points(M, gap, X1, Y1), rate, 0.0)
+
+
+def all_pair_bounds(prob, path):
+    """Lower bounds of ``pair_gap`` along every segment of every pair i < j: (pairs, N), the
+    pairs in ``np.triu_indices`` order (``pair_segment_bound`` with ``pair_rate``)."""
+    i, j = np.triu_indices(prob.n_agents, 1)
+    return _pair_bounds(prob.manifold, prob.collision, path[i, :-1], path[i, 1:], path[j, :-1], path[j, 1:])
+
+
 def segments_settled(prob, path):
     """Traceable: every segment proven clear of obstacles and of every other agent by the
     Lipschitz bounds from its two ends (no sampling), or None where an obstacle has no
     such bound."""
-    M = prob.manifold
     settled = jnp.asarray(True)
     if prob.obstacles:
         obstacles = obstacles_settled(prob, path)
@@ -116,28 +201,35 @@ def segments_settled(prob, path):
             return None
         settled = settled & obstacles
     if prob.collision is not None and prob.n_agents > 1:
-        col = prob.collision
-        i, j = np.triu_indices(prob.n_agents, 1)
-        d = jnp.sqrt(jnp.maximum(jax.vmap(jax.vmap(lambda a, b: col.sqdist(M, a, b)))(path[i], path[j]), 0.0))
-        lengths = nbm.segment_lengths(M, col, path)
-        lb = pair_segment_bound(d[:, :-1], d[:, 1:], lengths[i], lengths[j])
-        settled = settled & jnp.all(lb > 2.0 * col.radius + bound_margin(path))
+        settled = settled & jnp.all(all_pair_bounds(prob, path) > bound_margin(path))
     return settled
 
 
 def _all_sampled(prob, path, samples):
-    profile = clearance_profile(prob, path, samples)
-    ok = jnp.all(profile.obstacle > 0)  # False on NaN
+    """Obstacles as ``_obstacles_sampled``; every pair clear at the samples and proven clear
+    between them (``pair_gap`` with ``pair_rate``)."""
+    ok = _obstacles_sampled(prob, path, samples) if prob.obstacles else jnp.all(jnp.isfinite(path))
     if prob.collision is not None and prob.n_agents > 1:
-        ok = ok & jnp.all(profile.pair_distance - 2.0 * profile.radius > 0)
+        M, col = prob.manifold, prob.collision
+        i, j = np.triu_indices(prob.n_agents, 1)
+        pts = dense_points(M, path, samples)
+        gap = over_points(M, lambda a, b: pair_gap(M, col, a, b), pts[i], pts[j])  # (pairs, N, S)
+        rate = over_points(
+            M, lambda a, b, c, d: pair_rate(M, col, a, b, c, d), path[i, :-1], path[i, 1:], path[j, :-1], path[j, 1:]
+        )
+        ok = ok & _pieces_proven(gap, rate, bound_margin(path))
     return ok
 
 
 def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES):
-    """Traceable: True where ``path`` stays clear of every obstacle and every other agent at
-    ``samples`` points of each geodesic segment (a NaN is never clear). Every pair is tested
-    (O(n²) memory; many agents use ``listed_segments_clear``). Sampled only when some
-    segment is not settled by the Lipschitz bounds (``segments_settled``)."""
+    """Traceable: True only where ``path`` is proven clear of every obstacle and every other
+    agent along every geodesic segment (a NaN is never clear): by the Lipschitz bounds from
+    the segments' ends (``segments_settled``), else at ``samples`` points of each segment
+    with the pieces between them settled by the same bounds, else the same on a grid
+    ``PIECES`` times finer. A path this test cannot prove clear (a gap below about 1/500 of
+    the relative motion along a segment) counts as not clear: the solvers reject such a trial,
+    they never accept one unproven (an ``Obstacle`` without ``lipschitz`` can only be
+    sampled). Every pair is tested (O(n²) memory; many agents use ``listed_segments_clear``)."""
     if not prob.obstacles and prob.collision is None:
         return jnp.all(jnp.isfinite(path))
     return _unless_settled(_all_sampled, segments_settled(prob, path), samples, prob, path)
@@ -161,33 +253,49 @@ def listed_pair_gaps(M, col, path, nb: nbm.Neighbors, samples: int):
     return jax.lax.map(segment, jnp.arange(path.shape[1] - 1))
 
 
-def _listed_settled(prob, path, nb):
-    """Traceable: every listed pair of every segment settled by ``pair_segment_bound``."""
+def listed_pair_bounds(prob, path, nb: nbm.Neighbors):
+    """Lower bounds of ``pair_gap`` along every segment of every listed pair: (N, n, capacity)
+    (+∞ in unused slots; segment k uses the list of node k)."""
     M, col = prob.manifold, prob.collision
-    lengths = nbm.segment_lengths(M, col, path)  # (n, N)
-    margin = bound_margin(path)
 
     def bound(k):
-        X0, X1 = path[:, k], path[:, k + 1]
-        j = nb.nbr[k]
-        d0 = jax.vmap(lambda x, ys: jax.vmap(lambda y: nbm.pair_sqdist(M, col, x, y))(ys))(X0, X0[j])
-        d1 = jax.vmap(lambda x, ys: jax.vmap(lambda y: nbm.pair_sqdist(M, col, x, y))(ys))(X1, X1[j])
-        lb = pair_segment_bound(
-            jnp.sqrt(jnp.maximum(d0, 0.0)), jnp.sqrt(jnp.maximum(d1, 0.0)), lengths[:, k, None], lengths[j, k]
-        )
-        return jnp.all((lb > 2.0 * col.radius + margin) | ~nb.valid[k])
+        X0, X1, j = path[:, k, None], path[:, k + 1, None], nb.nbr[k]
+        lb = _pair_bounds(M, col, X0, X1, path[j, k], path[j, k + 1])
+        return jnp.where(nb.valid[k], lb, jnp.inf)
 
-    return jnp.all(jax.lax.map(bound, jnp.arange(path.shape[1] - 1)))
+    return jax.lax.map(bound, jnp.arange(path.shape[1] - 1))
+
+
+def _listed_settled(prob, path, nb):
+    """Traceable: every listed pair of every segment settled by ``pair_segment_bound``."""
+    return jnp.all(listed_pair_bounds(prob, path, nb) > bound_margin(path))
 
 
 def _listed_sampled(prob, path, nb, samples):
-    return jnp.all(listed_pair_gaps(prob.manifold, prob.collision, path, nb, samples) > 0)
+    """Every listed pair clear at the samples and proven clear between them."""
+    M, col = prob.manifold, prob.collision
+    margin = bound_margin(path)
+
+    def gap(a, b):
+        return pair_gap(M, col, a, b)
+
+    def rate(a, b, c, d):
+        return pair_rate(M, col, a, b, c, d)
+
+    def segment(k):
+        P = jax.vmap(lambda a, b: segment_points(M, a, b, samples))(path[:, k], path[:, k + 1])  # (n, S, *ps)
+        j = nb.nbr[k]
+        g = jnp.where(nb.valid[k][..., None], over_points(M, gap, P[:, None], P[j]), jnp.inf)  # (n, capacity, S)
+        r = over_points(M, rate, path[:, k, None], path[:, k + 1, None], path[j, k], path[j, k + 1])
+        return _pieces_proven(g, r, margin)
+
+    return jnp.all(jax.lax.map(segment, jnp.arange(path.shape[1] - 1)))
 
 
 def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_SAMPLES):
-    """Traceable: no listed pair comes within 2d at ``samples`` points of any segment
-    (sampled only when some listed pair is not settled by ``pair_segment_bound``). Pairs not
-    listed are clear when the lists' reach covers 2d plus both agents' segment lengths
+    """Traceable: every listed pair proven clear along every segment, as ``segments_clear``
+    proves (the bound, else ``samples`` points and the pieces between them). Pairs not listed
+    are clear when the lists' reach covers 2d plus both agents' segment lengths
     (``neighbors.solver_reach``). Obstacles are ``obstacles_clear``'s."""
     return _unless_settled(_listed_sampled, _listed_settled(prob, path, nb), samples, prob, path, nb)
 
@@ -196,10 +304,12 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
 
 
 def _unless_settled(sampled, settled, samples, prob, path, *rest):
-    """``sampled(prob, path, *rest, samples)`` unless ``settled`` (None: always sampled); a
-    NaN in the path is never clear."""
+    """True where ``settled`` (the whole-segment bounds; None: never), else where
+    ``sampled(prob, path, *rest, samples)`` proves the path clear, else where the same test at
+    ``(samples − 1) · PIECES + 1`` points does (the finer grid holds the coarser one); a NaN
+    in the path is never clear."""
     if settled is None:
-        return sampled(prob, path, *rest, samples)
+        settled = jnp.asarray(False)
     # a yes/no answer: no derivative flows through it (and custom_vmap has no reverse mode)
     operands, settled = jax.lax.stop_gradient(((prob, path, *rest), settled))
     return jnp.all(jnp.isfinite(path)) & _sampled_unless_settled(sampled, samples)(settled, *operands)
@@ -207,24 +317,31 @@ def _unless_settled(sampled, settled, samples, prob, path, *rest):
 
 @functools.cache
 def _sampled_unless_settled(sampled, samples: int):
-    """True where settled, else the sampled test; batched (``vmap``), the sampling runs for
-    the whole batch only when some member is not settled (a plain ``lax.cond`` would become
-    a select and sample every time)."""
+    """True where settled, else the sampled test at ``samples`` points, else at the finer
+    grid; each level runs only where the one before proves nothing. Batched (``vmap``), a
+    level runs for the whole batch only when some member needs it (a plain ``lax.cond``
+    would become a select and run every level every time)."""
+    levels = (samples, (samples - 1) * PIECES + 1)
 
     @jax.custom_batching.custom_vmap
     def test(settled, *operands):
-        return jax.lax.cond(settled, lambda: jnp.asarray(True), lambda: sampled(*operands, samples))
+        ok = settled
+        for level in levels:
+            ok = jax.lax.cond(ok, lambda: jnp.asarray(True), lambda level=level: sampled(*operands, level))
+        return ok
 
     @test.def_vmap
     def rule(axis_size, in_batched, settled, *operands):
         settled_b, *operands_b = in_batched
-        settled = settled if settled_b else jnp.broadcast_to(settled, (axis_size,))
+        ok = settled if settled_b else jnp.broadcast_to(settled, (axis_size,))
         axes = tuple(jax.tree.map(lambda b: 0 if b else None, ob) for ob in operands_b)
+        for level in levels:
 
-        def sample_all():
-            return settled | jax.vmap(lambda *ops: sampled(*ops, samples), in_axes=axes)(*operands)
+            def more(ok=ok, level=level):
+                return ok | jax.vmap(lambda *ops: sampled(*ops, level), in_axes=axes)(*operands)
 
-        return jax.lax.cond(jnp.all(settled), lambda: jnp.ones(axis_size, bool), sample_all), True
+            ok = jax.lax.cond(jnp.all(ok), lambda ok=ok: ok, more)
+        return ok, True
 
     return test
 
@@ -260,10 +377,144 @@ def clearance_profile(prob, path, samples: int = SEGMENT_SAMPLES, pairs: bool = 
     return Profile(obs, jnp.sqrt(jnp.maximum(sq, 0.0)), radius)
 
 
+# -- the certificate: a proof by subdivision ----------------------------------------------
+
+#: a refinement round cuts every unsettled piece of a segment into this many pieces
+PIECES = 16
+#: the depth limit: after this many rounds (pieces of 16⁻¹⁰ ≈ 1e-12 of a segment) a piece
+#: that is neither settled nor crossing leaves the path "uncertified"
+MAX_ROUNDS = 10
+#: at most this many open pieces in one round (beyond it the path is "uncertified")
+MAX_PIECES = 1 << 16
+
+
+def _along(M, x, y, lo, hi):
+    """The PIECES + 1 points at fractions lo … hi of the geodesic segment x → y."""
+    v = M.log(x, y)
+    s = lo + (hi - lo) * jnp.linspace(0.0, 1.0, PIECES + 1, dtype=x.dtype)
+    return jax.vmap(lambda t: M.exp(x, t * v))(s)
+
+
+@program
+def _refine_obstacles(prob, path, group, agent, seg, index, lo, hi):
+    """Pieces of segments against obstacles of one group: at PIECES + 1 points of each
+    item's fraction [lo, hi] of segment ``seg`` of ``agent`` against obstacle ``index``, the
+    1-Lipschitz gap g, the clearance (the certificate's units) and the lower bound of g on
+    each of the PIECES pieces."""
+    M = prob.manifold
+    length = type(group).segment_length
+
+    def one(a, k, o, s0, s1):
+        ob = jax.tree.map(lambda leaf: leaf[o], group)
+        x, y = path[a, k], path[a, k + 1]
+        pts = _along(M, x, y, s0, s1)
+        g = jax.vmap(lambda p: ob.lipschitz_gap(M, p))(pts)
+        value = jax.vmap(lambda p: ob.clearance(M, p))(pts)
+        return g, value, pair_segment_bound(g[:-1], g[1:], length(M, x, y) * (s1 - s0) / PIECES, 0.0)
+
+    return jax.vmap(one)(agent, seg, index, lo, hi)
+
+
+@program
+def _refine_pairs(prob, path, first, second, seg, lo, hi):
+    """Pieces of segments of agent pairs: at PIECES + 1 points of each item's fraction
+    [lo, hi] of segment ``seg``, the ``pair_gap``, the distance d_ij and the lower bound of
+    the gap on each piece (``pair_rate``)."""
+    M, col = prob.manifold, prob.collision
+
+    def one(i, j, k, s0, s1):
+        P = _along(M, path[i, k], path[i, k + 1], s0, s1)
+        Q = _along(M, path[j, k], path[j, k + 1], s0, s1)
+        d = jnp.sqrt(jnp.maximum(jax.vmap(lambda a, b: nbm.pair_sqdist(M, col, a, b))(P, Q), 0.0))
+        g = jax.vmap(lambda a, b: pair_gap(M, col, a, b))(P, Q)
+        rate = pair_rate(M, col, path[i, k], path[i, k + 1], path[j, k], path[j, k + 1])
+        return g, d, pair_segment_bound(g[:-1], g[1:], rate * (s1 - s0) / PIECES, 0.0)
+
+    return jax.vmap(one)(first, second, seg, lo, hi)
+
+
+class _Proof(NamedTuple):
+    verdict: str  # "proven clear", "crossing" or "uncertified"
+    least: float  # the smallest value (clearance or distance) seen at the refined points
+    at: tuple | None  # (*item, fraction) where it is
+
+
+def _prove(refine, items, bounds, margin) -> _Proof:
+    """Subdivide the pieces whose whole-segment lower ``bounds`` do not exceed ``margin``
+    until every piece is settled, a point with a gap ≤ 0 is found, or the depth limit.
+
+    ``items``: int array (K, q), one row per segment item (e.g. agent, segment, obstacle);
+    ``refine(*columns, lo, hi)`` evaluates pieces as ``_refine_*`` do.
+    """
+    open_ = np.flatnonzero(~(bounds > margin))  # NaN bounds stay open, and fail below
+    rows = np.asarray(items)[open_]
+    lo = np.zeros(len(rows))
+    hi = np.ones(len(rows))
+    least, at = math.inf, None
+    for _ in range(MAX_ROUNDS):
+        if len(rows) == 0:
+            return _Proof("proven clear", least, at)
+        if len(rows) > MAX_PIECES:
+            break
+        size = max(64, 1 << int(np.ceil(np.log2(len(rows)))))  # a few program shapes only
+        pad = size - len(rows)
+        cols = [jnp.asarray(np.pad(c, (0, pad), mode="edge")) for c in rows.T]
+        g, value, lb = (
+            np.asarray(a)[: len(rows)] for a in refine(*cols, *(np.pad(a, (0, pad), mode="edge") for a in (lo, hi)))
+        )
+        w = np.unravel_index(np.argmin(np.where(np.isnan(value), -np.inf, value)), value.shape)
+        if value[w] < least:
+            fraction = lo[w[0]] + (hi[w[0]] - lo[w[0]]) * w[1] / PIECES
+            least, at = float(value[w]), (*(int(c) for c in rows[w[0]]), float(fraction))
+        if not np.all(g > 0):  # a point inside an obstacle or a collision (or a NaN)
+            return _Proof("crossing", least, at)
+        item, piece = np.nonzero(~(lb > margin))
+        width = (hi - lo)[item] / PIECES
+        rows, lo = rows[item], lo[item] + width * piece
+        hi = lo + width
+    return _Proof("uncertified", least, at)
+
+
+@program(static_argnames=("samples", "pairs"))
+def _certificate_arrays(prob, path, samples, pairs):
+    """The certificate's arrays in one program: the ``clearance_profile``, the whole-segment
+    bounds of every obstacle group with a 1-Lipschitz gap (None for the others), and of every
+    pair (None where ``pairs`` is False or there is no collision term)."""
+    M, col = prob.manifold, prob.collision
+    profile = clearance_profile(prob, path, samples, pairs)
+    groups = tuple(group_segment_bounds(M, g, path) if g.has_bound() else None for g in obstacle_groups(prob.obstacles))
+    with_pairs = pairs and col is not None and prob.n_agents > 1
+    return profile, groups, all_pair_bounds(prob, path) if with_pairs else None
+
+
+def _prove_obstacles(prob, path, group_bounds, margin) -> tuple[_Proof, bool]:
+    """The obstacle part of the proof, and whether it is one (every obstacle has a
+    1-Lipschitz gap; obstacles without one are only sampled by the profile)."""
+    proofs = []
+    for group, bounds in zip(obstacle_groups(prob.obstacles), group_bounds):
+        if bounds is None:
+            continue
+        bounds = np.asarray(bounds)  # (o, n, N)
+        items = np.stack(np.meshgrid(*(np.arange(d) for d in bounds.shape), indexing="ij"), -1).reshape(-1, 3)
+        refine = lambda o, a, k, lo, hi, group=group: _refine_obstacles(prob, path, group, a, k, o, lo, hi)  # noqa: E731
+        proofs.append(_prove(refine, items, bounds.reshape(-1), margin))
+    return _worst(proofs), all(b is not None for b in group_bounds)
+
+
+def _worst(proofs) -> _Proof:
+    """One verdict of several: a crossing over an uncertified piece over a proof."""
+    rank = {"crossing": 0, "uncertified": 1, "proven clear": 2}
+    verdict = min((p.verdict for p in proofs), key=rank.get, default="proven clear")
+    least = min(proofs, key=lambda p: p.least, default=_Proof(verdict, math.inf, None))
+    return _Proof(verdict, least.least, least.at)
+
+
 @program(static_argnames=("capacity", "samples"))
-def _listed_pair_minimum(M, col, path, capacity, samples):
-    """The certificate's pair part in one program: the lists' largest count, the smallest
-    gap d − 2d over ``samples`` points of every segment, and where it is (i, j, k, sample)."""
+def _listed_pair_minimum(prob, path, capacity, samples):
+    """The certificate's pair part through lists in one program: the lists' largest count,
+    the smallest gap d − 2d over ``samples`` points of every segment and where it is
+    (i, j, k, sample), and every listed pair's whole-segment bound with its partner."""
+    M, col = prob.manifold, prob.collision
     nb = nbm.build(M, col, path, nbm.certificate_reach(M, col, path), capacity)
     gaps = listed_pair_gaps(M, col, path, nb, samples)  # (N, n, capacity)
     k, i, slot = jnp.unravel_index(jnp.argmin(gaps), gaps.shape)
@@ -271,27 +522,50 @@ def _listed_pair_minimum(M, col, path, capacity, samples):
     P = segment_points(M, path[i, k], path[i, k + 1], samples)
     Q = segment_points(M, path[j, k], path[j, k + 1], samples)
     q = jnp.argmin(jax.vmap(lambda a, b: nbm.pair_sqdist(M, col, a, b))(P, Q))
-    return jnp.max(nb.count), gaps[k, i, slot], jnp.stack([i, j, k, q])
+    return jnp.max(nb.count), gaps[k, i, slot], jnp.stack([i, j, k, q]), listed_pair_bounds(prob, path, nb), nb.nbr[:-1]
 
 
-def listed_pair_clearance(M, col, path, samples: int, capacity: int = 16):
-    """(d_min, (i, j, k, s_index)) over dense points of all segments, via lists of the pairs
-    that can attain the minimum (``neighbors.certificate_reach``; the capacity grows until
-    none overflows)."""
+def _pair_part(prob, path, samples, profile, pair_bounds, margin):
+    """(d_min, (i, j, k, s), proof) of the pairs: the sampled minimum and the proof by
+    subdivision, over all pairs (few agents) or through the certificate's lists (many: every
+    pair that can come closer than the sampled minimum is listed,
+    ``neighbors.certificate_reach``)."""
+    s = np.linspace(0.0, 1.0, samples)
+    refine = lambda i, j, k, lo, hi: _refine_pairs(prob, path, i, j, k, lo, hi)  # noqa: E731
+    if nbm.pairs_listed(prob):
 
-    def run(cap):
-        worst, gap, where = _listed_pair_minimum(M, col, path, cap, samples)
-        return (gap, where), worst
+        def run(cap):
+            worst, gap, where, bounds, nbr = _listed_pair_minimum(prob, path, cap, samples)
+            return (gap, where, bounds, nbr), worst
 
-    gap, where = nbm.grow_until_complete(run, capacity)
-    i, j, k, q = (int(v) for v in np.asarray(where))
-    radius = 0.0 if col is None else float(col.radius)
-    return float(gap) + 2.0 * radius, (min(i, j), max(i, j), k, q)
+        gap, where, bounds, nbr = nbm.grow_until_complete(run, 16)
+        i, j, k, q = (int(v) for v in np.asarray(where))
+        bounds, nbr = np.asarray(bounds), np.asarray(nbr)  # (N, n, capacity)
+        kk, ii, slot = np.unravel_index(np.arange(bounds.size), bounds.shape)
+        items = np.stack([ii, nbr[kk, ii, slot], kk], -1)
+        proof = _prove(refine, items, bounds.reshape(-1), margin)
+        return float(gap) + 2.0 * float(prob.collision.radius), (min(i, j), max(i, j), k, float(s[q])), proof
+    dist = profile.pair_distance
+    p, k, q = np.unravel_index(np.argmin(dist), dist.shape)
+    i, j = np.triu_indices(prob.n_agents, 1)
+    where = (int(i[p]), int(j[p]), int(k), float(s[q]))
+    if pair_bounds is None:  # no collision term: distances are reported, nothing is a barrier
+        return float(dist[p, k, q]), where, _Proof("proven clear", math.inf, None)
+    bounds = np.asarray(pair_bounds)  # (pairs, N)
+    pp, kk = np.unravel_index(np.arange(bounds.size), bounds.shape)
+    proof = _prove(refine, np.stack([i[pp], j[pp], kk], -1), bounds.reshape(-1), margin)
+    return float(dist[p, k, q]), where, proof
 
 
 @dataclasses.dataclass(frozen=True)
 class Clearance:
-    """Minimum clearance over dense points of every segment of a path.
+    """Clearance of a path along its segments: the certificate.
+
+    The minima are taken over ``samples`` dense points of every segment (both ends) and the
+    points the proof refined. ``feasible`` is a proof: every piece of every segment is shown
+    clear by the Lipschitz bound of its two ends, pieces the bound does not settle being cut
+    into ``PIECES`` until it does (or a point inside an obstacle or a collision is found, or
+    the depth limit ``MAX_ROUNDS`` is reached: "uncertified", never "clear").
 
     Attributes:
       obstacle: min over obstacles of the barrier value B (> 0 in free space; +inf when
@@ -299,10 +573,13 @@ class Clearance:
         ``Disk``, θ − r for a ``Cap``, B(x) for an ``Obstacle``.
       pair_distance: min distance d_ij between two agents at equal times (+inf for one agent).
       pair_gap: min of d_ij − 2d (d: ``collision.radius``; 0 without a collision term).
-      feasible: obstacle > 0 and (without a collision term, or pair_gap > 0).
+      feasible: the verdict is "proven clear" (or "sampled clear").
       obstacle_at: (agent, segment k, fraction s along it) of the obstacle minimum, or None.
       pair_at: (agent i, agent j, segment k, s) of the pair minimum, or None.
       samples: points per segment (both ends included).
+      verdict: "proven clear"; "sampled clear" (clear at the samples, but an ``Obstacle``
+        without ``lipschitz`` cannot be proven); "crossing" (a point inside an obstacle or a
+        collision found); "uncertified" (neither, at the depth limit).
     """
 
     obstacle: float
@@ -312,38 +589,54 @@ class Clearance:
     obstacle_at: tuple | None
     pair_at: tuple | None
     samples: int
+    verdict: str
+
+    @property
+    def proven(self) -> bool:
+        """Whether ``feasible`` is a proof along every segment."""
+        return self.verdict == "proven clear"
 
 
 def clearance(prob, path, samples: int = SEGMENT_SAMPLES) -> Clearance:
-    """Clearance of ``path`` (n, N + 1, *ps) along ``samples`` points of each segment
-    (``rv.clearance``). Above ``neighbors.DENSE_MAX_AGENTS`` agents with a collision term,
-    the pairs come from lists of every pair that can attain a segment's closest approach, so
-    the reported minimum is the all-pairs one with memory linear in the number of agents."""
+    """The certificate of ``path`` (n, N + 1, *ps) (``rv.clearance``): minima over ``samples``
+    points of each segment, and the proof by subdivision that every segment is clear
+    (``Clearance``). Above ``neighbors.DENSE_MAX_AGENTS`` agents with a collision term, the
+    pairs come from lists of every pair that can attain a segment's closest approach, so the
+    result is the all-pairs one with memory linear in the number of agents."""
     if int(samples) != samples or samples < 2:
         raise ValueError(f"samples: need an integer >= 2, got {samples!r}")
+    samples = int(samples)
     path = check_path(prob, path)
-    listed = nbm.pairs_listed(prob)
-    obs, dist, radius = (np.asarray(a) for a in clearance_profile(prob, path, int(samples), pairs=not listed))
+    profile, group_bounds, pair_bounds = _certificate_arrays(prob, path, samples, not nbm.pairs_listed(prob))
+    profile = Profile(*(np.asarray(a) for a in profile))
+    margin = float(bound_margin(np.asarray(path)))
     s = np.linspace(0.0, 1.0, samples)
-    o_min = float(np.min(obs))
-    obstacle_at = None
+    obs, dist = profile.obstacle, profile.pair_distance
+    o_min, obstacle_at = float(np.min(obs)), None
+    proofs, proven = [], True
     if prob.obstacles:
         a, k, q = np.unravel_index(np.argmin(obs), obs.shape)
         obstacle_at = (int(a), int(k), float(s[q]))
-    pair_at, d_min = None, math.inf
-    if listed:
-        d_min, (i, j, k, q) = listed_pair_clearance(prob.manifold, prob.collision, path, int(samples))
-        pair_at, radius = (i, j, k, float(s[q])), float(prob.collision.radius)
-    elif prob.n_agents > 1:
-        p, k, q = np.unravel_index(np.argmin(dist), dist.shape)
-        i, j = np.triu_indices(prob.n_agents, 1)
-        pair_at = (int(i[p]), int(j[p]), int(k), float(s[q]))
-        d_min = float(dist[p, k, q])
-    gap = d_min - 2.0 * float(radius)
-    feasible = (o_min > 0) and (prob.collision is None or gap > 0)
-    if not (np.all(np.isfinite(obs) | np.isposinf(obs)) and np.all(np.isfinite(dist) | np.isposinf(dist))):
-        feasible = False  # a NaN anywhere is never certified
-    return Clearance(o_min, d_min, gap, bool(feasible), obstacle_at, pair_at, int(samples))
+        proof, proven = _prove_obstacles(prob, path, group_bounds, margin)
+        if proof.least < o_min:
+            o_min, obstacle_at = proof.least, proof.at[1:]
+        proofs.append(proof)
+    d_min, pair_at = math.inf, None
+    if prob.n_agents > 1:
+        d_min, pair_at, proof = _pair_part(prob, path, samples, profile, pair_bounds, margin)
+        if proof.least < d_min:
+            i, j, *rest = proof.at
+            d_min, pair_at = proof.least, (min(i, j), max(i, j), *rest)
+        proofs.append(proof)
+    gap = d_min - (0.0 if prob.collision is None else 2.0 * float(prob.collision.radius))
+    verdict = _worst(proofs).verdict
+    nan = not (np.all(np.isfinite(obs) | np.isposinf(obs)) and np.all(np.isfinite(dist) | np.isposinf(dist)))
+    if nan or not ((o_min > 0) and (prob.collision is None or gap > 0)):
+        verdict = "crossing"  # at a sample (a NaN anywhere is never certified)
+    elif verdict == "proven clear" and not proven:
+        verdict = "sampled clear"
+    feasible = verdict in ("proven clear", "sampled clear")
+    return Clearance(o_min, d_min, gap, feasible, obstacle_at, pair_at, samples, verdict)
 
 
 def certified(prob, path) -> bool:
@@ -355,15 +648,18 @@ def certified(prob, path) -> bool:
 
 
 __all__ = [
+    "MAX_ROUNDS",
+    "PIECES",
     "SEGMENT_SAMPLES",
     "Clearance",
     "Profile",
+    "all_pair_bounds",
     "bound_margin",
     "certified",
     "clearance",
     "clearance_profile",
     "dense_points",
-    "listed_pair_clearance",
+    "listed_pair_bounds",
     "listed_segments_clear",
     "obstacles_clear",
     "pair_segment_bound",

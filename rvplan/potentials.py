@@ -70,6 +70,11 @@ class _Obstacle:
     def cutoff_level(self):
         return self.cutoff
 
+    def has_bound(self) -> bool:
+        """Whether the obstacle has a 1-Lipschitz gap (``lipschitz_gap``), so that segments
+        can be proven clear of it (``rvplan.clearance``)."""
+        return True
+
     def check_manifold(self, M):
         pass
 
@@ -79,15 +84,30 @@ class Obstacle(_Obstacle):
     """A general obstacle {B ≤ 0}: potential τ / B(x), +∞ where B(x) ≤ 0 (paper form).
 
     ``cutoff`` is a barrier level B0: the potential is the C² cut-off of τ / B, zero for B ≥ B0.
+    ``lipschitz``: a bound L on |B(x) − B(y)| / d(x, y) (d: the manifold's distance) near the
+    path; with it the certificate proves segments clear of the obstacle (B / L is
+    1-Lipschitz), without it it can only sample them (``Clearance.proven`` is then False).
     """
 
     tau: jax.Array
     barrier: object = static_field()
     cutoff: object = static_field(default=None)
+    lipschitz: object = None
 
     def clearance(self, M, x):
         """The barrier value (> 0 in free space)."""
         return self.barrier(x)
+
+    def has_bound(self) -> bool:
+        return self.lipschitz is not None
+
+    def lipschitz_gap(self, M, x):
+        """B(x) / L: positive exactly where ``clearance`` is, 1-Lipschitz in d."""
+        return self.barrier(x) / self.lipschitz
+
+    @staticmethod
+    def segment_length(M, x, y):
+        return M.dist(x, y)
 
 
 @pytree_dataclass
@@ -221,23 +241,27 @@ def obstacles_value(M, obstacles, x):
     return total
 
 
-def obstacles_segment_bound(M, obstacles, path):
-    """A lower bound of the clearance's sign function along every segment: (n, N), or None
-    where some obstacle has no 1-Lipschitz gap (a general ``Obstacle``).
+def group_segment_bounds(M, group, path):
+    """Lower bounds of one obstacle group's 1-Lipschitz gaps along every segment: (o, n, N).
 
     For a gap g that is 1-Lipschitz in the distance a constant-speed segment of length δ
     covers, g ≥ (g(x_k) + g(x_{k+1}) − δ) / 2 along the whole segment (triangle
     inequality from both ends); a positive bound proves the segment clear of that obstacle.
     """
-    if not all(hasattr(ob, "lipschitz_gap") for ob in obstacles):
+    gaps = jax.vmap(lambda ob: jax.vmap(jax.vmap(lambda x: ob.lipschitz_gap(M, x)))(path))(group)  # (o, n, N + 1)
+    length = type(group).segment_length  # one per kind: it depends on the space only
+    lengths = jax.vmap(jax.vmap(lambda x, y: length(M, x, y)))(path[:, :-1], path[:, 1:])
+    return 0.5 * (gaps[:, :, :-1] + gaps[:, :, 1:] - lengths[None])
+
+
+def obstacles_segment_bound(M, obstacles, path):
+    """The smallest ``group_segment_bounds`` over every obstacle: (n, N), or None where some
+    obstacle has no 1-Lipschitz gap (an ``Obstacle`` without ``lipschitz``)."""
+    if not all(ob.has_bound() for ob in obstacles):
         return None
     best = jnp.full(path.shape[:1] + (path.shape[1] - 1,), jnp.inf, path.dtype)
-    for g in obstacle_groups(obstacles):
-        gaps = jax.vmap(lambda ob: jax.vmap(jax.vmap(lambda x: ob.lipschitz_gap(M, x)))(path))(g)  # (o, n, N + 1)
-        length = type(g).segment_length  # one per kind: it depends on the space only
-        lengths = jax.vmap(jax.vmap(lambda x, y: length(M, x, y)))(path[:, :-1], path[:, 1:])
-        bound = 0.5 * (gaps[:, :, :-1] + gaps[:, :, 1:] - lengths[None])
-        best = jnp.minimum(best, jnp.min(bound, axis=0))
+    for group in obstacle_groups(obstacles):
+        best = jnp.minimum(best, jnp.min(group_segment_bounds(M, group, path), axis=0))
     return best
 
 

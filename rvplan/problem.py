@@ -285,6 +285,8 @@ class Problem:
                     raise ValueError(f"obstacles[{j}]: contains NaN or inf")
             if not float(ob.tau) > 0:
                 raise ValueError(f"obstacles[{j}].tau: must be > 0, got {float(ob.tau)}")
+            if isinstance(ob, Obstacle) and ob.lipschitz is not None and not float(ob.lipschitz) > 0:
+                raise ValueError(f"obstacles[{j}].lipschitz: must be > 0, got {float(ob.lipschitz)}")
             if isinstance(ob, Disk | Cap) and not float(ob.radius) >= 0:
                 raise ValueError(f"obstacles[{j}].radius: must be >= 0, got {float(ob.radius)}")
             if isinstance(ob, Cap) and not bool(M.belongs(ob.center, atol=1e-6)):

@@ -112,10 +112,16 @@ def test_list_certificate_and_segment_test_match_the_all_pairs_ones(gap):
     from rvplan.starts import geodesic_start
 
     path = geodesic_start(prob).path
-    _, dist, _ = clearance_profile(prob, path, 16)
-    want = float(jnp.min(dist))
     c = rv.clearance(prob, path)
-    assert abs(c.pair_distance - want) <= 1e-12
+    # agents 0 and 1 meet on the equator at t = T/2, between nodes 4 and 5, ``gap`` apart
+    # (the exact minimum); every other pair is farther
+    _, dist, _ = clearance_profile(prob, path, 16)
+    assert float(jnp.min(dist[1:])) > gap + 1e-3
+    assert c.pair_at[:3] == (0, 1, 4)
+    if gap == 0.0:
+        assert c.verdict == "crossing" and c.pair_distance <= 1e-9
+    else:
+        assert c.verdict == "proven clear" and gap - 1e-12 <= c.pair_distance <= float(jnp.min(dist))
     nb = nbm.build_complete(S2, prob.collision, path, nbm.solver_reach(prob, path))
     assert bool(listed_segments_clear(prob, path, nb, 16)) == bool(segments_clear(prob, path)) == (gap > 0.02)
     assert c.feasible == (gap > 0.02)

@@ -1,0 +1,289 @@
+"""The certificate and the segment test (``rvplan.clearance``), checked against geometry
+written here: straight segments and slerps in numpy, exact distances of a segment to a disk."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rvplan as rv
+from rvplan.clearance import clearance_profile, segments_clear, segments_settled
+from rvplan.examples import sphere_example, sphere_point
+from rvplan.starts import geodesic_start
+
+
+def slerp(x, y, s):
+    """Points of the great-circle arc x → y at fractions s (numpy, independent of rvplan)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    theta = np.arccos(np.clip(x @ y, -1.0, 1.0))
+    s = np.asarray(s, float)[:, None]
+    if theta < 1e-12:
+        return np.broadcast_to(x, (len(s), 3))
+    return (np.sin((1 - s) * theta) * x + np.sin(s * theta) * y) / np.sin(theta)
+
+
+def plane_segment_distance(p, q, c):
+    """Exact distance from the point c to the straight segment p → q in the plane."""
+    p, q, c = (np.asarray(a, float) for a in (p, q, c))
+    d = q - p
+    t = np.clip(np.dot(c - p, d) / max(np.dot(d, d), 1e-300), 0.0, 1.0)
+    return float(np.linalg.norm(p + t * d - c))
+
+
+def one_agent(M, start, end, **kw):
+    z = jnp.zeros(M.point_shape)
+    agent = rv.Agent(start=jnp.asarray(start), start_velocity=z, end=jnp.asarray(end), end_velocity=z)
+    return rv.Problem(M, [agent], horizon=1.0, steps=kw.pop("steps", 4), **kw)
+
+
+# -- a cap, a disk, a pair crossed between the samples -------------------------------------
+
+
+def test_a_thin_cap_crossed_between_the_samples_is_caught():
+    """A cap of radius 4e-4 sits on a segment between two of its 16 samples: the samples all
+    clear it, the proof finds the crossing."""
+    cap = rv.Cap(sphere_point(np.pi / 2, 0.0009), 0.0004, 1e-6)
+    prob = one_agent(rv.Sphere(2), sphere_point(np.pi / 2, -1.0), sphere_point(np.pi / 2, 1.0), obstacles=[cap])
+    path = jnp.stack([sphere_point(np.pi / 2, t) for t in np.linspace(-1.0, 1.0, 5)])[None]
+    centre = np.asarray(cap.center)
+    samples = np.concatenate([slerp(path[0, k], path[0, k + 1], np.linspace(0, 1, 16)) for k in range(4)])
+    assert np.min(np.arccos(np.clip(samples @ centre, -1, 1))) > 0.0004  # 16 samples see nothing
+    c = rv.clearance(prob, path)
+    assert c.verdict == "crossing" and not c.feasible and c.obstacle < 0
+    assert c.obstacle_at[:2] == (0, 2)
+
+
+@pytest.mark.parametrize("M", [rv.Euclidean(2), rv.SE2(mass=2.0, inertia=0.5)], ids=repr)
+def test_a_thin_disk_crossed_between_the_samples_is_caught(M):
+    pad = (0.0,) * (M.point_shape[0] - 2)
+    disk = rv.Disk(jnp.array([0.031, 0.0]), 0.01, tau=1e-6)  # between samples 0 and 1/15 of segment 2
+    prob = one_agent(M, jnp.array([-2.0, 0.0, *pad]), jnp.array([2.0, 0.0, *pad]), obstacles=[disk])
+    path = jnp.stack([jnp.array([x, 0.0, *pad]) for x in np.linspace(-2.0, 2.0, 5)])[None]
+    xs = np.concatenate([np.linspace(a, a + 1.0, 16) for a in (-2.0, -1.0, 0.0, 1.0)])
+    assert np.min(np.abs(xs - 0.031)) > 0.01  # every sample is outside the disk
+    c = rv.clearance(prob, path)
+    assert c.verdict == "crossing" and not c.feasible
+
+
+def test_a_fast_pair_crossing_between_the_samples_is_caught():
+    """Two agents pass each other 1e-3 apart at fraction 3/4 of segment 1 (not a sample):
+    collision radius 0.01."""
+    M = rv.Euclidean(2)
+    a = np.stack([np.linspace(-1.75, 2.25, 5), np.zeros(5)], -1)
+    b = np.stack([np.linspace(1.75, -2.25, 5), np.full(5, 1e-3)], -1)
+    agents = [rv.Agent(start=p[0], start_velocity=jnp.zeros(2), end=p[-1], end_velocity=jnp.zeros(2)) for p in (a, b)]
+    prob = rv.Problem(M, agents, horizon=1.0, steps=4, collision=rv.Collision(sigma=0.1, radius=0.01))
+    path = jnp.asarray(np.stack([a, b]))
+    s = np.linspace(0, 1, 16)
+    gaps = [np.linalg.norm((a[k] + s[:, None] * (a[k + 1] - a[k])) - (b[k] + s[:, None] * (b[k + 1] - b[k])), axis=1)
+            for k in range(4)]  # fmt: skip
+    assert np.min(gaps) > 0.02  # the samples see no collision
+    c = rv.clearance(prob, path)
+    assert c.verdict == "crossing" and not c.feasible
+    assert c.pair_gap < 0 and c.pair_at[:3] == (0, 1, 1)
+
+
+# -- the proof against exact geometry ------------------------------------------------------
+
+
+def test_the_proof_agrees_with_the_exact_distance_of_segments_to_a_disk():
+    """Random paths in the plane near a disk: the verdict is "proven clear" exactly where the
+    exact segment–disk distance exceeds the radius, "crossing" where it does not (no random
+    path comes within 1e-9 of the edge)."""
+    M = rv.Euclidean(2)
+    centre, radius = np.array([0.0, 0.0]), 0.5
+    prob = one_agent(M, jnp.array([-2.0, 0.3]), jnp.array([2.0, -0.3]), obstacles=[rv.Disk(centre, radius, 1e-3)])
+    rng = np.random.default_rng(0)
+    verdicts = {"proven clear": 0, "crossing": 0}
+    for _ in range(60):
+        angle = np.sort(rng.uniform(0.2, np.pi - 0.2, 3))[::-1]  # over the top, left to right
+        r = rng.uniform(radius + 0.01, 2.5 * radius, 3)  # nodes outside the disk
+        mid = centre + r[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+        path = np.concatenate([[[-2.0, 0.3]], mid, [[2.0, -0.3]]])
+        exact = min(plane_segment_distance(path[k], path[k + 1], centre) for k in range(4)) - radius
+        c = rv.clearance(prob, jnp.asarray(path)[None])
+        assert c.verdict == ("proven clear" if exact > 0 else "crossing"), (exact, c)
+        verdicts[c.verdict] += 1
+        if exact > 0:  # the reported minimum is the disk's B = ‖q − c‖² − r², sampled from above
+            assert c.obstacle >= (exact + radius) ** 2 - radius**2 - 1e-12
+    assert min(verdicts.values()) >= 10  # both kinds occur
+
+
+def test_a_gap_below_rounding_is_uncertified_never_clear():
+    """A segment that passes a disk at 1e-15: no sample is inside, no bound settles it."""
+    M = rv.Euclidean(2)
+    disk = rv.Disk(jnp.array([0.0, 0.0]), 1.0, tau=1e-6)
+    y = 1.0 + 1e-15
+    prob = one_agent(M, jnp.array([-2.0, y]), jnp.array([2.0, y]), obstacles=[disk])
+    path = jnp.asarray(np.stack([np.linspace(-2.0, 2.0, 5), np.full(5, y)], -1))[None]
+    c = rv.clearance(prob, path)
+    assert c.verdict == "uncertified" and not c.feasible and not c.proven
+
+
+def test_a_general_obstacle_is_proven_only_with_a_lipschitz_constant():
+    """B(x) = ‖x − c‖ − r is 1-Lipschitz: with lipschitz=1 the proof catches the thin crossing
+    that the samples miss; without it the certificate can only sample, and says so."""
+    M = rv.Euclidean(2)
+    c0 = jnp.array([0.031, 0.0])
+
+    def barrier(x):
+        return jnp.sqrt(jnp.sum((x - c0) ** 2) + 1e-300) - 0.01
+
+    path = jnp.asarray(np.stack([np.linspace(-2.0, 2.0, 5), np.zeros(5)], -1))[None]
+    around = path.at[0, 2, 1].set(0.5)
+    for lipschitz, verdicts in ((None, ("sampled clear", "sampled clear")), (1.0, ("crossing", "proven clear"))):
+        ob = rv.Obstacle(barrier=barrier, tau=1e-6, lipschitz=lipschitz)
+        prob = one_agent(M, path[0, 0], path[0, -1], obstacles=[ob])
+        assert (rv.clearance(prob, path).verdict, rv.clearance(prob, around).verdict) == verdicts
+    with pytest.raises(ValueError, match="lipschitz"):
+        one_agent(M, path[0, 0], path[0, -1], obstacles=[rv.Obstacle(barrier=barrier, tau=1.0, lipschitz=-1.0)])
+
+
+def test_a_converged_solution_is_proven_clear():
+    sol = rv.solve(sphere_example(steps=32))
+    c = rv.clearance(sol.problem, sol.path)
+    assert sol.converged and c.verdict == "proven clear" and c.proven
+
+
+# -- cases kept from the sampled certificate -----------------------------------------------
+
+
+def test_clearance_catches_a_segment_through_a_cap():
+    """Every node is outside the polar cap, but the middle segment runs over the pole."""
+    M = rv.Sphere(2)
+    cap = rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.3, tau=0.1)
+    start, end = sphere_point(1.0, 0.0), sphere_point(1.0, np.pi)
+    prob = one_agent(M, start, end, obstacles=[cap])
+    path = jnp.stack([start, sphere_point(0.6, 0.0), sphere_point(0.35, 0.0), sphere_point(0.35, np.pi), end])[None]
+    at_nodes = jax.vmap(lambda x: cap.clearance(M, x))(path[0])
+    assert float(jnp.min(at_nodes)) > 0  # node-only checks pass
+    assert np.isfinite(float(rv.energy(prob, path)))  # and J_h is finite
+    c = rv.clearance(prob, path, samples=16)
+    assert not c.feasible and c.verdict == "crossing"
+    assert c.obstacle < -0.25  # the segment reaches the pole, θ = 0
+    assert c.obstacle_at[:2] == (0, 2)
+    around = jnp.stack(
+        [start, sphere_point(0.8, 0.4), sphere_point(0.6, np.pi / 2), sphere_point(0.8, np.pi - 0.4), end]
+    )
+    assert rv.clearance(prob, around[None]).verdict == "proven clear"
+
+
+def test_clearance_of_pairs_between_nodes():
+    """Two agents swap places on a line: at the nodes they are apart, mid-segment they meet."""
+    M = rv.Euclidean(2)
+    a = [jnp.array([-1.0, 0.0]), jnp.array([-0.1, 0.0]), jnp.array([0.1, 0.0]), jnp.array([1.0, 0.0])]
+    path = jnp.stack([jnp.stack(a[:3] + [a[3]] * 2), jnp.stack([-p for p in a[:3]] + [-a[3]] * 2)])
+    agents = [rv.Agent(start=p[0], start_velocity=jnp.zeros(2), end=p[-1], end_velocity=jnp.zeros(2)) for p in path]
+    prob = rv.Problem(M, agents, horizon=1.0, steps=4, collision=rv.Collision(sigma=0.1, radius=0.02))
+    assert float(jnp.min(jnp.linalg.norm(path[0] - path[1], axis=-1))) >= 0.2
+    c = rv.clearance(prob, path, samples=9)
+    assert c.pair_distance == pytest.approx(0.0, abs=1e-12)
+    assert c.pair_gap < 0 and not c.feasible
+    assert c.pair_at[:3] == (0, 1, 1)
+
+
+# -- the solvers' segment test -------------------------------------------------------------
+
+
+def _lipschitz_cases():
+    S2 = rv.Sphere(2)
+    cap = rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.4, tau=0.1)
+    sphere_agents = [
+        rv.Agent(start=sphere_point(1.2, 0.0), start_velocity=jnp.zeros(3), end=sphere_point(1.2, 2.5),
+                 end_velocity=jnp.zeros(3)),
+        rv.Agent(start=sphere_point(1.0, 2.5), start_velocity=jnp.zeros(3), end=sphere_point(1.0, 0.0),
+                 end_velocity=jnp.zeros(3)),
+    ]  # fmt: skip
+    col = rv.Collision(sigma=0.1, radius=0.05)
+    sphere = rv.Problem(S2, sphere_agents, horizon=1.0, steps=48, obstacles=[cap], collision=col)
+    disk = rv.Disk(jnp.array([0.5, -1.2]), 0.5, tau=0.1, agent_radius=0.05)
+
+    def plane(M, pad):
+        agents = [
+            rv.Agent(start=jnp.array([-2.0, 0.3, *pad]), start_velocity=jnp.zeros(2 + len(pad)),
+                     end=jnp.array([2.0, -0.3, *pad]), end_velocity=jnp.zeros(2 + len(pad))),
+            rv.Agent(start=jnp.array([2.0, 1.0, *pad]), start_velocity=jnp.zeros(2 + len(pad)),
+                     end=jnp.array([-2.0, 0.2, *pad]), end_velocity=jnp.zeros(2 + len(pad))),
+        ]  # fmt: skip
+        return rv.Problem(M, agents, horizon=1.0, steps=48, obstacles=[disk], collision=col)
+
+    return {  # problem, largest perturbation
+        "S2 cap + pairs": (sphere, 0.09),
+        "R2 disk + pairs": (plane(rv.Euclidean(2), ()), 0.6),
+        "SE2 disk + pairs": (plane(rv.SE2(), (0.0,)), 0.6),
+    }
+
+
+def _dense_clear(prob, path, samples):
+    """Clearance at ``samples`` points of every segment, in numpy (slerps on S², straight
+    lines in the plane), independent of rvplan's code: (obstacles clear, pairs clear)."""
+    path = np.asarray(path)
+    s = np.linspace(0.0, 1.0, samples)
+    sphere = isinstance(prob.manifold, rv.Sphere)
+    pts = np.stack(
+        [
+            np.stack(
+                [
+                    slerp(p[k], p[k + 1], s) if sphere else p[k] + s[:, None] * (p[k + 1] - p[k])
+                    for k in range(len(p) - 1)
+                ]
+            )
+            for p in path
+        ]
+    )  # fmt: skip  (n, N, samples, *ps)
+    ob = prob.obstacles[0]
+    if sphere:
+        theta = np.arccos(np.clip(pts @ np.asarray(ob.center), -1.0, 1.0))
+        obstacle = theta - float(ob.radius)
+        pair = np.arccos(np.clip(np.sum(pts[0] * pts[1], -1), -1.0, 1.0))
+    else:
+        q = pts[..., :2]
+        obstacle = np.linalg.norm(q - np.asarray(ob.center), axis=-1) - float(ob.radius) - float(ob.agent_radius)
+        pair = np.linalg.norm(q[0] - q[1], axis=-1)
+    return bool(np.all(obstacle > 0)), bool(np.all(pair > 2.0 * float(prob.collision.radius)))
+
+
+@pytest.mark.parametrize("name", ["S2 cap + pairs", "R2 disk + pairs", "SE2 disk + pairs"])
+def test_lipschitz_segment_bound_and_the_solvers_test_are_sound(name):
+    """On random paths, clear and not: segments the end-point bound settles are clear at 257
+    points of every segment (numpy geometry); the solvers' test (bound, else 16 samples and
+    the bound on the pieces between them) never passes a path that 257 numpy samples find
+    crossing, nor one 16 of them do, and only paths the certificate proves; the certificate's
+    proof is never contradicted by 257 numpy samples."""
+    prob, largest = _lipschitz_cases()[name]
+    M = prob.manifold
+    base = geodesic_start(prob).path
+    keys = jax.random.split(jax.random.key(3), 48)
+    scales = largest * jnp.linspace(0.0, 1.0, 48) ** 2
+
+    def perturbed(key, s):
+        z = s * jax.random.normal(key, base.shape)
+        moved = jax.vmap(jax.vmap(lambda x, v: M.exp(x, M.proj(x, v))))(base, z)
+        return moved.at[:, 0].set(base[:, 0]).at[:, -1].set(base[:, -1])
+
+    paths = jax.vmap(perturbed)(keys, scales)
+    tests = jax.jit(jax.vmap(lambda p: (segments_settled(prob, p), segments_clear(prob, p))))
+    settled, solver = (np.asarray(a) for a in tests(paths))
+    dense16 = np.array([all(_dense_clear(prob, p, 16)) for p in paths])
+    dense257 = np.array([all(_dense_clear(prob, p, 257)) for p in paths])
+    proof = [rv.clearance(prob, p).verdict for p in paths]
+    proven = np.array([v == "proven clear" for v in proof])
+    assert np.all(dense257[settled])  # the bound is sound
+    assert np.all(dense257[solver]) and np.all(dense16[solver]) and np.all(proven[solver])
+    assert np.all(dense257[proven])
+    assert all(v == "crossing" for i, v in enumerate(proof) if not dense257[i])
+    # the test could fail: paths of every kind occur, and the solvers' test proves paths
+    # the bound alone does not settle
+    assert settled.sum() >= 5 and (~dense16).sum() >= 5 and (solver & ~settled).sum() >= 1
+
+
+def test_profile_matches_numpy_geometry():
+    prob, _ = _lipschitz_cases()["S2 cap + pairs"]
+    path = geodesic_start(prob).path
+    profile = clearance_profile(prob, path, 9)
+    s = np.linspace(0.0, 1.0, 9)
+    pts = np.stack([np.stack([slerp(p[k], p[k + 1], s) for k in range(len(p) - 1)]) for p in np.asarray(path)])
+    theta = np.arccos(np.clip(pts @ np.asarray(prob.obstacles[0].center), -1.0, 1.0)) - 0.4
+    np.testing.assert_allclose(np.asarray(profile.obstacle), theta, atol=1e-9)
+    pair = np.arccos(np.clip(np.sum(pts[0] * pts[1], -1), -1.0, 1.0))
+    np.testing.assert_allclose(np.asarray(profile.pair_distance)[0], pair, atol=1e-9)
