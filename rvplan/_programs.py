@@ -81,8 +81,9 @@ def lookup(key, build):
 
 
 #: XLA:CPU options for rvplan's programs: the legacy (non-"fusion emitter") kernel emitters
-#: compile these programs about 20-35 % faster at the same run time (measured: the banded
-#: Newton program 7.1 -> 4.7 s, the Newton–CG one for 128 flights 19.3 -> 15.7 s per rv.solve)
+#: compile these programs about 20-35 % faster at the same run time (the README's numbers:
+#: one rv.solve of the sphere example at N = 64 8.8 -> 6.7 s, Newton–CG for 128 flights
+#: 19.3 -> 14.8 s)
 CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 

@@ -136,5 +136,8 @@ def harmonic_problem(N, stiffness=(3.0, 5.0, 2.0), kappa=0.7, T=1.5, mass=2.0, i
 
 
 def fitted_order(steps, errors):
-    """Slope of log(error) against log(h)."""
+    """Slope of log(error) against log(h), fitted to three N or more (two points always fit
+    a line, so they could not show that the errors follow one)."""
+    if len(steps) < 3:
+        raise ValueError(f"fitted_order: need at least three N, got {list(steps)}")
     return float(np.polyfit(np.log(1.0 / np.asarray(steps, float)), np.log(np.asarray(errors)), 1)[0])

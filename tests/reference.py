@@ -180,3 +180,54 @@ def dense_newton(prob, path0, tol=1e-10, max_iter=60):
             t *= 0.5
         path = np.asarray(moved(z0 + t * p, path, bases))
     return path, J0, float(np.max(np.abs(g)) / h)
+
+
+def dense_clearance(prob, path, samples=257):
+    """(smallest obstacle gap, smallest pair gap d_ij − 2d) at ``samples`` points of every
+    segment, in numpy: great-circle arcs on spheres (caps: θ − r), straight lines in the plane
+    (disks: ‖q − c‖ − (r + d)). +∞ where there is nothing to measure. Independent of rvplan's
+    certificate; for checking that a path is clear."""
+    M, path = prob.manifold, np.asarray(path, float)
+    s = np.linspace(0.0, 1.0, samples)[:, None]
+    x, y = path[:, :-1, None], path[:, 1:, None]  # (n, N, 1, *ps)
+    if isinstance(M, rv.Sphere):
+        theta = np.arccos(np.clip(np.sum(x * y, -1, keepdims=True), -1.0, 1.0))
+        safe = np.where(theta > 1e-12, np.sin(theta), 1.0)
+        pts = np.where(theta > 1e-12, (np.sin((1 - s) * theta) * x + np.sin(s * theta) * y) / safe, x)
+    else:
+        pts = x + s * (y - x)  # (n, N, S, *ps)
+    obstacle = np.inf
+    for ob in prob.obstacles:
+        if isinstance(ob, rv.Cap):
+            gap = np.arccos(np.clip(pts @ np.asarray(ob.center), -1, 1)) - float(ob.radius)
+        else:
+            gap = np.linalg.norm(pts[..., :2] - np.asarray(ob.center), axis=-1) - float(ob.radius + ob.agent_radius)
+        obstacle = min(obstacle, float(np.min(gap)))
+    pair = np.inf
+    if prob.collision is not None:
+        radius = float(prob.collision.radius)
+        for i in range(prob.n_agents - 1):
+            if isinstance(M, rv.Sphere):
+                d = np.arccos(np.clip(np.sum(pts[i] * pts[i + 1 :], -1), -1, 1))
+            else:
+                d = np.linalg.norm(pts[i, ..., :2] - pts[i + 1 :, ..., :2], axis=-1)
+            pair = min(pair, float(np.min(d)) - 2 * radius)
+    return obstacle, pair
+
+
+def gradient_measure(prob, path, v_end=None):
+    """max over interior nodes k of ‖Riemannian gradient of ``energy`` at x_k‖ / h (the
+    solvers' stopping measure, interior nodes only), from autodiff of the independent J_h:
+    P_x ∇J on spheres, G⁻¹ ∇J measured in G on flat spaces (SE(2)'s diag(m, m, J))."""
+    M = prob.manifold
+    v_end = prob.end_velocity if v_end is None else v_end
+    g = np.asarray(jax.jit(jax.grad(lambda p: energy(prob, p, v_end)))(jnp.asarray(path)))[:, 1:-1]
+    x = np.asarray(path)[:, 1:-1]
+    if isinstance(M, rv.Sphere):
+        tangential = g - np.sum(g * x, -1, keepdims=True) * x
+        norms = np.linalg.norm(tangential, axis=-1)
+    elif isinstance(M, rv.SE2):
+        norms = np.sqrt((g[..., 0] ** 2 + g[..., 1] ** 2) / M.mass + g[..., 2] ** 2 / M.inertia)
+    else:
+        norms = np.linalg.norm(g, axis=-1)
+    return float(np.max(norms)) / float(prob.horizon / prob.steps)

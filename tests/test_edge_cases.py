@@ -175,7 +175,7 @@ def test_so3_log_accurate_up_to_and_at_pi(angle):
         w = np.asarray(rotation_log(jnp.asarray(r)))
         np.testing.assert_allclose(np.linalg.norm(w), angle, atol=1e-12)
         back = np.asarray(rotation_exp(jnp.asarray(w)))
-        assert np.max(np.abs(back - r)) <= 1e-9 if angle > 3 else 1e-14
+        assert np.max(np.abs(back - r)) <= (1e-9 if angle > 3 else 1e-14)
         if angle < np.pi - 1e-7:  # unique minimiser: compare the vector itself
             np.testing.assert_allclose(w, angle * axis, atol=1e-9)
         assert all_finite(jax.grad(lambda m: jnp.sum(rotation_log(m)))(jnp.asarray(r)))

@@ -4,6 +4,11 @@ import json
 import subprocess
 import sys
 
+import jax.numpy as jnp
+
+import rvplan as rv
+from rvplan.examples import sphere_example
+
 SCRIPT = r"""
 import json
 import jax, jax.numpy as jnp
@@ -11,6 +16,7 @@ import rvplan as rv
 from rvplan.examples import sphere_example
 assert not jax.config.jax_enable_x64
 prob = sphere_example(steps=16)
+assert prob.start.dtype == jnp.float32
 sol = rv.solve(prob, tol=1e-3)
 print(json.dumps(dict(dtype=str(sol.path.dtype), finite=bool(jnp.all(jnp.isfinite(sol.path))),
                       energy=float(sol.energy), converged=bool(sol.converged), status=sol.status)))
@@ -23,5 +29,7 @@ def test_planner_runs_in_float32_without_nan():
     assert res["dtype"] == "float32"
     assert res["finite"]
     assert res["converged"], res["status"]
-    # the float64 minimum of the same problem is 15.371…; float32 agrees to its precision
-    assert abs(res["energy"] - 15.371) < 0.01
+    # the same problem solved here in float64 (the suite's precision): float32 agrees to its own
+    reference = rv.solve(sphere_example(steps=16))
+    assert reference.path.dtype == jnp.float64 and reference.converged
+    assert abs(res["energy"] - float(reference.energy)) < 1e-3 * float(reference.energy)

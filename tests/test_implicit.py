@@ -1,6 +1,8 @@
 """Derivatives of optimal paths by the implicit function theorem, against finite differences
 of re-solves (issue 9)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,13 +19,14 @@ def sphere_point(colat, lon):
 
 
 def sphere_problem(theta):
-    """The paper's S² example with θ = (τ, σ, T, κ, cap tilt, colatitude of agent 0's start)."""
-    tau, sigma, T, kappa, tilt, colat0 = theta
+    """The paper's S² example with θ = (τ, σ, T, κ, cap tilt, colatitude of agent 0's start,
+    cap radius, collision radius, end speed of agent 1)."""
+    tau, sigma, T, kappa, tilt, colat0, radius, agent_radius, end_speed = theta
+    end1 = sphere_point(1.25, 1.5 * np.pi)
+    east = jnp.array([-jnp.sin(1.5 * np.pi), jnp.cos(1.5 * np.pi), 0.0])  # tangent at end1
     agents = [
         rv.Agent(sphere_point(colat0, 0.0), jnp.zeros(3), end=sphere_point(1.25, np.pi), end_velocity=jnp.zeros(3)),
-        rv.Agent(
-            sphere_point(1.25, np.pi / 2), jnp.zeros(3), end=sphere_point(1.25, 1.5 * np.pi), end_velocity=jnp.zeros(3)
-        ),
+        rv.Agent(sphere_point(1.25, np.pi / 2), jnp.zeros(3), end=end1, end_velocity=end_speed * east),
     ]
     centre = jnp.stack([jnp.sin(tilt), 0.0 * tilt, jnp.cos(tilt)])
     return rv.Problem(
@@ -32,27 +35,28 @@ def sphere_problem(theta):
         horizon=T,
         steps=12,
         kappa=kappa,
-        obstacles=[rv.Cap(centre, np.pi / 4, tau)],
-        collision=rv.Collision(sigma),
+        obstacles=[rv.Cap(centre, radius, tau)],
+        collision=rv.Collision(sigma, radius=agent_radius),
     )
 
 
-SPHERE_THETA = np.array([1.0, 0.5, 4.0, 0.3, 0.05, 1.25])
+SPHERE_THETA = np.array([1.0, 0.5, 4.0, 0.3, 0.05, 1.25, np.pi / 4, 0.02, 0.1])
 
 
 def se2_problem(theta):
-    """One rigid body round a disk to a circle (case 3): θ = (disk x, disk y, τ, start speed)."""
-    cx, cy, tau, speed = theta
+    """One rigid body round a disk to a circle (case 3): θ = (disk x, disk y, τ, start speed,
+    disk radius, end circle radius, end circle x)."""
+    cx, cy, tau, speed, disk_radius, end_radius, end_x = theta
     agent = rv.Agent(
         jnp.array([-2.0, 0.1, 0.0]),
         jnp.stack([speed, 0.0 * speed, 0.3 + 0.0 * speed]),
-        end_set=rv.Circle(jnp.array([2.0, 0.0]), 0.5),
+        end_set=rv.Circle(jnp.stack([end_x, 0.0 * end_x]), end_radius),
     )
-    disk = rv.Disk(jnp.stack([cx, cy]), 0.4, tau=tau)
+    disk = rv.Disk(jnp.stack([cx, cy]), disk_radius, tau=tau)
     return rv.Problem(rv.SE2(mass=2.0, inertia=0.5), [agent], horizon=3.0, steps=12, kappa=0.2, obstacles=[disk])
 
 
-SE2_THETA = np.array([0.0, -0.1, 0.1, 1.0])
+SE2_THETA = np.array([0.0, -0.1, 0.1, 1.0, 0.4, 0.5, 2.0])
 
 
 def so3_problem(theta):
@@ -79,21 +83,25 @@ def loss_weights(prob, seed=0):
 
 
 def make_loss(build, theta0):
+    """(traced, concrete) θ ↦ (Σ W · path, J_h) of a solve: a linear functional of the path
+    and the energy, whose derivatives (reverse and forward mode) are compared with central
+    differences of re-solves."""
     W = loss_weights(build(jnp.asarray(theta0)))
 
     def loss(theta):
         sol = rv.solve(build(theta), tol=TOL)
-        return jnp.sum(W * sol.path) + 0.3 * sol.energy
+        return jnp.stack([jnp.sum(W * sol.path), sol.energy])
 
     def loss_concrete(theta):
         sol = rv.solve(build(jnp.asarray(theta)), tol=TOL)
         assert sol.converged, sol.status
-        return float(jnp.sum(W * sol.path) + 0.3 * sol.energy)
+        return np.array([float(jnp.sum(W * sol.path)), float(sol.energy)])
 
     return loss, loss_concrete
 
 
 def central_differences(f, theta0):
+    """(len θ, outputs) central differences of f."""
     out = []
     for i in range(len(theta0)):
         e = np.zeros(len(theta0))
@@ -102,56 +110,70 @@ def central_differences(f, theta0):
     return np.array(out)
 
 
+@functools.cache
+def sphere_differences():
+    return central_differences(make_loss(sphere_problem, SPHERE_THETA)[1], SPHERE_THETA)
+
+
 @pytest.mark.parametrize(
     "build, theta0",
     [(sphere_problem, SPHERE_THETA), (se2_problem, SE2_THETA), (so3_problem, SO3_THETA)],
     ids=["S2", "SE2", "SO3"],
 )
 def test_reverse_and_forward_mode_agree_with_finite_differences_of_re_solves(build, theta0):
+    """Every parameter kind: weights (τ, σ, κ), the horizon, obstacle position and radius,
+    the collision radius, start data, end velocity, end-set data. The energy's row is the
+    envelope theorem's derivative, checked against re-solves like the path's."""
     loss, loss_concrete = make_loss(build, theta0)
-    fd = central_differences(loss_concrete, theta0)
-    grad = np.asarray(jax.grad(loss)(jnp.asarray(theta0)))
-    scale = np.max(np.abs(fd))
-    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-5 * scale)
-    if build is not sphere_problem:
-        return  # forward mode on S² only (each mode is one more compiled program)
-    # forward mode along a random direction
+    fd = sphere_differences() if build is sphere_problem else central_differences(loss_concrete, theta0)
+    jac = np.asarray(jax.jacrev(loss)(jnp.asarray(theta0))).T  # (len θ, 2)
+    for out in range(2):  # the path functional, the energy
+        scale = np.max(np.abs(fd[:, out]))
+        assert scale > 1e-3  # the derivatives are not all zero
+        np.testing.assert_allclose(jac[:, out], fd[:, out], rtol=1e-5, atol=1e-5 * scale)
+    if build is so3_problem:
+        return  # forward mode on S² and SE(2) (each mode is one more compiled program)
     u = np.random.default_rng(1).normal(size=len(theta0))
     _, jvp = jax.jvp(loss, (jnp.asarray(theta0),), (jnp.asarray(u),))
-    assert abs(float(jvp) - float(fd @ u)) <= 1e-5 * np.abs(fd) @ np.abs(u)
-
-
-def test_energy_gradient_is_the_envelope_theorem():
-    theta0 = jnp.asarray(SPHERE_THETA)
-    sol = rv.solve(sphere_problem(theta0), tol=TOL)
-    dJ = jax.grad(lambda th: rv.solve(sphere_problem(th), tol=TOL).energy)(theta0)
-    # ∂J_h/∂θ at the fixed solution path, for the weights (which do not move fixed nodes)
-    fixed = jax.grad(lambda th: rv.energy(sphere_problem(th), sol.path))(theta0)
-    np.testing.assert_allclose(np.asarray(dJ)[:4], np.asarray(fixed)[:4], rtol=1e-8)
+    for out in range(2):
+        assert abs(float(jvp[out]) - fd[:, out] @ u) <= 1e-5 * np.abs(fd[:, out]) @ np.abs(u)
 
 
 def test_differentiable_under_jit_and_through_solve_batch():
     theta0 = jnp.asarray(SPHERE_THETA)
     loss, _ = make_loss(sphere_problem, SPHERE_THETA)
-    g = jax.grad(loss)(theta0)
-    g_jit = jax.jit(jax.grad(loss))(theta0)
-    np.testing.assert_allclose(np.asarray(g_jit), np.asarray(g), rtol=1e-9)
+    fd = sphere_differences()
+    g_jit = np.asarray(jax.jit(jax.grad(lambda th: loss(th)[0]))(theta0))
+    np.testing.assert_allclose(g_jit, fd[:, 0], rtol=1e-5, atol=1e-5 * np.max(np.abs(fd[:, 0])))
     W = loss_weights(sphere_problem(theta0))
 
     def batch_loss(taus):
         probs = [sphere_problem(theta0.at[0].set(t)) for t in taus]
         sols = rv.solve_batch(probs, tol=TOL)
-        return jnp.sum(W * sols.path) + 0.3 * jnp.sum(sols.energy)
+        return jnp.sum(W * sols.path) + 0.3 * jnp.sum(sols.energy)  # W broadcast over the batch
 
-    taus = jnp.array([1.0, 2.0])
-    gb = jax.grad(batch_loss)(taus)
-    one = jax.grad(lambda t: loss(theta0.at[0].set(t)))
-    np.testing.assert_allclose(np.asarray(gb), [float(one(t)) for t in taus], rtol=1e-7)
+    taus = (1.0, 2.0)
+    gb = np.asarray(jax.grad(batch_loss)(jnp.asarray(taus)))
+    _, concrete = make_loss(sphere_problem, SPHERE_THETA)
+    for t, g in zip(taus, gb):  # each member against central differences of its own re-solves
+        th, e = SPHERE_THETA.copy(), np.zeros(len(SPHERE_THETA))
+        th[0], e[0] = t, FD_STEP
+        d = (concrete(th + e) - concrete(th - e)) / (2 * FD_STEP)
+        np.testing.assert_allclose(g, d[0] + 0.3 * d[1], rtol=1e-5)
 
 
 def test_the_path_moves_along_the_manifold():
+    """dpath/dθ by forward mode: tangent to S² at every node, not zero, and equal to central
+    differences of re-solved paths."""
     theta0 = jnp.asarray(SPHERE_THETA)
-    dpath = jax.jacfwd(lambda th: rv.solve(sphere_problem(th), tol=TOL).path)(theta0)  # (n, N+1, 3, 6)
+    dpath = jax.jacfwd(lambda th: rv.solve(sphere_problem(th), tol=TOL).path)(theta0)  # (n, N+1, 3, 9)
     path = rv.solve(sphere_problem(theta0), tol=TOL).path
     radial = jnp.einsum("akc,akcp->akp", path, dpath)
     assert float(jnp.max(jnp.abs(radial))) < 1e-10
+    assert float(jnp.max(jnp.abs(dpath))) > 1e-2
+    e = np.zeros(len(SPHERE_THETA))
+    e[0] = FD_STEP
+    plus = rv.solve(sphere_problem(jnp.asarray(SPHERE_THETA + e)), tol=TOL).path
+    minus = rv.solve(sphere_problem(jnp.asarray(SPHERE_THETA - e)), tol=TOL).path
+    fd = (np.asarray(plus) - np.asarray(minus)) / (2 * FD_STEP)
+    np.testing.assert_allclose(np.asarray(dpath[..., 0]), fd, atol=1e-5 * np.max(np.abs(fd)))

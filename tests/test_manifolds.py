@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import rvplan as rv
@@ -24,7 +24,6 @@ SECTIONAL = {"euclidean": 0.0, "sphere2": 1.0, "sphere4": 1.0, "so3": 0.25, "se2
 RADIUS = {"euclidean": 5.0, "sphere2": 3.0, "sphere4": 3.0, "so3": 3.0, "se2": 5.0, "hyperbolic": 3.0, "product": 3.0}
 BATCH_SHAPES = [(), (3,), (2, 3)]
 
-names = st.sampled_from(sorted(MANIFOLDS))
 seeds = st.integers(0, 2**31 - 1)
 batches = st.sampled_from(BATCH_SHAPES)
 
@@ -74,7 +73,9 @@ def sample(M, key, shape, n_points=2, n_tangents=0, radius=1.0):
     return [reshape(p) for p in pts], [reshape(t) for t in tans]
 
 
-@given(names, seeds, batches)
+@pytest.mark.parametrize("name", sorted(MANIFOLDS))
+@settings(max_examples=6)
+@given(seed=seeds, shape=batches)
 def test_exp_log_inverse(name, seed, shape):
     M = MANIFOLDS[name]
     (x, y), (v,) = sample(M, jax.random.PRNGKey(seed), shape, 2, 1, radius=RADIUS[name])
@@ -92,7 +93,9 @@ def log_exp(M):
     return lambda a, w: M.log(a, M.exp(a, w))
 
 
-@given(names, seeds, batches)
+@pytest.mark.parametrize("name", sorted(MANIFOLDS))
+@settings(max_examples=6)
+@given(seed=seeds, shape=batches)
 def test_dist_is_norm_of_log_and_symmetric(name, seed, shape):
     M = MANIFOLDS[name]
     (x, y), _ = sample(M, jax.random.PRNGKey(seed), shape)
@@ -107,7 +110,9 @@ def distances(M):
     return lambda a, b: (M.dist(a, b), M.dist(b, a), M.norm(a, M.log(a, b)), M.sqdist(a, b))
 
 
-@given(names, seeds, batches)
+@pytest.mark.parametrize("name", sorted(MANIFOLDS))
+@settings(max_examples=6)
+@given(seed=seeds, shape=batches)
 def test_transport_is_isometry_onto_target_tangent_space(name, seed, shape):
     M = MANIFOLDS[name]
     (x, y), (u, v) = sample(M, jax.random.PRNGKey(seed), shape, 2, 2)
@@ -137,7 +142,9 @@ def test_transport_moves_geodesic_velocity_to_geodesic_velocity(name):
         assert maxabs(v, minus) < 1e-10
 
 
-@given(names, seeds, batches)
+@pytest.mark.parametrize("name", sorted(MANIFOLDS))
+@settings(max_examples=6)
+@given(seed=seeds, shape=batches)
 def test_proj_idempotent_and_tangent(name, seed, shape):
     M = MANIFOLDS[name]
     (x,), _ = sample(M, jax.random.PRNGKey(seed), shape, 1)
@@ -155,7 +162,9 @@ def projections(M):
     return check
 
 
-@given(names, seeds)
+@pytest.mark.parametrize("name", sorted(MANIFOLDS))
+@settings(max_examples=5)
+@given(seed=seeds)
 def test_tangent_basis_orthonormal(name, seed):
     M = MANIFOLDS[name]
     (x,), _ = sample(M, jax.random.PRNGKey(seed), (), 1)
@@ -168,7 +177,9 @@ def test_tangent_basis_orthonormal(name, seed):
     np.testing.assert_allclose(M.to_coords(x, M.from_coords(x, xi)), xi, atol=1e-12)
 
 
-@given(names, seeds)
+@pytest.mark.parametrize("name", sorted(MANIFOLDS))
+@settings(max_examples=5)
+@given(seed=seeds)
 def test_curvature_identities(name, seed):
     M = MANIFOLDS[name]
     (x,), (u, v, w, z) = sample(M, jax.random.PRNGKey(seed), (), 1, 4)
@@ -200,7 +211,9 @@ def test_sectional_curvature_of_products_lies_between_factors():
     np.testing.assert_allclose(M.sectional_curvature(x, on_sphere, mixed), 0.0)
 
 
-@given(names, seeds)
+@pytest.mark.parametrize("name", sorted(MANIFOLDS))
+@settings(max_examples=5)
+@given(seed=seeds)
 def test_egrad_to_rgrad_represents_the_differential(name, seed):
     """⟨rgrad f, v⟩ = d/dt f(exp(x, t v)) at t = 0, for f an ambient quadratic."""
     M = MANIFOLDS[name]
@@ -215,7 +228,9 @@ def test_egrad_to_rgrad_represents_the_differential(name, seed):
     np.testing.assert_allclose(M.inner(x, rgrad, v), along, rtol=1e-10, atol=1e-12)
 
 
-@given(names, seeds)
+@pytest.mark.parametrize("name", sorted(MANIFOLDS))
+@settings(max_examples=5)
+@given(seed=seeds)
 def test_autodiff_matches_finite_differences(name, seed):
     """Directional derivatives of exp, log and sqdist by jvp against central differences."""
     M = MANIFOLDS[name]

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
 
 import rvplan as rv
 from rvplan import neighbors as nbm
@@ -139,7 +140,7 @@ def test_newton_cg_reaches_the_banded_newton_solution():
     assert abs(float(a.energy) - float(b.energy)) <= 1e-10 * abs(float(a.energy))
     assert float(jnp.max(jnp.abs(a.path - b.path))) < 1e-6
     assert b.cg_iterations >= b.iterations - 1 and b.capacity >= 1
-    assert rv.residual(b).clearance.feasible
+    assert min(reference.dense_clearance(prob, b.path)) > 0  # numpy, 257 points per segment
 
 
 def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):
@@ -169,13 +170,15 @@ def test_flights_converge_certified_through_the_automatic_choice():
     sol = rv.solve(prob)  # method="newton": Newton–CG above CG_ABOVE_AGENTS agents
     assert sol.method == "newton-cg" and sol.converged, sol.status
     rep = rv.residual(sol)
-    assert rep.clearance.feasible and rep.clearance.pair_gap > 0
+    assert rep.clearance.proven and min(reference.dense_clearance(prob, sol.path)) > 0
     assert np.all(np.isfinite(np.asarray(sol.path)))
 
 
 def test_batch_and_traced_solves_refuse_newton_cg_by_name():
     prob = _cg_ring()
-    with pytest.raises(ValueError, match="newton-cg"):
+    with pytest.raises(ValueError, match="'newton-cg' is not available in solve_batch"):
         rv.solve_batch([prob, prob], method="newton-cg")
+    with pytest.raises(ValueError, match="'newton-cg' is not available in a traced"):
+        jax.grad(lambda s: rv.solve(prob.replace(kappa=s), method="newton-cg").energy)(0.1)
     with pytest.raises(ValueError, match="method"):
         rv.solve(prob, method="cg")

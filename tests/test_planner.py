@@ -31,8 +31,8 @@ def measured_order(make, steps):
     "manifold", [rv.Sphere(2), rv.SO3(), rv.SE2(mass=2.0, inertia=0.3), rv.Hyperbolic(2), rv.Euclidean(3)], ids=repr
 )
 def test_reparametrised_geodesics_converge_at_second_order(manifold):
-    # SO(3): two N's (each SO(3) structure costs ~30 s of XLA compile on 2 cores)
-    steps = [12, 24] if isinstance(manifold, rv.SO3) else [16, 32, 64]
+    # SO(3) at N = 12, 24, 48: the programs test_verify's SO(3) minimiser shares (compile time)
+    steps = [12, 24, 48] if isinstance(manifold, rv.SO3) else [16, 32, 64]
     for kappa in (0.0, 2.0):
         order, errors = measured_order(lambda N, k=kappa: geodesic_problem(manifold, k, N), steps)
         assert abs(order - 2.0) < 0.3, (kappa, errors)
@@ -60,6 +60,27 @@ def test_harmonic_se2_converges_at_second_order():
     """Derived exact solution with a potential on SE(2): metric weights m, J in the gradient."""
     order, errors = measured_order(harmonic_problem, [16, 32, 64])
     assert abs(order - 2.0) < 0.3, errors
+
+
+def test_case_4_with_an_end_alone_converges_to_its_natural_cubic():
+    """``end`` alone is case 4 with S = {end}: x(T) fixed, ẋ(T) free, and the natural condition
+    D_tẋ(T) = 0. In ℝ² with κ = 0, V = 0 the minimiser is the cubic with x(0), ẋ(0), x(T) and
+    ẍ(T) = 0: x = x0 + v0 t + a t² + b t³, a = −3 b T, b = (x0 + v0 T − p) / (2 T³)."""
+    x0, v0, p, T = np.array([0.0, 0.0]), np.array([1.0, -0.5]), np.array([2.0, 1.0]), 2.0
+    b = (x0 + v0 * T - p) / (2 * T**3)
+    a = -3 * b * T
+
+    def make(N):
+        agent = rv.Agent(start=jnp.asarray(x0), start_velocity=jnp.asarray(v0), end=jnp.asarray(p))
+        prob = rv.Problem(rv.Euclidean(2), [agent], horizon=T, steps=N)
+        assert prob.case == 4
+        return prob, lambda t: x0 + np.outer(t, v0) + np.outer(t**2, a) + np.outer(t**3, b)
+
+    order, errors = measured_order(make, [16, 32, 64])
+    assert abs(order - 2.0) < 0.3, errors
+    sol = rv.solve(make(64)[0])
+    np.testing.assert_allclose(np.asarray(sol.path[0, -1]), p, atol=1e-14)
+    assert rv.residual(sol).boundary["end_acceleration"] < 1e-2
 
 
 # -- structure of the Newton system -------------------------------------------------------
@@ -177,7 +198,8 @@ def test_newton_converges_quadratically():
     tail = g[(g < 1.0) & (g > 1e-11)]  # below 1e-11: the rounding floor
     assert len(tail) >= 3, g
     rates = np.log(tail[2:] / tail[1:-1]) / np.log(tail[1:-1] / tail[:-2])
-    assert rates[-1] > 1.8, (g, rates)
+    # every ratio of the quadratic tail, not just the last: superlinear throughout, ≈ 2 at the end
+    assert np.all(rates > 1.3) and rates[-1] > 1.8, (g, rates)
 
 
 def test_newton_and_lbfgs_reach_the_same_minimiser():

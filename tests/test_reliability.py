@@ -4,6 +4,7 @@ with a failing member, and fuzzing over random problems (issue 7)."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -14,16 +15,26 @@ from rvplan.solvers.status import LABELS, UNCERTIFIED
 KNOWN_STATUS = set(LABELS.values()) | {UNCERTIFIED}
 
 
-def check_honest(sol):
-    """Never NaN; a known status; converged only with a certified path; always clear."""
+TOL = 1e-9  # rv.solve's default
+
+
+def check_honest(sol, tol=TOL):
+    """Never NaN; a known status that agrees with ``converged``; converged only at a
+    stationary point (the gradient of the independent J_h of tests/reference.py, measured
+    as the solvers measure it, at tol, or at the rounding floor ~ eps / h⁴) and a path the
+    certificate proves; and, whether converged or not, a path clear along its segments at
+    257 points each (the solvers accept no step they cannot prove clear)."""
     assert sol.status in KNOWN_STATUS
     assert np.all(np.isfinite(np.asarray(sol.path)))
     assert np.isfinite(float(sol.energy))
-    c = rv.clearance(sol.problem, sol.path)
+    assert sol.converged == (sol.status in ("converged", "converged: rounding floor"))
     if sol.converged:
-        assert c.feasible
-    # accepted iterates stay clear along their segments, so even a failure returns a clear path
-    assert c.feasible
+        assert rv.clearance(sol.problem, sol.path).proven
+        floor = np.finfo(np.float64).eps / float(sol.problem.h) ** 4 * max(1.0, abs(float(sol.energy)))
+        bound = 10 * tol if sol.status == "converged" else 1e3 * floor
+        assert sol.grad_norm <= bound
+        assert reference.gradient_measure(sol.problem, sol.path, sol.end_velocity) <= bound
+    assert min(reference.dense_clearance(sol.problem, sol.path)) > 0
 
 
 @pytest.mark.parametrize("steps", [8, 16, 32])
@@ -40,10 +51,17 @@ def test_extreme_weights_never_give_nan_or_a_false_convergence(tau, sigma):
 
 
 def test_large_N():
+    """N = 2048 converges to the J_h that Richardson extrapolation of N = 64 and 128 predicts
+    (J_h = J + O(h²)), within 5 % of the h² term at N = 128."""
     sol = rv.solve(sphere_example(steps=2048))
     check_honest(sol)
-    assert sol.converged
-    assert abs(float(sol.energy) - 15.5888) < 1e-3  # J_h converges as N grows (15.5728 at N = 64)
+    # the README: the gradient measure's rounding noise is of order eps / h⁴ (1.5e-5 here), above
+    # tol, and the solver stops at that floor
+    floor = np.finfo(np.float64).eps / float(sol.problem.h) ** 4
+    assert sol.status == "converged: rounding floor" and 0.1 <= sol.grad_norm / floor <= 30, sol.grad_norm
+    J64, J128 = (float(rv.solve(sphere_example(steps=N)).energy) for N in (64, 128))
+    limit = (4.0 * J128 - J64) / 3.0
+    assert abs(float(sol.energy) - limit) <= 0.05 * abs(limit - J128), (float(sol.energy), limit, J128)
 
 
 def test_agents_that_start_a_millimetre_apart():
@@ -118,13 +136,23 @@ def random_sphere_problem(draw):
     )
 
 
-@settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(random_sphere_problem())
-def test_fuzz_random_problems_fail_only_with_value_error_and_never_lie(data):
-    try:
-        prob = rv.Problem(**data)
-        sol = rv.solve(prob, max_iter=100)
-    except ValueError as e:  # a start or end inside the cap, no feasible start, ...
-        assert str(e)  # and it says what is wrong
-        return
-    check_honest(sol)
+def test_fuzz_random_problems_fail_only_with_value_error_and_never_lie():
+    """Random problems either raise a ValueError that says what is wrong (a start inside the
+    cap, no feasible start) or solve honestly; most of them reach a solve."""
+    solved, refused = [], []
+
+    @settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(random_sphere_problem())
+    def run(data):
+        try:
+            prob = rv.Problem(**data)
+            sol = rv.solve(prob, max_iter=100)
+        except ValueError as e:
+            assert str(e)
+            refused.append(str(e))
+            return
+        check_honest(sol)
+        solved.append(sol.status)
+
+    run()
+    assert len(solved) >= 0.6 * (len(solved) + len(refused)), (solved, refused)

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
 from exact import fitted_order, geodesic_problem, harmonic_problem, latitude_problem
 
 import rvplan as rv
@@ -70,15 +71,19 @@ def so3_problem(N):
 
 
 MINIMISERS = {
-    "S2, no potential": (lambda N: latitude_problem(N)[0], [16, 32, 64], True),
-    "S2, potential": (lambda N: latitude_with_potential(N)[0], [16, 32, 64], True),
-    "SE2, no potential": (lambda N: geodesic_problem(rv.SE2(mass=2.0, inertia=0.3), 2.0, N)[0], [16, 32, 64], True),
-    "SE2, potential": (lambda N: harmonic_problem(N)[0], [16, 32, 64], True),
+    "S2, no potential": (lambda N: latitude_problem(N)[0], [16, 32, 64, 128], True),
+    "S2, potential": (lambda N: latitude_with_potential(N)[0], [16, 32, 64, 128], True),
+    "SE2, no potential": (
+        lambda N: geodesic_problem(rv.SE2(mass=2.0, inertia=0.3), 2.0, N)[0],
+        [16, 32, 64, 128],
+        True,
+    ),
+    "SE2, potential": (lambda N: harmonic_problem(N)[0], [16, 32, 64, 128], True),
     # On SO(3) the evaluator's own O(h⁴) error is larger than the minimiser's O(h²) residual
     # up to N ≈ 100 (measured at N = 12, 24, 48: max 0.52, 0.10, 8.5e-3; centred nodes 2.7e-2,
-    # 5.9e-3, 5.9e-4): it falls faster there. The test runs N = 12, 24 (fitted order 2.4), the
-    # N's whose compiled programs it shares with the SO(3) geodesic tests (suite time).
-    "SO3, no potential": (so3_problem, [12, 24], False),
+    # 5.9e-3, 5.9e-4): it falls faster there. N = 12, 24, 48 are the N's whose compiled
+    # programs it shares with the SO(3) geodesic tests (suite time).
+    "SO3, no potential": (so3_problem, [12, 24, 48], False),
 }
 
 
@@ -95,7 +100,7 @@ def test_el_residual_of_discrete_minimisers_is_second_order(name):
         assert fitted_order(steps, centred) > 1.7, centred
         assert study.orders["el_max"] > 1.7, study.table()
     assert abs(study.orders["start_velocity"] - 2.0) < 0.3, study.table()
-    if len(steps) >= 3:  # changes between consecutive N's need three of them
+    if len(steps) >= 4:  # changes between consecutive N's: an order from three of them
         assert abs(study.orders["path_change"] - 2.0) < 0.3, study.table()
         # J_h converges at least at second order (at O(h⁴) on the latitude circle)
         assert study.orders["energy_change"] > 1.7, study.table()
@@ -229,7 +234,7 @@ def test_solve_never_tunnels_between_nodes(method):
     sol = rv.solve(prob, method=method, max_iter=500)
     assert not sol.converged and sol.status == "blocked between nodes (refine steps)"
     assert sol.grad_norm > 1.0  # not stationary: the cap blocks the way
-    assert rv.clearance(prob, sol.path).feasible
+    assert min(reference.dense_clearance(prob, sol.path)) > 0  # clear at 257 numpy points per segment
     if method == "newton":  # refining the grid, as the status says, gives a certified path
         fine = rv.solve(rv.Problem(rv.Sphere(2), [agent], horizon=1.0, steps=24, obstacles=[cap]))
-        assert fine.converged and rv.clearance(fine.problem, fine.path).feasible
+        assert fine.converged and min(reference.dense_clearance(fine.problem, fine.path)) > 0
