@@ -55,7 +55,7 @@ def _dist(x, y):
 def casadi_transcription(prob, potential):
     """J_h on S² as a CasADi NLP in the free interior nodes (ℝ³ each): (Z, J, g).
 
-    The kinetic part (start, interior and end acceleration terms, κ = 0) is written out here;
+    The kinetic part (start, interior and end acceleration terms, and the κ term) is written out here;
     ``potential(nodes, k)`` gives the potential at node k (``nodes[i][k]``: agent i's node k),
     weighted by the trapezoidal rule. ``g`` holds the unit-norm constraints of the free nodes.
     """
@@ -76,38 +76,50 @@ def casadi_transcription(prob, potential):
         for k in range(1, N):
             a = (_log(X[k], X[k + 1]) + _log(X[k], X[k - 1])) / h**2
             J += h * 0.5 * ca.dot(a, a)
+        kappa = float(prob.kappa)
+        if kappa:
+            J += kappa / (2 * h) * sum(_dist(X[k], X[k + 1]) ** 2 for k in range(N))
     for k in range(N + 1):
         J += (0.5 * h if k in (0, N) else h) * potential(nodes, k)
     g = ca.vertcat(*[ca.dot(nodes[i][k], nodes[i][k]) - 1 for i in range(n) for k in range(1, N)])
     return Z, J, g
 
 
-def casadi_problem(prob, parametric=False):
-    """J_h of the sphere example as a CasADi NLP in the free interior nodes (ℝ³ each).
+def casadi_sphere_problem(prob, parametric=False):
+    """J_h of a sphere problem (caps τ/(θ − r)², collision σ/(d² − 4d²)^p, κ; no cut-offs) as a
+    CasADi NLP in the free interior nodes (ℝ³ each).
 
-    With ``parametric`` the weights (τ, σ) are NLP parameters (returned last): one solver then
-    serves every problem of the family, as a user solving many of them would build it.
+    With ``parametric`` the weights (τ of the first cap, σ) are NLP parameters (returned
+    last): one solver then serves every problem of the family, as a user solving many of them
+    would build it.
     """
     n = prob.n_agents
-    cap = prob.obstacles[0]
-    c, r = np.asarray(cap.center), float(cap.radius)
+    caps = [(np.asarray(c.center), float(c.radius), float(c.tau)) for c in prob.obstacles]
+    col = prob.collision
     if parametric:
         P = ca.SX.sym("p", 2)
-        tau, sigma = P[0], P[1]
+        taus, sigma = [P[0]] + [t for _, _, t in caps[1:]], P[1]
     else:
-        tau, sigma = float(cap.tau), float(prob.collision.sigma)
+        taus, sigma = [t for _, _, t in caps], None if col is None else float(col.sigma)
 
     def potential(nodes, k):
         V = 0
         for i in range(n):
-            V += tau / (_dist(ca.DM(c), nodes[i][k]) - r) ** 2
-        for i in range(n):
-            for j in range(i + 1, n):
-                V += sigma / _dist(nodes[i][k], nodes[j][k]) ** 2
+            for (c, r, _), tau in zip(caps, taus):
+                V += tau / (_dist(ca.DM(c), nodes[i][k]) - r) ** 2
+        if col is not None:
+            d4, p = (2 * float(col.radius)) ** 2, float(col.power)
+            for i in range(n):
+                for j in range(i + 1, n):
+                    V += sigma / (_dist(nodes[i][k], nodes[j][k]) ** 2 - d4) ** p
         return V
 
     Z, J, g = casadi_transcription(prob, potential)
     return (Z, J, g, P) if parametric else (Z, J, g)
+
+
+#: the name the other benchmarks import
+casadi_problem = casadi_sphere_problem
 
 
 def main():

@@ -1,12 +1,18 @@
-"""rvplan's compiled programs, kept in one bounded least-recently-used cache.
+"""rvplan's compiled programs: built once per structure, kept in memory, stored on disk.
 
-XLA:CPU maps a few pages of memory per compiled kernel (one Newton solver program holds about
-1,500 mappings, a feasible start about 800), and Linux caps a process at ``vm.max_map_count``
-mappings (65,530 by default); past it mmap fails and XLA aborts the process. ``jax.jit`` keeps
-every executable it ever compiled, so a session that solved about 25 problem structures (a
-sweep over N, say) would die. rvplan therefore compiles its programs ahead of time and keeps
-the ``max_programs()`` most recently used ones; an evicted program is compiled again when it is
-needed again (from JAX's persistent compilation cache, where one is configured).
+In memory: one bounded least-recently-used cache. XLA:CPU maps a few pages of memory per
+compiled kernel (one Newton solver program holds about 1,500 mappings, a feasible start about
+800), and Linux caps a process at ``vm.max_map_count`` mappings (65,530 by default); past it
+mmap fails and XLA aborts the process. ``jax.jit`` keeps every executable it ever compiled, so
+a session that solved about 25 problem structures (a sweep over N, say) would die. rvplan
+therefore compiles its programs ahead of time and keeps the ``max_programs()`` most recently
+used ones; an evicted program is built again when it is needed again.
+
+On disk (``_diskcache``): a program built once is stored, and a later process loads it instead
+of tracing, lowering and compiling it again.
+
+``RVPLAN_PROGRAM_LOG=1`` prints one line per program built (where from, trace, lower, compile
+or load seconds, StableHLO ops and XLA:CPU kernels); ``build_log()`` returns them.
 """
 
 from __future__ import annotations
@@ -14,8 +20,13 @@ from __future__ import annotations
 import collections
 import functools
 import inspect
+import os
+import sys
+import time
 
 import jax
+
+from . import _diskcache
 
 _CACHE: collections.OrderedDict = collections.OrderedDict()
 _MAX = [24]
@@ -46,7 +57,8 @@ def compiles() -> int:
 
 
 def clear() -> None:
-    """Drop every compiled program (their memory and mappings are released)."""
+    """Drop every compiled program held in memory (their memory and mappings are released;
+    the disk cache keeps its entries)."""
     _CACHE.clear()
 
 
@@ -103,19 +115,149 @@ def leaf_key(x):
     return jax.typeof(x), getattr(x, "sharding", None)
 
 
+def _disk_leaf(x):
+    """A leaf's part of a disk key (shape, dtype, weak type), or None where the leaf lives on
+    more than one device (such programs are not stored)."""
+    sharding = getattr(x, "sharding", None)
+    if sharding is not None and len(sharding.device_set) != 1:
+        return None
+    aval = jax.typeof(x)
+    return tuple(aval.shape), str(aval.dtype), bool(getattr(aval, "weak_type", False))
+
+
+_LOG: list = []
+
+
+def build_log() -> list:
+    """One dict per program this process built: name, source ("compiled" or "disk"), seconds
+    (trace, lower, compile, load) and, with ``RVPLAN_PROGRAM_LOG=1``, the program's size."""
+    return list(_LOG)
+
+
+def _record(entry):
+    _LOG.append(entry)
+    if os.environ.get("RVPLAN_PROGRAM_LOG", "0") not in ("", "0"):
+        times = " ".join(f"{k} {entry[k]:.3f}s" for k in ("trace", "lower", "compile", "load") if k in entry)
+        size = "".join(f" {k} {entry[k]}" for k in ("stablehlo_ops", "kernels") if k in entry)
+        print(f"rvplan program {entry['name']} [{entry['source']}]: {times}{size}", file=sys.stderr)
+
+
+def _sizes(lowered, compiled):
+    """Approximate sizes: StableHLO ops of the lowered program, XLA:CPU kernels of the compiled
+    one (fusions and library calls). Only asked for where logging is on: the texts of large
+    programs are megabytes."""
+    stablehlo = sum(line.count("stablehlo.") for line in lowered.as_text().splitlines())
+    hlo = (compiled.as_text() or "").splitlines()
+    kernels = sum(1 for line in hlo if " fusion(" in line or " custom-call(" in line)
+    return {"stablehlo_ops": stablehlo, "kernels": kernels}
+
+
+def build(fun, args, *, name, parts=(), disk=True):
+    """The compiled program of ``fun`` for the structure of ``args`` (a tuple of positional
+    pytrees): loaded from the disk cache where it holds one for this function, ``parts``
+    (hashable, printable data the program depends on besides its arguments) and the
+    arguments' structure; otherwise traced, lowered and compiled, and stored. ``disk``: False
+    for a function whose code the cache's fingerprint does not cover (not rvplan's)."""
+    leaves, treedef = jax.tree.flatten(args)
+    avals = [_disk_leaf(x) for x in leaves]
+    key = None
+    usable = disk and None not in avals and _diskcache.keyable(treedef, parts)
+    if usable and _diskcache.directory() is not None:
+        options = CPU_OPTIONS if jax.default_backend() == "cpu" else {}
+        key = _diskcache.key_of((name, parts, str(treedef), tuple(avals), sorted(options.items())))
+        t0 = time.perf_counter()
+        loaded = _diskcache.load(key, name)
+        if loaded is not None:
+            _record({"name": name, "source": "disk", "load": time.perf_counter() - t0})
+            return _FromDisk(loaded, key, lambda: _compile(fun, args, name, None))
+    return _compile(fun, args, name, key)
+
+
+def _compile(fun, args, name, key):
+    """Trace, lower and compile ``fun`` for ``args``; store it under ``key`` (unless None)."""
+    t0 = time.perf_counter()
+    traced = jax.jit(fun, keep_unused=True).trace(*args)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    compiled, from_jax_cache = _compiled_and_where_from(lowered)
+    t3 = time.perf_counter()
+    source = "jax cache" if from_jax_cache else "compiled"
+    entry = {"name": name, "source": source, "trace": t1 - t0, "lower": t2 - t1, "compile": t3 - t2}
+    if os.environ.get("RVPLAN_PROGRAM_LOG", "0") not in ("", "0"):
+        entry.update(_sizes(lowered, compiled))
+    # an executable JAX loaded from its own persistent cache serialises without its kernels
+    # (measured: the re-serialised entry fails with "Function ... not found"): not stored
+    if key is not None and not from_jax_cache and _storable(compiled):
+        _diskcache.store(key, compiled, name)
+    _record(entry)
+    return compiled
+
+
+def _compiled_and_where_from(lowered):
+    """(compiled program, whether JAX's persistent compilation cache served it)."""
+    hits = []
+
+    def listener(event, **_):
+        if event == "/jax/compilation_cache/cache_hits":
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(listener)
+    try:
+        compiled = compile_lowered(lowered)
+    finally:
+        jax.monitoring.unregister_event_listener(listener)
+    return compiled, bool(hits)
+
+
+class _FromDisk:
+    """A program loaded from the disk cache, checked on its first run: where XLA cannot run
+    it after all (an entry whose executable lost a kernel), the entry is dropped and the
+    program compiled instead; the caller never sees the failure."""
+
+    def __init__(self, loaded, key, rebuild):
+        self.loaded, self.key, self.rebuild, self.trusted, self.fallback = loaded, key, rebuild, False, None
+
+    def __call__(self, *args):
+        if self.fallback is not None:
+            return self.fallback(*args)
+        if self.trusted:
+            return self.loaded(*args)
+        try:
+            out = jax.block_until_ready(self.loaded(*args))
+        except jax.errors.JaxRuntimeError:
+            _diskcache.discard(self.key)
+            self.fallback = self.rebuild()
+            return self.fallback(*args)
+        self.trusted = True
+        return out
+
+
+def _storable(compiled) -> bool:
+    """Whether the loaded form can run it: every argument kept, no effects, no callbacks."""
+    try:
+        call = compiled._executable.unsafe_call  # noqa: SLF001  (jax's executable wrapper)
+        kept = call.kept_var_idx == set(range(len(jax.tree.leaves(compiled.args_info))))
+        plain = not (call.ordered_effects or call.has_unordered_effects or call.has_host_callbacks)
+        return kept and plain and not compiled._params.const_args  # noqa: SLF001
+    except Exception:  # noqa: BLE001  (a jax without these internals: do not store)
+        return False
+
+
 def program(fun=None, *, static_argnames=()):
-    """``jax.jit`` whose executables live in the bounded cache.
+    """``jax.jit`` whose executables live in the bounded cache (and on disk).
 
     Called on concrete values, the program for their structure (pytree structure, shapes,
-    dtypes, shardings and the static arguments' values) is looked up or compiled ahead of
-    time and run. Called on tracers (inside ``jit``, ``grad``, ``vmap``), it behaves as
-    ``jax.jit``: the enclosing program owns the compiled code.
+    dtypes, shardings and the static arguments' values) is looked up, loaded or compiled
+    ahead of time and run. Called on tracers (inside ``jit``, ``grad``, ``vmap``), it behaves
+    as ``jax.jit``: the enclosing program owns the compiled code.
     """
     if fun is None:
         return functools.partial(program, static_argnames=static_argnames)
     static_argnames = tuple(static_argnames)
     jitted = jax.jit(fun, static_argnames=static_argnames)
     signature = inspect.signature(fun)
+    name = f"{fun.__module__}.{fun.__qualname__}"
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
@@ -129,16 +271,16 @@ def program(fun=None, *, static_argnames=()):
             return jitted(*args, **kwargs)
         key = (fun, names, treedef, tuple(leaf_key(x) for x in leaves), statics)
 
-        def build():
+        def make():
             # a fresh function per build: JAX's caches hold compiled code per traced function
             # (weakly), so the code is released once this cache drops the program
             def fresh(*values):
                 return fun(**dict(zip(names, values)), **dict(statics))
 
             fresh.__name__, fresh.__qualname__ = fun.__name__, fun.__qualname__
-            return compile_lowered(jax.jit(fresh).lower(*dynamic))
+            return build(fresh, dynamic, name=name, parts=(names, statics), disk=fun.__module__.startswith("rvplan."))
 
-        exe, _ = lookup(key, build)
+        exe, _ = lookup(key, make)
         return exe(*dynamic)
 
     return call

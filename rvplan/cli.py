@@ -47,7 +47,7 @@ def _demo(args) -> int:
         ("energy J_h", f"{float(sol.energy):.10f}"),
         ("iterations", str(sol.iterations)),
         ("grad norm / h", f"{sol.grad_norm:.3e}"),
-        ("compile time", f"{sol.compile_time:.2f} s"),
+        ("compile (or load) time", f"{sol.compile_time:.2f} s"),
         ("solve time", f"{sol.solve_time * 1e3:.1f} ms"),
         ("EL residual (max, relative)", f"{rep.el_max:.3e}"),
         *((f"boundary: {k}", f"{v:.3e}") for k, v in rep.boundary.items()),

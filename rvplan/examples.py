@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
 from .manifolds import SE2, Sphere
@@ -13,7 +12,7 @@ from .sets import Circle
 
 def sphere_point(colatitude, longitude):
     """Point of S² at the given colatitude (from the north pole e_z) and longitude."""
-    return jnp.array(
+    return np.array(
         [np.sin(colatitude) * np.cos(longitude), np.sin(colatitude) * np.sin(longitude), np.cos(colatitude)]
     )
 
@@ -32,9 +31,9 @@ def sphere_example(steps=64, horizon=4.0, tau=1.0, sigma=0.5, colatitude=2 * np.
         agents.append(
             Agent(
                 start=sphere_point(colatitude, lon),
-                start_velocity=jnp.zeros(3),
+                start_velocity=np.zeros(3),
                 end=sphere_point(colatitude, lon + np.pi),
-                end_velocity=jnp.zeros(3),
+                end_velocity=np.zeros(3),
             )
         )
     return Problem(
@@ -43,9 +42,56 @@ def sphere_example(steps=64, horizon=4.0, tau=1.0, sigma=0.5, colatitude=2 * np.
         horizon=horizon,
         steps=steps,
         kappa=0.0,
-        obstacles=[Cap(jnp.array([0.0, 0.0, 1.0]), np.pi / 4, tau)],
+        obstacles=[Cap(np.array([0.0, 0.0, 1.0]), np.pi / 4, tau)],
         collision=Collision(sigma=sigma),
     )
+
+
+def passing_example(
+    steps=128, horizon=1.0, kappa=0.1, sigma=0.5, tau=1e-3, cap_radius=np.pi / 5,
+    colatitudes=(np.pi / 3, np.pi / 3 + 0.15), sweep=0.9 * np.pi,
+):  # fmt: skip
+    """Two agents pass each other beside a polar cap (case 2: rest to rest).
+
+    Agent 0 flies ``sweep`` east along colatitude ``colatitudes[0]``, agent 1 the same
+    longitudes west along ``colatitudes[1]``; the great circles between their ends bend
+    towards the pole, where the cap (geodesic radius ``cap_radius``, the paper's τ/(θ − r)²)
+    pushes them back, and they pass each other 0.15 rad apart (collision σ/d²). From their
+    latitude circles (``latitude_start``) the barriers are felt from the first iteration on:
+    the benchmarks' "hard start".
+    """
+    agents = []
+    for colat, (lon0, lon1) in zip(colatitudes, ((0.0, sweep), (sweep, 0.0))):
+        agents.append(
+            Agent(start=sphere_point(colat, lon0), start_velocity=np.zeros(3), end=sphere_point(colat, lon1),
+                  end_velocity=np.zeros(3))
+        )  # fmt: skip
+    return Problem(
+        Sphere(2),
+        agents,
+        horizon=horizon,
+        steps=steps,
+        kappa=kappa,
+        obstacles=[Cap(np.array([0.0, 0.0, 1.0]), cap_radius, tau)],
+        collision=Collision(sigma=sigma),
+    )
+
+
+def latitude_start(prob) -> np.ndarray:
+    """Every agent along its own latitude circle at constant speed, from its start to its end
+    (the shorter way round): a path shaped like ``sol.path``, for ``rv.solve(prob, init=...)``."""
+    X0, XN = np.asarray(prob.start), np.asarray(prob.end)
+    s = np.linspace(0.0, 1.0, prob.steps + 1)[:, None]
+    paths = []
+    for a, b in zip(X0, XN):
+        colat = np.arccos(np.clip(a[2], -1.0, 1.0))
+        lon0, lon1 = np.arctan2(a[1], a[0]), np.arctan2(b[1], b[0])
+        lon1 = lon0 + (lon1 - lon0 + np.pi) % (2 * np.pi) - np.pi
+        lon = lon0 + s[:, 0] * (lon1 - lon0)
+        paths.append(np.stack([np.sin(colat) * np.cos(lon), np.sin(colat) * np.sin(lon), np.full_like(lon, a[2])], -1))
+    path = np.stack(paths)
+    path[:, 0], path[:, -1] = X0, XN
+    return path
 
 
 #: the SE(2) example's obstacles: (centre, radius)
@@ -68,19 +114,19 @@ def se2_example(steps=64, case=3, horizon=5.0, tau=0.1, sigma=0.1, agent_radius=
     if case not in (1, 3):
         raise ValueError(f"case: the SE(2) example has cases 1 and 3, got {case!r}")
     M = SE2(mass=2.0, inertia=0.5)
-    centre, radius = jnp.array([2.5, 0.0]), 0.9
+    centre, radius = np.array([2.5, 0.0]), 0.9
     S = Circle(centre, radius)
     agents = []
     for i, y in enumerate((0.8, -0.1, -1.0)):
-        start = jnp.array([-4.0, y, 0.0])
-        v0 = jnp.array([1.0, 0.0, (0.6, -0.4, 0.3)[i]])
+        start = np.array([-4.0, y, 0.0])
+        v0 = np.array([1.0, 0.0, (0.6, -0.4, 0.3)[i]])
         if case == 3:
             agents.append(Agent(start=start, start_velocity=v0, end_set=S))
         else:
             ang = np.pi * (150.0 + 30.0 * i) / 180.0
-            end = jnp.array([centre[0] + radius * np.cos(ang), centre[1] + radius * np.sin(ang), ang - np.pi])
+            end = np.array([centre[0] + radius * np.cos(ang), centre[1] + radius * np.sin(ang), ang - np.pi])
             agents.append(Agent(start=start, start_velocity=v0, end=end, end_set=S))
-    disks = [Disk(jnp.array(c), r, tau=tau, agent_radius=agent_radius) for c, r in SE2_DISKS]
+    disks = [Disk(np.array(c), r, tau=tau, agent_radius=agent_radius) for c, r in SE2_DISKS]
     return Problem(
         M,
         agents,
@@ -111,9 +157,9 @@ def ring_example(n_agents=8, steps=64, horizon=4.0, tau=0.1, sigma=0.01, sweep=n
         agents.append(
             Agent(
                 start=sphere_point(colat, lon),
-                start_velocity=jnp.zeros(3),
+                start_velocity=np.zeros(3),
                 end=sphere_point(colat, lon + direction * sweep),
-                end_velocity=jnp.zeros(3),
+                end_velocity=np.zeros(3),
             )
         )
     return Problem(
@@ -122,7 +168,7 @@ def ring_example(n_agents=8, steps=64, horizon=4.0, tau=0.1, sigma=0.01, sweep=n
         horizon=horizon,
         steps=steps,
         kappa=0.0,
-        obstacles=[Cap(jnp.array([0.0, 0.0, 1.0]), np.pi / 4, tau)],
+        obstacles=[Cap(np.array([0.0, 0.0, 1.0]), np.pi / 4, tau)],
         collision=Collision(sigma=sigma) if n_agents > 1 else None,
     )
 
@@ -212,7 +258,7 @@ def flights_example(
         v0s.append(L / horizon * u)
         vTs.append(L / horizon * (-np.sin(L) * x0 + np.cos(L) * u))
     agents = [Agent(start=a, start_velocity=b, end=c, end_velocity=d) for a, b, c, d in zip(starts, v0s, ends, vTs)]
-    caps = [Cap(jnp.asarray(z), r, tau, cutoff=zone_cutoff) for z, r in zip(zones, zone_r)]
+    caps = [Cap(np.asarray(z), r, tau, cutoff=zone_cutoff) for z, r in zip(zones, zone_r)]
     return Problem(
         Sphere(2),
         agents,

@@ -223,21 +223,21 @@ def certificate_reach(M, col, path):
 
 
 def closest_pair(M, col, X):
-    """(i, j, gap) of the pair with the smallest collision gap d_ij² − (2d)² among points X.
+    """Traceable: ((i, j), gap) of the pair with the smallest collision gap d_ij² − (2d)²
+    among points X (n, *ps), i < j.
 
     Candidates come from the matrix distances (the four nearest of every row); their gaps
     are evaluated exactly.
     """
     n = X.shape[0]
-    D2 = np.array(pair_sqdist_matrix(M, col, X, X))
-    np.fill_diagonal(D2, np.inf)
-    near = np.argsort(D2, axis=1)[:, : min(4, n - 1)]
-    rows = np.repeat(np.arange(n), near.shape[1])
-    cols = near.reshape(-1)
-    gaps = np.asarray(jax.vmap(lambda a, b: col.gap(M, a, b))(X[rows], X[cols]))
-    best = int(np.argmin(gaps))
-    i, j = int(rows[best]), int(cols[best])
-    return min(i, j), max(i, j), float(gaps[best])
+    D2 = jnp.where(jnp.eye(n, dtype=bool), jnp.inf, pair_sqdist_matrix(M, col, X, X))
+    k = min(4, n - 1)
+    _, near = jax.lax.top_k(-D2, k)  # (n, k)
+    rows, cols = jnp.repeat(jnp.arange(n), k), near.reshape(-1)
+    gaps = jax.vmap(lambda a, b: col.gap(M, a, b))(X[rows], X[cols])
+    best = jnp.argmin(gaps)
+    i, j = rows[best], cols[best]
+    return jnp.stack([jnp.minimum(i, j), jnp.maximum(i, j)]), gaps[best]
 
 
 __all__ = [

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _pytree
+from ._programs import program
 from ._pytree import is_concrete, pytree_dataclass, static_field
 from .manifolds import Manifold, Product
 from .neighbors import closest_pair
@@ -130,24 +131,27 @@ class Problem:
             raise ValueError(f"agents: all agents must share one boundary case, got cases {sorted(cases)}")
         case = cases.pop()
         dtype = jnp.result_type(float)
+        concrete = is_concrete([(a.start, a.start_velocity, a.end, a.end_velocity, a.end_set) for a in agents])
 
-        def stack(name, values, required=True):
+        def stack(name, values):
+            """The agents' values stacked (n, *point_shape): with numpy where concrete (an
+            eager jnp op would compile a small program the first time it is used)."""
             arrs = []
             for i, v in enumerate(values):
                 if v is None:
-                    arrs.append(jnp.zeros(M.point_shape, dtype))
+                    arrs.append(np.zeros(M.point_shape, dtype))
                     continue
-                a = jnp.asarray(v, dtype=jnp.result_type(v, dtype) if is_concrete(v) else None)
+                a = np.asarray(v, dtype=jnp.result_type(v, dtype)) if concrete else jnp.asarray(v)
                 if a.shape != tuple(M.point_shape):
                     raise ValueError(f"agents[{i}].{name}: expected shape {tuple(M.point_shape)}, got {a.shape}")
                 arrs.append(a)
-            return jnp.stack(arrs)
+            return jax.device_put(np.stack(arrs)) if concrete else jnp.stack(arrs)
 
         sets = []
         for i, a in enumerate(agents):
             s = a.end_set
             if case == 4 and s is None:
-                s = Point(jnp.asarray(a.end))
+                s = Point(a.end)
             if s is not None and not isinstance(s, EndSet):
                 raise ValueError(f"agents[{i}].end_set: expected an rvplan end set, got {type(s).__name__}")
             sets.append(s)
@@ -156,7 +160,10 @@ class Problem:
             if len(structures) > 1:
                 raise ValueError("agents: all agents must use the same kind of end_set")
             sets[0].check_manifold(M)
-            end_set = jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(v) for v in leaves]), *sets)
+            if concrete:
+                end_set = jax.tree.map(lambda *leaves: jax.device_put(np.stack([np.asarray(v) for v in leaves])), *sets)
+            else:
+                end_set = jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(v) for v in leaves]), *sets)
         else:
             end_set = None
 
@@ -168,10 +175,10 @@ class Problem:
             end=stack("end", [a.end if case in (1, 2) else None for a in agents]),
             end_velocity=stack("end_velocity", [a.end_velocity for a in agents]),
             end_set=end_set,
-            horizon=jnp.asarray(horizon, dtype=jnp.result_type(horizon, dtype)),
-            kappa=jnp.asarray(kappa, dtype=jnp.result_type(kappa, dtype)),
-            obstacles=tuple(obstacles),
-            collision=collision,
+            horizon=_scalar(horizon, dtype),
+            kappa=_scalar(kappa, dtype),
+            obstacles=_on_device(tuple(obstacles), Obstacle | Disk | Cap),
+            collision=_on_device(collision, Collision),
             steps=int(steps),
             case=case,
             potential=potential,
@@ -226,13 +233,17 @@ class Problem:
 
     # -- validation -----------------------------------------------------------------------
     def _validate(self, agents):
+        """Every check of the problem's data, raising a ValueError that names the field. The
+        checks of single values run in numpy; the geometric ones (points on M, tangency, end
+        sets, obstacles and pairs at the fixed points) come from one compiled program
+        (``_geometry``), whose entry the disk cache keeps."""
         M = self.manifold
         for name in ("horizon", "kappa"):
-            if jnp.ndim(getattr(self, name)) != 0:
-                raise ValueError(f"{name}: must be a scalar, got shape {jnp.shape(getattr(self, name))}")
+            if np.ndim(getattr(self, name)) != 0:
+                raise ValueError(f"{name}: must be a scalar, got shape {np.shape(getattr(self, name))}")
         if self.potential is not None and not callable(self.potential):
             raise ValueError(f"potential: must be a callable V(X), got {type(self.potential).__name__}")
-        if not bool(jnp.all(jnp.isfinite(self.horizon))) or not float(self.horizon) > 0:
+        if not np.isfinite(float(self.horizon)) or not float(self.horizon) > 0:
             raise ValueError(f"horizon: must be a finite number > 0, got {float(self.horizon)}")
         if not np.isfinite(float(self.kappa)) or float(self.kappa) < 0:
             raise ValueError(f"kappa: must be finite and >= 0, got {float(self.kappa)}")
@@ -241,60 +252,27 @@ class Problem:
                 v = getattr(a, name)
                 if v is not None and not np.all(np.isfinite(np.asarray(v, dtype=float))):
                     raise ValueError(f"agents[{i}].{name}: contains NaN or inf")
-        # per-agent checks vectorised over agents (one device round trip each, not n)
-        first_bad = _first_false
-        on = jax.vmap(lambda x: M.belongs(x, atol=1e-6))
-        tangent = jax.vmap(lambda x, v: M.is_tangent(x, v, atol=1e-6))
-        if (i := first_bad(on(self.start))) is not None:
-            raise ValueError(f"agents[{i}].start: not a point of {M!r}")
-        if (i := first_bad(tangent(self.start, self.start_velocity))) is not None:
-            raise ValueError(f"agents[{i}].start_velocity: not tangent to {M!r} at start")
-        if self.case in (1, 2) and (i := first_bad(on(self.end))) is not None:
-            raise ValueError(f"agents[{i}].end: not a point of {M!r}")
-        if self.case == 2 and (i := first_bad(tangent(self.end, self.end_velocity))) is not None:
-            raise ValueError(f"agents[{i}].end_velocity: not tangent to {M!r} at end")
-        if self.case == 1:
-            viol = np.asarray(jax.vmap(lambda S, x: S.violation(M, x))(self.end_set, self.end))
-            if (i := first_bad(viol <= 1e-6)) is not None:
-                raise ValueError(f"agents[{i}].end: not on its end_set (constraint violation {viol[i]:.3g})")
-        for i in range(self.n_agents):
-            if self.case != 2:
+        if self.case != 2:
+            for i in range(self.n_agents):
                 S = self.end_set_one(i)
-                for leaf in jax.tree.leaves(S):
-                    if not bool(jnp.all(jnp.isfinite(leaf))):
-                        raise ValueError(f"agents[{i}].end_set: contains NaN or inf")
+                if not all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(S)):
+                    raise ValueError(f"agents[{i}].end_set: contains NaN or inf")
                 try:
                     S.check_values(M)
                 except ValueError as e:
                     raise ValueError(f"agents[{i}].{e}") from None
-                # S must meet M: projecting the start onto S has to land on S.
-                y = S.project(M, self.start[i], iterations=30)
-                viol = float(S.violation(M, y))
-                if not (viol <= 1e-6 and bool(M.belongs(y, atol=1e-6))):
-                    raise ValueError(
-                        f"agents[{i}].end_set: does not meet {M!r} (projecting the start onto it leaves a "
-                        f"constraint violation {viol:.3g})"
-                    )
-        fixed = [("start", self.start)] + ([("end", self.end)] if self.case in (1, 2) else [])
         for j, ob in enumerate(self.obstacles):
             if not isinstance(ob, Obstacle | Disk | Cap):
                 raise ValueError(f"obstacles[{j}]: expected rv.Obstacle, rv.Disk or rv.Cap, got {type(ob).__name__}")
             ob.check_manifold(M)
-            for leaf in jax.tree.leaves(ob):
-                if not bool(jnp.all(jnp.isfinite(leaf))):
-                    raise ValueError(f"obstacles[{j}]: contains NaN or inf")
+            if not all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(ob)):
+                raise ValueError(f"obstacles[{j}]: contains NaN or inf")
             if not float(ob.tau) > 0:
                 raise ValueError(f"obstacles[{j}].tau: must be > 0, got {float(ob.tau)}")
             if isinstance(ob, Obstacle) and ob.lipschitz is not None and not float(ob.lipschitz) > 0:
                 raise ValueError(f"obstacles[{j}].lipschitz: must be > 0, got {float(ob.lipschitz)}")
             if isinstance(ob, Disk | Cap) and not float(ob.radius) >= 0:
                 raise ValueError(f"obstacles[{j}].radius: must be >= 0, got {float(ob.radius)}")
-            if isinstance(ob, Cap) and not bool(M.belongs(ob.center, atol=1e-6)):
-                raise ValueError(f"obstacles[{j}].center: not a point of {M!r}")
-            for name, pts in fixed:
-                free = jax.vmap(lambda x, ob=ob: ob.clearance(M, x) > 0)(pts)
-                if (i := first_bad(free)) is not None:
-                    raise ValueError(f"agents[{i}].{name}: inside obstacles[{j}]")
         col = self.collision
         if col is not None:
             if not isinstance(col, Collision):
@@ -307,11 +285,93 @@ class Problem:
                 raise ValueError(f"collision.power: must be > 0, got {col.power}")
             if col.cutoff is not None and not float(col.cutoff) > 2 * float(col.radius):
                 raise ValueError(f"collision.cutoff: must exceed 2 * radius, got {col.cutoff}")
-            for name, pts in fixed:
-                if self.n_agents > 1:
-                    i, k, gap = closest_pair(M, col, pts)
-                    if not gap > 0:
-                        raise ValueError(f"agents[{i}].{name} and agents[{k}].{name}: in collision")
+        g = jax.tree.map(np.asarray, _geometry(self))
+        first_bad = _first_false
+        if (i := first_bad(g["start_on"])) is not None:
+            raise ValueError(f"agents[{i}].start: not a point of {M!r}")
+        if (i := first_bad(g["start_tangent"])) is not None:
+            raise ValueError(f"agents[{i}].start_velocity: not tangent to {M!r} at start")
+        if self.case in (1, 2) and (i := first_bad(g["end_on"])) is not None:
+            raise ValueError(f"agents[{i}].end: not a point of {M!r}")
+        if self.case == 2 and (i := first_bad(g["end_tangent"])) is not None:
+            raise ValueError(f"agents[{i}].end_velocity: not tangent to {M!r} at end")
+        if self.case == 1 and (i := first_bad(g["end_violation"] <= 1e-6)) is not None:
+            viol = g["end_violation"][i]
+            raise ValueError(f"agents[{i}].end: not on its end_set (constraint violation {viol:.3g})")
+        if self.case != 2:
+            # S must meet M: projecting the start onto S has to land on S
+            meets = (g["meet_violation"] <= 1e-6) & g["meet_on"]
+            if (i := first_bad(meets)) is not None:
+                raise ValueError(
+                    f"agents[{i}].end_set: does not meet {M!r} (projecting the start onto it leaves a "
+                    f"constraint violation {g['meet_violation'][i]:.3g})"
+                )
+        fixed = ["start"] + (["end"] if self.case in (1, 2) else [])
+        for j, ob in enumerate(self.obstacles):
+            if isinstance(ob, Cap) and not bool(g["centers_on"][j]):
+                raise ValueError(f"obstacles[{j}].center: not a point of {M!r}")
+            for name in fixed:
+                if (i := first_bad(g[f"{name}_clearance"][j] > 0)) is not None:
+                    raise ValueError(f"agents[{i}].{name}: inside obstacles[{j}]")
+        if col is not None and self.n_agents > 1:
+            for name in fixed:
+                i, k = (int(v) for v in g[f"{name}_pair"])
+                if not g[f"{name}_gap"] > 0:
+                    raise ValueError(f"agents[{i}].{name} and agents[{k}].{name}: in collision")
+
+
+def _on_device(data, kind):
+    """Concrete obstacles or collision data with their leaves on the device (numpy arrays and
+    Python numbers as jax arrays, so that every problem of a structure shares one program);
+    anything else (traced, or not rvplan's: validation says what is wrong) as it is."""
+    items = data if isinstance(data, tuple) else (data,)
+    if data is None or not all(isinstance(x, kind) for x in items) or not is_concrete(data):
+        return data
+    return jax.device_put(data)
+
+
+def _scalar(value, dtype):
+    """A scalar field as an array: with numpy where concrete (no eager jnp op)."""
+    if is_concrete(value):
+        return jax.device_put(np.asarray(value, dtype=jnp.result_type(value, dtype)))
+    return jnp.asarray(value, dtype=jnp.result_type(value, dtype))
+
+
+@program
+def _geometry(prob):
+    """The geometric quantities ``Problem._validate`` checks, in one program: whether the
+    fixed points lie on M and the velocities are tangent, end-set violations, the projection
+    of the starts onto S, obstacle clearances at the fixed points, and the closest pair of
+    agents at the start and at a fixed end."""
+    M = prob.manifold
+    on = jax.vmap(lambda x: M.belongs(x, atol=1e-6))
+    tangent = jax.vmap(lambda x, v: M.is_tangent(x, v, atol=1e-6))
+    out = {
+        "start_on": on(prob.start),
+        "start_tangent": tangent(prob.start, prob.start_velocity),
+        "end_on": on(prob.end),
+        "end_tangent": tangent(prob.end, prob.end_velocity),
+    }
+    if prob.case != 2:
+        S = prob.end_set
+        out["end_violation"] = jax.vmap(lambda s, x: s.violation(M, x))(S, prob.end)
+        y = jax.vmap(lambda s, x: s.project(M, x, iterations=30))(S, prob.start)
+        out["meet_violation"] = jax.vmap(lambda s, x: s.violation(M, x))(S, y)
+        out["meet_on"] = on(y)
+    fixed = ["start"] + (["end"] if prob.case in (1, 2) else [])
+    if prob.obstacles:
+        out["centers_on"] = jnp.stack(
+            [M.belongs(ob.center, atol=1e-6) if isinstance(ob, Cap) else jnp.asarray(True) for ob in prob.obstacles]
+        )
+        for name in fixed:
+            points = getattr(prob, name)
+            out[f"{name}_clearance"] = jnp.stack(
+                [jax.vmap(lambda x, ob=ob: ob.clearance(M, x))(points) for ob in prob.obstacles]
+            )
+    if prob.collision is not None and prob.n_agents > 1:
+        for name in fixed:
+            out[f"{name}_pair"], out[f"{name}_gap"] = closest_pair(M, prob.collision, getattr(prob, name))
+    return out
 
 
 def check_path(prob, path, name="path", batch=()):

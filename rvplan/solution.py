@@ -85,7 +85,8 @@ class Solution(_PerProblem):
       status: why the solver stopped (``solvers.status.LABELS``; "traced" in a traced solve).
       end_velocity: (n_agents, *point_shape): v_N (free in cases 1 and 3).
       history: per-iteration (energy, grad_norm, step length) rows (NaN after the end).
-      compile_time, solve_time: seconds (compile only on the first call of a structure).
+      compile_time, solve_time: seconds: building the solver program (tracing and compiling it,
+        or loading it from the disk cache; 0 once a process holds it) and running it.
       problem: the Problem solved.
       method: the solver that ran ("newton" banded, "newton-cg", "lbfgs").
       alternatives: with ``init="multistart"``, the other distinct local solutions found

@@ -71,10 +71,10 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
     """The compiled program of ``solver`` for these arguments' structure (built and timed
     once): ``args`` is ``(prob, it0, tol)``, plus a ``newton_cg.Resume`` for Newton–CG;
     with ``batch_devices`` set, prob and it0 carry a leading batch axis (sharded over that
-    many devices) and the program is vmapped over it. Returns (program, compile seconds)."""
+    many devices) and the program is vmapped over it. Returns (program, build seconds)."""
     leaves, treedef = jax.tree.flatten(args)
-    key = ("solver", treedef, tuple(_programs.leaf_key(a) for a in leaves), solver, max_iter, max_step)
-    key += (batch_devices, capacity)
+    parts = (solver, max_iter, max_step, batch_devices, capacity)
+    key = ("solver", treedef, tuple(_programs.leaf_key(a) for a in leaves), *parts)
     t0 = time.perf_counter()
 
     def build():
@@ -84,7 +84,7 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
 
         if batch_devices is not None:
             run = jax.vmap(run, in_axes=(0, 0, None))
-        return _programs.compile_lowered(jax.jit(run).lower(*args))
+        return _programs.build(run, args, name=f"rvplan.solvers.{solver}", parts=parts)
 
     exe, built = _programs.lookup(key, build)
     return exe, (time.perf_counter() - t0) if built else 0.0

@@ -16,8 +16,11 @@ os.environ["XLA_FLAGS"] = _flags.strip()
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-# Share compiled programs between the xdist workers (and repeated runs): compile time,
-# not run time, dominates this suite.
+# Share compiled programs between the xdist workers, the notebooks' kernels and repeated runs:
+# compile time, not run time, dominates this suite. rvplan's own programs go to rvplan's disk
+# cache (a directory of the suite's, unless the caller chose one); the tests' own jax.jit
+# programs to JAX's persistent cache (the tests may set JAX's configuration; the library never does).
+os.environ.setdefault("RVPLAN_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"rvplan-test-cache-{os.getuid()}"))
 jax.config.update("jax_compilation_cache_dir", os.path.join(tempfile.gettempdir(), "rvplan-test-jax-cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 

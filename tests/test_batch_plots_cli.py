@@ -69,7 +69,7 @@ def test_figures_render(tmp_path):
 def test_demo_commands(tmp_path, capsys):
     assert main(["demo", "--steps", "32", "--out", str(tmp_path / "s"), "--verbose"]) == 0
     out = capsys.readouterr().out
-    for text in ("converged", "EL residual", "certified clear", "compile time", "   0  "):
+    for text in ("converged", "EL residual", "certified clear", "compile (or load) time", "   0  "):
         assert text in out, text
     assert (tmp_path / "s" / "sphere.png").stat().st_size > 10_000
     assert (tmp_path / "s" / "sphere_diagnostics.png").stat().st_size > 10_000

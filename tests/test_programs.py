@@ -1,6 +1,10 @@
 """The bounded cache of compiled programs (XLA:CPU maps memory per kernel; Linux caps mappings)."""
 
+import json
 import os
+import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -58,3 +62,112 @@ def test_memory_mappings_stay_bounded_over_many_program_structures(small_cache):
         f(np.linspace(0.0, 1.0, n))  # numpy inputs: no eager jax programs per shape
     # 21 structures compiled, 2 alive (measured: +177 mappings; with plain jax.jit +1,131)
     assert _programs.memory_mappings() - base < 3 * per_program
+
+
+# -- the disk cache ------------------------------------------------------------------------
+
+SCRIPT = r"""
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import rvplan as rv
+from rvplan import _diskcache, _programs
+
+potential = (lambda X: 0.1 * jnp.sum(X[:, 0])) if "potential" in sys.argv else None
+agent = rv.Agent(jnp.array([0.0, 0.0]), jnp.array([1.0, 0.0]), end=jnp.array([1.0, 1.0]), end_velocity=jnp.zeros(2))
+prob = rv.Problem(rv.Euclidean(2), [agent], horizon=1.0, steps=8, obstacles=[rv.Disk(jnp.array([0.8, 0.2]), 0.1, 1e-3)],
+                  potential=potential)
+sol = rv.solve(prob)
+print(json.dumps({"energy": float(sol.energy), "converged": sol.converged, "stats": _diskcache.stats(),
+                  "sources": [e["source"] for e in _programs.build_log()]}))
+"""
+
+
+def run_cached(directory, *flags, env=None, background=False):
+    environ = dict(os.environ, RVPLAN_CACHE_DIR=str(directory), **(env or {}))
+    cmd = [sys.executable, "-c", SCRIPT, *flags]
+    if background:
+        return subprocess.Popen(cmd, env=environ, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out = subprocess.run(cmd, env=environ, capture_output=True, text=True, timeout=600, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
+
+
+def entries(directory):
+    return sorted(pathlib.Path(directory).glob("*/*.xla"))
+
+
+def test_a_fresh_process_loads_what_an_earlier_one_compiled(tmp_path):
+    cold, _ = run_cached(tmp_path)
+    assert cold["converged"] and cold["stats"]["stores"] >= 3 and cold["stats"]["loads"] == 0
+    assert len(entries(tmp_path)) == cold["stats"]["stores"]
+    warm, _ = run_cached(tmp_path)
+    assert set(warm["sources"]) == {"disk"} and warm["stats"]["failures"] == 0  # nothing traced or compiled
+    assert warm["energy"] == cold["energy"]
+    # corrupt one entry, truncate another, swap two more (foreign keys): each is ignored and rebuilt
+    files = entries(tmp_path)
+    assert len(files) >= 4
+    blob = bytearray(files[0].read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    files[0].write_bytes(bytes(blob))
+    files[1].write_bytes(files[1].read_bytes()[:-100])
+    a, b = files[2].read_bytes(), files[3].read_bytes()
+    files[2].write_bytes(b)
+    files[3].write_bytes(a)
+    mended, _ = run_cached(tmp_path)
+    assert mended["stats"]["failures"] == 4 and mended["sources"].count("compiled") == 4
+    assert mended["energy"] == cold["energy"]
+    again, _ = run_cached(tmp_path)
+    assert set(again["sources"]) == {"disk"} and again["energy"] == cold["energy"]
+
+
+def test_two_processes_writing_at_once_leave_whole_entries(tmp_path):
+    procs = [run_cached(tmp_path, background=True) for _ in range(2)]
+    results = [json.loads(p.communicate(timeout=600)[0].strip().splitlines()[-1]) for p in procs]
+    assert all(r["converged"] for r in results) and results[0]["energy"] == results[1]["energy"]
+    assert not list(pathlib.Path(tmp_path).glob("*/*.tmp"))
+    after, _ = run_cached(tmp_path)
+    assert set(after["sources"]) == {"disk"} and after["stats"]["failures"] == 0
+    assert after["energy"] == results[0]["energy"]
+
+
+def test_user_callables_are_never_stored_and_the_switch_turns_it_off(tmp_path):
+    with_potential, _ = run_cached(tmp_path / "a", "potential")
+    without, _ = run_cached(tmp_path / "b")
+    # the user's V sits in the problem's static data: no program that holds it is stored (the
+    # ones that do not take the problem, none here, would be)
+    assert with_potential["converged"] and with_potential["stats"]["stores"] == 0 < without["stats"]["stores"]
+    assert entries(tmp_path / "a") == []
+    off, _ = run_cached(tmp_path / "c", env={"RVPLAN_CACHE": "0"})
+    assert off["stats"]["stores"] == 0 and not (tmp_path / "c").exists()
+
+
+def test_a_directory_others_can_write_or_own_is_refused(tmp_path, monkeypatch):
+    from rvplan import _diskcache
+
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    monkeypatch.setenv("RVPLAN_CACHE_DIR", str(shared))
+    with pytest.warns(RuntimeWarning, match="world-writable"):
+        assert _diskcache.directory() is None
+    mine = tmp_path / "mine"
+    monkeypatch.setenv("RVPLAN_CACHE_DIR", str(mine))
+    assert _diskcache.directory() == mine and (mine.stat().st_mode & 0o777) == 0o700
+    monkeypatch.setattr(os, "getuid", lambda: mine.stat().st_uid + 1)
+    with pytest.warns(RuntimeWarning, match="another user"):
+        assert _diskcache.directory() is None
+
+
+def test_output_structures_are_encoded_without_pickle():
+    from rvplan import _diskcache
+    from rvplan.solvers.driver import Result
+    from rvplan.solvers.tangent import Iterate
+
+    for tree in (Result(Iterate(1, 2), 3, 4, 5, 6, 7, {"a": 1, "b": None}), (1, None, [2, {"x": 3}]), 1.0):
+        treedef = jax.tree.structure(tree)
+        code = _diskcache.encode_tree(treedef)
+        assert json.loads(json.dumps(code)) == code and _diskcache.decode_tree(code) == treedef
+    assert _diskcache.encode_tree(jax.tree.structure(rv.Cap(jnp.zeros(3), 0.1, 1.0))) is None  # not a NamedTuple
+    with pytest.raises(ValueError, match="rvplan"):
+        _diskcache.decode_tree({"namedtuple": ["os", "stat_result"], "children": []})
