@@ -179,10 +179,24 @@ def agent_detours(prob, it: Iterate):
     return jax.vmap(agent)(prob.start, prob.start_velocity, it.path, normals, it.v_end)
 
 
-@program
-def _feasible(prob, path, v_end):
-    """Finite J_h at the nodes and clear along dense points of every segment."""
+def _clear(prob, path, v_end):
+    """Traceable: finite J_h at the nodes and clear along every segment (all pairs)."""
     return jnp.isfinite(energy_of_path(prob, path, v_end)) & segments_clear(prob, path)
+
+
+@program(static_argnames=("always",))
+def _candidates(prob, always=False):
+    """Every start ``feasible_start`` chooses from, in one program: the geodesic start,
+    whether it is feasible, and the detours with their J_h (+∞ where not feasible), the
+    detours computed only where the geodesic start is not feasible (unless ``always``)."""
+    it = geodesic_start(prob)
+    ok = _clear(prob, it.path, it.v_end)
+    if always:
+        return it, ok, detours(prob, it)
+    shapes = jax.eval_shape(lambda: detours(prob, it))
+    skipped = (jnp.zeros(shapes[0].shape, shapes[0].dtype), jnp.zeros(shapes[1].shape, shapes[1].dtype),
+               jnp.full(shapes[2].shape, jnp.inf, shapes[2].dtype))  # fmt: skip
+    return it, ok, jax.lax.cond(ok, lambda: skipped, lambda: detours(prob, it))
 
 
 @program
@@ -208,6 +222,9 @@ def is_feasible(prob, path, v_end) -> bool:
     return bool(_feasible(prob, path, v_end))
 
 
+_feasible = program(_clear)
+
+
 def feasible_start(prob) -> Iterate:
     """The geodesic start if feasible; otherwise the lowest-energy feasible sideways detour.
 
@@ -218,12 +235,15 @@ def feasible_start(prob) -> Iterate:
     All candidates are built and evaluated in one compiled, vmapped program. Many agents
     (and a last resort for few): every agent its own best detour (``agent_detours``).
     """
-    it = geodesic_start(prob)
-    if is_feasible(prob, it.path, it.v_end):
-        return it
     tried = 0
-    if not nbm.pairs_listed(prob):
-        paths, v_ends, energies = detours(prob, it)
+    if nbm.pairs_listed(prob):
+        it = geodesic_start(prob)
+        if is_feasible(prob, it.path, it.v_end):
+            return it
+    else:
+        it, ok, (paths, v_ends, energies) = _candidates(prob)
+        if bool(ok):
+            return it
         energies = np.asarray(energies)
         ok = np.isfinite(energies)
         tried = len(energies)
@@ -240,15 +260,17 @@ def feasible_start(prob) -> Iterate:
     )
 
 
-@program
-def _checked(prob, path):
+@program(static_argnames=("feasibility",))
+def _checked(prob, path, feasibility=True):
     """A user's initial path in one program: whether it is finite, on M and starts at the
-    start, and its completed iterate (``_completed``)."""
+    start, its completed iterate (``_completed``) and (``feasibility``: few agents) whether
+    that iterate is feasible."""
     M = prob.manifold
     finite = jnp.all(jnp.isfinite(path))
     on = jnp.all(jax.vmap(jax.vmap(lambda x: M.belongs(x, atol=1e-6)))(path))
     start_gap = jnp.max(jax.vmap(M.dist)(path[:, 0], prob.start))
-    return finite, on, start_gap, _completed(prob, path)
+    it = _completed(prob, path)
+    return finite, on, start_gap, it, _clear(prob, it.path, it.v_end) if feasibility else jnp.asarray(True)
 
 
 def initial(prob, init) -> Iterate:
@@ -259,14 +281,15 @@ def initial(prob, init) -> Iterate:
     if init is None:
         return feasible_start(prob)
     path = check_path(prob, jnp.asarray(init, dtype=prob.start.dtype), "init")
-    finite, on, start_gap, it = _checked(prob, path)
+    listed = nbm.pairs_listed(prob)
+    finite, on, start_gap, it, feasible = _checked(prob, path, feasibility=not listed)
     if not bool(finite):
         raise ValueError("init: contains NaN or inf")
     if not bool(on):
         raise ValueError(f"init: some nodes are not points of {prob.manifold!r}")
     if float(start_gap) > 1e-8:
         raise ValueError("init: the first node of every agent must be its start")
-    if not is_feasible(prob, it.path, it.v_end):
+    if not (is_feasible(prob, it.path, it.v_end) if listed else bool(feasible)):
         raise ValueError(
             "init: the path is infeasible (a node, or a segment between nodes, is inside an obstacle or in collision)"
         )
@@ -280,11 +303,10 @@ def multistart_inits(prob) -> np.ndarray:
     agents left, all right, alternating, the opposite alternation) its lowest-energy
     feasible detour. Missing ones are filled with repeats (solved, then merged).
     """
-    it = geodesic_start(prob)
-    paths, _, energies = detours(prob, it)
+    it, ok, (paths, _, energies) = _candidates(prob, always=True)
     E = np.asarray(energies).reshape(len(AMPLITUDES), -1)  # (amplitude, pattern)
     starts = []
-    if bool(_feasible(prob, it.path, it.v_end)):
+    if bool(ok):
         starts.append(np.asarray(it.path))
     for p in range(E.shape[1]):
         col = np.where(np.isfinite(E[:, p]), E[:, p], np.inf)
@@ -302,9 +324,7 @@ def multistart_inits(prob) -> np.ndarray:
 
 def traced_start(prob) -> Iterate:
     """``feasible_start`` in JAX: the geodesic start if clear, else the lowest-energy detour."""
-    it = geodesic_start(prob)
-    ok = jnp.isfinite(energy_of_path(prob, it.path, it.v_end)) & segments_clear(prob, it.path)
-    paths, v_ends, E = detours(prob, it)
+    it, ok, (paths, v_ends, E) = _candidates(prob)
     best = jnp.argmin(E)
     return Iterate(jnp.where(ok, it.path, paths[best]), jnp.where(ok, it.v_end, v_ends[best]))
 
