@@ -71,20 +71,22 @@ sys.path.insert(0, sys.argv[1])
 import jax
 jax.config.update("jax_enable_x64", True)
 from rvplan import examples
-from vs_ipopt import casadi_sphere_problem
+from vs_ipopt import casadi_sphere_problem, one_sided
 prob = examples.passing_example(steps=128)
 init = examples.latitude_start(prob)
 t0 = time.perf_counter()
 Z, J, g = casadi_sphere_problem(prob)
+g, lbg, ubg = one_sided(prob, Z, g)
 solver = ca.nlpsol("ipopt", "ipopt", {"x": Z, "f": J, "g": g},
                    {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-10, "ipopt.max_iter": 3000})
 t_build = time.perf_counter() - t0
 t0 = time.perf_counter()
-res = solver(x0=init[:, 1:-1].reshape(-1), lbg=0, ubg=0)
+res = solver(x0=init[:, 1:-1].reshape(-1), lbg=lbg, ubg=ubg)
 t_solve = time.perf_counter() - t0
 stats = solver.stats()
+gaps = np.asarray(res["g"]).ravel()[2 * 127:]
 print(json.dumps(dict(import_s=t_import, build_s=t_build, solve_s=t_solve, status=stats["return_status"],
-                      iterations=int(stats["iter_count"]), energy=float(res["f"]))))
+                      iterations=int(stats["iter_count"]), energy=float(res["f"]), min_gap=float(gaps.min()))))
 """
 
 

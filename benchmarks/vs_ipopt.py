@@ -122,6 +122,26 @@ def casadi_sphere_problem(prob, parametric=False):
 casadi_problem = casadi_sphere_problem
 
 
+def one_sided(prob, Z, g):
+    """The NLP's constraints with the barriers made one-sided, as rvplan's are: every free node
+    outside every cap (θ − r ≥ 0) and every pair apart (d² − (2d)² ≥ 0) besides ‖x‖² = 1.
+    The paper's τ/(θ − r)² is finite inside a cap, and an optimiser left alone jumps in (found:
+    IPOPT's 'Solve_Succeeded' on the passing example had nodes inside the cap); at an
+    interior minimiser these constraints are inactive, so the minimiser is J_h's. Returns
+    (g, lbg, ubg)."""
+    n, N = prob.n_agents, prob.steps
+    nodes = [[Z[3 * (i * (N - 1) + k) : 3 * (i * (N - 1) + k) + 3] for k in range(N - 1)] for i in range(n)]
+    gaps = [_dist(ca.DM(np.asarray(c.center)), x) - float(c.radius) for c in prob.obstacles for i in range(n)
+            for x in nodes[i]]  # fmt: skip
+    if prob.collision is not None:
+        d4 = (2 * float(prob.collision.radius)) ** 2
+        gaps += [_dist(nodes[i][k], nodes[j][k]) ** 2 - d4 for k in range(N - 1) for i in range(n)
+                 for j in range(i + 1, n)]  # fmt: skip
+    lbg = np.concatenate([np.zeros(g.shape[0]), np.zeros(len(gaps))])
+    ubg = np.concatenate([np.zeros(g.shape[0]), np.full(len(gaps), np.inf)])
+    return ca.vertcat(g, *gaps), lbg, ubg
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--steps", type=int, nargs="+", default=[32, 64, 128, 256, 512])
