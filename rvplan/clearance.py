@@ -67,8 +67,10 @@ def dense_points(M, path, samples: int):
 
 def bound_margin(path):
     """How far above zero a Lipschitz lower bound must be to settle a segment: well above
-    the rounding of the distances it is made of (in the path's precision)."""
-    return 64.0 * jnp.finfo(path.dtype).eps * (1.0 + jnp.max(jnp.abs(path)))
+    the rounding of the distances it is made of (in the path's precision). Numpy for a numpy
+    path (no eager jax op), traceable otherwise."""
+    xp = np if isinstance(path, np.ndarray) else jnp
+    return 64.0 * xp.finfo(path.dtype).eps * (1.0 + xp.max(xp.abs(path)))
 
 
 def pair_segment_bound(d0, d1, length_i, length_j):

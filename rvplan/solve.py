@@ -127,7 +127,7 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
         return solve_traced(prob, init, solver, tol, max_iter, max_step)
     solver = resolve_method(method, prob)
     it0 = initial(prob, init)
-    tol_arr = jnp.asarray(tol, dtype=prob.start.dtype)
+    tol_arr = jax.device_put(np.asarray(tol, dtype=prob.start.dtype))  # no eager op
     if solver == "newton-cg":
         out, compile_time, solve_time, extra = _solve_cg(prob, it0, tol_arr, max_iter, max_step)
     else:
