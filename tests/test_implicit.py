@@ -123,10 +123,12 @@ def sphere_differences():
 def test_reverse_and_forward_mode_agree_with_finite_differences_of_re_solves(build, theta0):
     """Every parameter kind: weights (τ, σ, κ), the horizon, obstacle position and radius,
     the collision radius, start data, end velocity, end-set data. The energy's row is the
-    envelope theorem's derivative, checked against re-solves like the path's."""
+    envelope theorem's derivative, checked against re-solves like the path's. Reverse mode
+    under ``jax.jit``; forward mode gives the path's own derivative too, which must be
+    tangent to M at every node, not zero, and equal to differences of re-solved paths."""
     loss, loss_concrete = make_loss(build, theta0)
     fd = sphere_differences() if build is sphere_problem else central_differences(loss_concrete, theta0)
-    jac = np.asarray(jax.jacrev(loss)(jnp.asarray(theta0))).T  # (len θ, 2)
+    jac = np.asarray(jax.jit(jax.jacrev(loss))(jnp.asarray(theta0))).T  # (len θ, 2)
     for out in range(2):  # the path functional, the energy
         scale = np.max(np.abs(fd[:, out]))
         assert scale > 1e-3  # the derivatives are not all zero
@@ -134,17 +136,28 @@ def test_reverse_and_forward_mode_agree_with_finite_differences_of_re_solves(bui
     if build is so3_problem:
         return  # forward mode on S² and SE(2) (each mode is one more compiled program)
     u = np.random.default_rng(1).normal(size=len(theta0))
-    _, jvp = jax.jvp(loss, (jnp.asarray(theta0),), (jnp.asarray(u),))
+
+    def with_path(theta):
+        sol = rv.solve(build(theta), tol=TOL)
+        return loss(theta), sol.path
+
+    (_, path), (jvp, dpath) = jax.jvp(with_path, (jnp.asarray(theta0),), (jnp.asarray(u),))
     for out in range(2):
         assert abs(float(jvp[out]) - fd[:, out] @ u) <= 1e-5 * np.abs(fd[:, out]) @ np.abs(u)
+    M = build(jnp.asarray(theta0)).manifold
+    dpath = np.asarray(dpath)
+    assert np.max(np.abs(dpath)) > 1e-2
+    tangent = jax.vmap(jax.vmap(M.proj))(path, jnp.asarray(dpath))
+    assert np.max(np.abs(np.asarray(tangent) - dpath)) < 1e-10  # the path moves along M
+    step = FD_STEP * u / np.linalg.norm(u)
+    plus, minus = (np.asarray(rv.solve(build(jnp.asarray(theta0 + sign * step)), tol=TOL).path) for sign in (1, -1))
+    np.testing.assert_allclose(
+        dpath, (plus - minus) / (2 * FD_STEP / np.linalg.norm(u)), atol=1e-5 * np.max(np.abs(dpath))
+    )
 
 
-def test_differentiable_under_jit_and_through_solve_batch():
+def test_differentiable_through_solve_batch():
     theta0 = jnp.asarray(SPHERE_THETA)
-    loss, _ = make_loss(sphere_problem, SPHERE_THETA)
-    fd = sphere_differences()
-    g_jit = np.asarray(jax.jit(jax.grad(lambda th: loss(th)[0]))(theta0))
-    np.testing.assert_allclose(g_jit, fd[:, 0], rtol=1e-5, atol=1e-5 * np.max(np.abs(fd[:, 0])))
     W = loss_weights(sphere_problem(theta0))
 
     def batch_loss(taus):
@@ -154,26 +167,10 @@ def test_differentiable_under_jit_and_through_solve_batch():
 
     taus = (1.0, 2.0)
     gb = np.asarray(jax.grad(batch_loss)(jnp.asarray(taus)))
+    fd = sphere_differences()
+    np.testing.assert_allclose(gb[0], fd[0, 0] + 0.3 * fd[0, 1], rtol=1e-5)  # τ = 1 is SPHERE_THETA's
     _, concrete = make_loss(sphere_problem, SPHERE_THETA)
-    for t, g in zip(taus, gb):  # each member against central differences of its own re-solves
-        th, e = SPHERE_THETA.copy(), np.zeros(len(SPHERE_THETA))
-        th[0], e[0] = t, FD_STEP
-        d = (concrete(th + e) - concrete(th - e)) / (2 * FD_STEP)
-        np.testing.assert_allclose(g, d[0] + 0.3 * d[1], rtol=1e-5)
-
-
-def test_the_path_moves_along_the_manifold():
-    """dpath/dθ by forward mode: tangent to S² at every node, not zero, and equal to central
-    differences of re-solved paths."""
-    theta0 = jnp.asarray(SPHERE_THETA)
-    dpath = jax.jacfwd(lambda th: rv.solve(sphere_problem(th), tol=TOL).path)(theta0)  # (n, N+1, 3, 9)
-    path = rv.solve(sphere_problem(theta0), tol=TOL).path
-    radial = jnp.einsum("akc,akcp->akp", path, dpath)
-    assert float(jnp.max(jnp.abs(radial))) < 1e-10
-    assert float(jnp.max(jnp.abs(dpath))) > 1e-2
-    e = np.zeros(len(SPHERE_THETA))
-    e[0] = FD_STEP
-    plus = rv.solve(sphere_problem(jnp.asarray(SPHERE_THETA + e)), tol=TOL).path
-    minus = rv.solve(sphere_problem(jnp.asarray(SPHERE_THETA - e)), tol=TOL).path
-    fd = (np.asarray(plus) - np.asarray(minus)) / (2 * FD_STEP)
-    np.testing.assert_allclose(np.asarray(dpath[..., 0]), fd, atol=1e-5 * np.max(np.abs(fd)))
+    th, e = SPHERE_THETA.copy(), np.zeros(len(SPHERE_THETA))
+    th[0], e[0] = taus[1], FD_STEP
+    d = (concrete(th + e) - concrete(th - e)) / (2 * FD_STEP)  # the other member, from its own re-solves
+    np.testing.assert_allclose(gb[1], d[0] + 0.3 * d[1], rtol=1e-5)
