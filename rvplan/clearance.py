@@ -27,7 +27,6 @@ Shapes: ``path`` (n, N + 1, *ps); dense points (n, N, samples, *ps).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import NamedTuple
 
@@ -307,45 +306,64 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
 
 def _unless_settled(sampled, settled, samples, prob, path, *rest):
     """True where ``settled`` (the whole-segment bounds; None: never), else where
-    ``sampled(prob, path, *rest, samples)`` proves the path clear, else where the same test at
-    ``(samples − 1) · PIECES + 1`` points does (the finer grid holds the coarser one); a NaN
-    in the path is never clear."""
+    ``sampled(prob, path, *rest, samples)`` proves the path clear, else where the same test
+    proves every piece of a grid ``PIECES`` times finer clear, ``(samples − 1) · PIECES + 1``
+    points per segment (the finer grid holds the coarser one); a NaN in the path is never
+    clear.
+
+    The finer grid is the same test run again on ``PIECES`` chunks of the refined path (each
+    chunk N pieces, the geodesic sub-arcs between refined nodes, with their own Lipschitz
+    constants), so the program holds one copy of the sampled test, in one loop of rounds: round 0
+    the path itself, rounds 1 … PIECES the chunks, each round run only while some path (of a
+    batch, under ``vmap``) is neither proven nor refuted.
+    """
     if settled is None:
         settled = jnp.asarray(False)
-    # a yes/no answer: no derivative flows through it (and custom_vmap has no reverse mode)
-    operands, settled = jax.lax.stop_gradient(((prob, path, *rest), settled))
-    return jnp.all(jnp.isfinite(path)) & _sampled_unless_settled(sampled, samples)(settled, *operands)
+    # a yes/no answer: no derivative flows through it
+    (prob, path, rest), settled = jax.lax.stop_gradient(((prob, path, rest), settled))
+    M = prob.manifold
+    reindex = _REINDEX.get(sampled, lambda rest, segment: rest)
+
+    def round_ok(r):
+        chunk, segment = _chunk(M, path, r)
+        return sampled(prob, chunk, *reindex(rest, segment), samples)
+
+    def more(c):
+        r, done, _, _ = c
+        return (r <= PIECES) & ~done
+
+    def body(c):
+        r, _, ok, fine = c
+        res = round_ok(r)
+        ok = ok | ((r == 0) & res)  # round 0 proves the path at ``samples`` points
+        fine = fine & ((r == 0) | res)  # rounds 1 … PIECES: every chunk must be proven
+        return r + 1, ok | ~fine, ok, fine
+
+    init = (jnp.asarray(0), settled, settled, jnp.asarray(True))
+    _, _, ok, fine = jax.lax.while_loop(more, body, init)
+    return jnp.all(jnp.isfinite(path)) & (ok | fine)
 
 
-@functools.cache
-def _sampled_unless_settled(sampled, samples: int):
-    """True where settled, else the sampled test at ``samples`` points, else at the finer
-    grid; each level runs only where the one before proves nothing. Batched (``vmap``), a
-    level runs for the whole batch only when some member needs it (a plain ``lax.cond``
-    would become a select and run every level every time)."""
-    levels = (samples, (samples - 1) * PIECES + 1)
+def _chunk(M, path, r):
+    """Round r's path: the path itself (r = 0), else chunk r − 1 of the path refined into
+    PIECES pieces per segment (N + 1 refined nodes); and, per segment of it, the segment of
+    ``path`` it lies on (N + 1 entries, indexing per-node data such as neighbour lists)."""
+    N = path.shape[1] - 1
+    f = jnp.maximum(r - 1, 0) * N + jnp.arange(N + 1)  # refined node indices 0 … PIECES · N
+    seg = jnp.minimum(f // PIECES, N - 1)
+    t = (f - seg * PIECES).astype(path.dtype) / PIECES
+    along = jax.vmap(jax.vmap(lambda x, y, s: M.exp(x, s * M.log(x, y))), in_axes=(0, 0, None))
+    refined = along(path[:, seg], path[:, seg + 1], t)
+    return jnp.where(r == 0, path, refined), jnp.where(r == 0, jnp.arange(N + 1), seg)
 
-    @jax.custom_batching.custom_vmap
-    def test(settled, *operands):
-        ok = settled
-        for level in levels:
-            ok = jax.lax.cond(ok, lambda: jnp.asarray(True), lambda level=level: sampled(*operands, level))
-        return ok
 
-    @test.def_vmap
-    def rule(axis_size, in_batched, settled, *operands):
-        settled_b, *operands_b = in_batched
-        ok = settled if settled_b else jnp.broadcast_to(settled, (axis_size,))
-        axes = tuple(jax.tree.map(lambda b: 0 if b else None, ob) for ob in operands_b)
-        for level in levels:
+def _listed_reindex(rest, segment):
+    (nb,) = rest
+    return (nbm.Neighbors(nb.nbr[segment], nb.valid[segment], nb.count[segment]),)
 
-            def more(ok=ok, level=level):
-                return ok | jax.vmap(lambda *ops: sampled(*ops, level), in_axes=axes)(*operands)
 
-            ok = jax.lax.cond(jnp.all(ok), lambda ok=ok: ok, more)
-        return ok, True
-
-    return test
+#: how a sampled test's extra operands follow a chunk's segments back to the path's
+_REINDEX = {_listed_sampled: _listed_reindex}
 
 
 # -- the certificate ----------------------------------------------------------------------

@@ -118,11 +118,9 @@ def _bump_scale(prob, it):
     return bump, scale
 
 
-@program
-def detours(prob, it: Iterate):
-    """All sideways detours of the geodesic start ``it`` and their J_h (+∞ where a segment is
-    not clear): paths (C, n, N + 1, *ps), end velocities (C, n, *ps), energies (C,); C runs
-    over amplitudes (slow) and side patterns (fast)."""
+def _detour_paths(prob, it: Iterate):
+    """The sideways detours of the geodesic start ``it``: paths (C, n, N + 1, *ps) and end
+    velocities (C, n, *ps); C runs over amplitudes (slow) and side patterns (fast)."""
     M, n = prob.manifold, prob.n_agents
     dtype = it.path.dtype
     normals = _normals(prob, it.path)
@@ -136,11 +134,37 @@ def detours(prob, it: Iterate):
         tangent = normals * wc.reshape(wc.shape + (1,) * (normals.ndim - 2))
         path = jax.vmap(jax.vmap(M.exp))(it.path, tangent)
         path = path.at[:, 0].set(it.path[:, 0]).at[:, -1].set(it.path[:, -1])
-        v_end = end_velocity_guess(prob, path)
-        J = jnp.where(segments_clear(prob, path), energy_of_path(prob, path, v_end), jnp.inf)
-        return path, v_end, J
+        return path, end_velocity_guess(prob, path)
 
     return jax.vmap(candidate)(w)
+
+
+def _scores(prob, paths, v_ends, first_suffices):
+    """J_h of each candidate (C, n, N + 1, *ps), +∞ where it is not finite or a segment is not
+    clear (``segments_clear``); with ``first_suffices`` the others are skipped (+∞) where the
+    first is clear. One candidate at a time, in a loop: the program holds one copy of the
+    segment test and of J_h, not one per use (their compile time is most of a start's)."""
+    count = paths.shape[0]
+
+    def score(i, J):
+        Ji = energy_of_path(prob, paths[i], v_ends[i])
+        return J.at[i].set(jnp.where(jnp.isfinite(Ji) & segments_clear(prob, paths[i]), Ji, jnp.inf))
+
+    def more(carry):
+        i, J = carry
+        return (i < count) & ~(first_suffices & (i == 1) & jnp.isfinite(J[0]))
+
+    J0 = jnp.full(count, jnp.inf, paths.dtype)
+    return jax.lax.while_loop(more, lambda c: (c[0] + 1, score(c[0], c[1])), (0, J0))[1]
+
+
+@program
+def detours(prob, it: Iterate):
+    """All sideways detours of the geodesic start ``it`` and their J_h (+∞ where a segment is
+    not clear): paths (C, n, N + 1, *ps), end velocities (C, n, *ps), energies (C,); C runs
+    over amplitudes (slow) and side patterns (fast)."""
+    paths, v_ends = _detour_paths(prob, it)
+    return paths, v_ends, _scores(prob, paths, v_ends, False)
 
 
 @program
@@ -188,15 +212,11 @@ def _clear(prob, path, v_end):
 def _candidates(prob, always=False):
     """Every start ``feasible_start`` chooses from, in one program: the geodesic start,
     whether it is feasible, and the detours with their J_h (+∞ where not feasible), the
-    detours computed only where the geodesic start is not feasible (unless ``always``)."""
+    detours scored only where the geodesic start is not feasible (unless ``always``)."""
     it = geodesic_start(prob)
-    ok = _clear(prob, it.path, it.v_end)
-    if always:
-        return it, ok, detours(prob, it)
-    shapes = jax.eval_shape(lambda: detours(prob, it))
-    skipped = (jnp.zeros(shapes[0].shape, shapes[0].dtype), jnp.zeros(shapes[1].shape, shapes[1].dtype),
-               jnp.full(shapes[2].shape, jnp.inf, shapes[2].dtype))  # fmt: skip
-    return it, ok, jax.lax.cond(ok, lambda: skipped, lambda: detours(prob, it))
+    paths, v_ends = _detour_paths(prob, it)
+    J = _scores(prob, jnp.concatenate([it.path[None], paths]), jnp.concatenate([it.v_end[None], v_ends]), not always)
+    return it, jnp.isfinite(J[0]), (paths, v_ends, J[1:])
 
 
 @program

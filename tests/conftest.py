@@ -37,11 +37,31 @@ import pytest  # noqa: E402
 MAX_MAPPINGS = 40_000
 
 
+#: ``RVPLAN_TEST_BUILD_LOG=<file prefix>``: each worker writes the programs rvplan built, with
+#: the test that built them and their seconds, to ``<prefix>-<worker>.json`` (where the suite's
+#: time goes: it is compile time).
+_BUILD_LOG = os.environ.get("RVPLAN_TEST_BUILD_LOG")
+_BUILDS = []
+
+
 @pytest.fixture(autouse=True)
-def _bounded_compiled_code():
-    yield
+def _bounded_compiled_code(request):
     from rvplan import _programs
+
+    before = len(_programs.build_log())
+    yield
+    if _BUILD_LOG:
+        _BUILDS.extend(dict(e, test=request.node.nodeid) for e in _programs.build_log()[before:])
 
     if _programs.memory_mappings() > MAX_MAPPINGS:
         _programs.clear()
         jax.clear_caches()
+
+
+def pytest_sessionfinish(session):
+    if _BUILD_LOG:
+        import json
+
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        with open(f"{_BUILD_LOG}-{worker}.json", "w") as f:
+            json.dump(_BUILDS, f)
