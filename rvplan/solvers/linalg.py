@@ -40,42 +40,39 @@ def _super_blocks(diag, sub1, sub2):
     return S, T
 
 
-def banded_factor(diag, sub1, sub2):
-    """Block Cholesky factors of a symmetric positive-definite block-pentadiagonal H.
+def _pair_rows(rhs):
+    """(K, b) right-hand side as (S, 2b) super-block rows (K padded to even with zeros)."""
+    K, b = rhs.shape
+    r = rhs if K % 2 == 0 else jnp.concatenate([rhs, jnp.zeros((1, b), rhs.dtype)])
+    return r.reshape(-1, 2 * b)
 
-    Returns ``(L, C, ok)``: per super-block the lower factor L_s (S, 2b, 2b) and the
-    coupling C_s = T_s L_{s−1}^{-T}, and whether H was numerically positive definite (no
-    NaN in the factors). ``banded_factor_solve`` solves with them.
-    """
+
+def _factor_scan(diag, sub1, sub2, r=None):
+    """The block Cholesky factors (L, C) per super-block, in one scan; with super-block rows
+    ``r`` (S, 2b) the forward substitution L y = r runs in the same scan (y; else None)."""
     S, T = _super_blocks(diag, sub1, sub2)
     b2 = S.shape[-1]
+    forward = r is not None
+    r = r if forward else jnp.zeros(S.shape[:2], S.dtype)
 
-    def factor(L_prev, inp):
-        S_s, T_s = inp
+    def step(carry, inp):
+        L_prev, y_prev = carry
+        S_s, T_s, r_s = inp
         # C = T_s L_prev^{-T}: solve L_prev Cᵀ = T_sᵀ.
         C = solve_triangular(L_prev, T_s.T, lower=True).T
         L = jnp.linalg.cholesky(S_s - C @ C.T)
-        return L, (L, C)
+        y = solve_triangular(L, r_s - C @ y_prev, lower=True) if forward else y_prev
+        return (L, y), (L, C, y)
 
-    eye = jnp.eye(b2, dtype=diag.dtype)
-    # The first super-block has no predecessor: use an identity factor and zero coupling.
+    # The first super-block has no predecessor: an identity factor and zero coupling.
     T = T.at[0].set(jnp.zeros_like(T[0]))
-    _, (L, C) = jax.lax.scan(factor, eye, (S, T))
-    return L, C, jnp.all(jnp.isfinite(L))
+    init = (jnp.eye(b2, dtype=diag.dtype), jnp.zeros(b2, r.dtype))
+    _, (L, C, y) = jax.lax.scan(step, init, (S, T, r))
+    return L, C, (y if forward else None)
 
 
-def banded_factor_solve(L, C, rhs):
-    """Solve H x = rhs (K, b) with the factors of ``banded_factor``."""
-    K, b = rhs.shape
-    r = rhs if K % 2 == 0 else jnp.concatenate([rhs, jnp.zeros((1, b), rhs.dtype)])
-    r = r.reshape(-1, 2 * b)
-
-    def forward(y_prev, inp):
-        L_s, C_s, r_s = inp
-        y = solve_triangular(L_s, r_s - C_s @ y_prev, lower=True)
-        return y, y
-
-    _, y = jax.lax.scan(forward, jnp.zeros(2 * b, rhs.dtype), (L, C, r))
+def _back(L, C, y, K):
+    """The back substitution Lᵀ x = y of the block factors: x (K, b)."""
 
     def back(x_next, inp):
         L_s, C_next, y_s = inp
@@ -83,12 +80,42 @@ def banded_factor_solve(L, C, rhs):
         return x, x
 
     C_next = jnp.concatenate([C[1:], jnp.zeros_like(C[:1])])
-    _, x = jax.lax.scan(back, jnp.zeros(2 * b, rhs.dtype), (L, C_next, y), reverse=True)
-    return x.reshape(-1, b)[:K]
+    _, x = jax.lax.scan(back, jnp.zeros(y.shape[-1], y.dtype), (L, C_next, y), reverse=True)
+    return x.reshape(2 * x.shape[0], -1)[:K]
+
+
+def banded_factor(diag, sub1, sub2):
+    """Block Cholesky factors of a symmetric positive-definite block-pentadiagonal H.
+
+    Returns ``(L, C, ok)``: per super-block the lower factor L_s (S, 2b, 2b) and the
+    coupling C_s = T_s L_{s−1}^{-T}, and whether H was numerically positive definite (no
+    NaN in the factors). ``banded_factor_solve`` solves with them (for many right-hand
+    sides; one solve is ``banded_solve``).
+    """
+    L, C, _ = _factor_scan(diag, sub1, sub2)
+    return L, C, jnp.all(jnp.isfinite(L))
+
+
+def banded_factor_solve(L, C, rhs):
+    """Solve H x = rhs (K, b) with the factors of ``banded_factor``."""
+
+    def forward(y_prev, inp):
+        L_s, C_s, r_s = inp
+        y = solve_triangular(L_s, r_s - C_s @ y_prev, lower=True)
+        return y, y
+
+    _, y = jax.lax.scan(forward, jnp.zeros(L.shape[-1], rhs.dtype), (L, C, _pair_rows(rhs)))
+    return _back(L, C, y, rhs.shape[0])
 
 
 def banded_solve(diag, sub1, sub2, rhs):
     """Solve H x = rhs for a symmetric positive-definite block-pentadiagonal H.
+
+    The factorisation and the forward substitution run in one scan (the right-hand side is
+    known when the factors are formed), then the back substitution: two sequential loops,
+    not three (measured in one process, alternating: K = 129 blocks of b = 4, 0.515 -> 0.490 ms;
+    each of the 65 steps is ~7 µs, mostly the per-call cost of the LAPACK custom calls on
+    small blocks).
 
     Args:
       diag, sub1, sub2: (K, b, b) blocks as in the module docstring.
@@ -98,9 +125,9 @@ def banded_solve(diag, sub1, sub2, rhs):
       ``(x, ok)``: the solution (K, b) and whether H was numerically positive definite
       (the factorisation produced no NaN). Where ``ok`` is False, x is meaningless.
     """
-    L, C, ok = banded_factor(diag, sub1, sub2)
-    x = banded_factor_solve(L, C, rhs)
-    return x, ok & jnp.all(jnp.isfinite(x))
+    L, C, y = _factor_scan(diag, sub1, sub2, _pair_rows(rhs))
+    x = _back(L, C, y, rhs.shape[0])
+    return x, jnp.all(jnp.isfinite(L)) & jnp.all(jnp.isfinite(x))
 
 
 def banded_matvec(diag, sub1, sub2, x):

@@ -1,0 +1,112 @@
+"""Where a Newton iteration's time goes (issue 19): each part of the iteration compiled alone
+and timed at a converged solution, beside the whole iteration.
+
+Parts, as the Newton program runs them once per iteration (``rvplan/solvers/newton.py``):
+frame (tangent bases), gradient and banded Hessian (the windows, node potentials, a_0 and the
+end window, ``tangent.gradient_and_hessian``), banded Cholesky factorisation and solve,
+retraction of the step, J_h at the trial's nodes, the segment test of the trial
+(``clearance.segments_clear``). Each is its own jitted program here, so the sum of the parts
+carries one dispatch per part that the fused iteration does not; "iteration" is the solver's own
+``solve_time / iterations`` (median over repeats, after a warm-up). Per part: median time, the
+StableHLO ops of its lowered program and its XLA:CPU kernels (fusions and library calls).
+
+Problems (N = 128 unless ``--steps``): the paper's S² example (``sphere_example``) and two agents
+passing beside a polar cap (``passing_example``: κ = 0.1, σ = 0.5, τ = 1e-3), the issue's two.
+
+    python benchmarks/newton_profile.py [--steps 128] [--repeats 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import rvplan as rv  # noqa: E402
+from rvplan._programs import CPU_OPTIONS  # noqa: E402
+from rvplan.clearance import segments_clear  # noqa: E402
+from rvplan.examples import latitude_start, passing_example, sphere_example  # noqa: E402
+from rvplan.solvers import tangent as tg  # noqa: E402
+from rvplan.solvers.linalg import banded_solve  # noqa: E402
+
+HERE = pathlib.Path(__file__).resolve().parent
+
+
+def _compiled(f, *args):
+    lowered = jax.jit(f).trace(*args).lower()
+    compiled = lowered.compile(compiler_options=CPU_OPTIONS)
+    ops = sum(line.count("stablehlo.") for line in lowered.as_text().splitlines())
+    hlo = (compiled.as_text() or "").splitlines()
+    kernels = sum(1 for line in hlo if " fusion(" in line or " custom-call(" in line)
+    return compiled, ops, kernels
+
+
+def _median_ms(f, args, repeats):
+    jax.block_until_ready(f(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def profile(name, prob, init, repeats):
+    sol = rv.solve(prob, init=init)
+    sols = [rv.solve(prob, init=init) for _ in range(5)]
+    per_iteration = 1e3 * float(np.median([s.solve_time for s in sols])) / max(sol.iterations, 1)
+    it = tg.Iterate(sol.path, sol.end_velocity if sol.end_velocity is not None else jnp.zeros_like(sol.path[:, -1]))
+    fr = tg.frame(prob, it)
+    _, H, _ = tg.gradient_and_hessian(prob, it, fr)
+    g = tg.gradient(prob, it, fr)
+    n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
+    Z = 1e-3 * jnp.ones((N + 1, n, m), sol.path.dtype)
+    trial = tg.retract(prob, it, fr, Z)
+    parts = {
+        "frame": (lambda p, i: tg.frame(p, i), (prob, it)),
+        "gradient + Hessian": (lambda p, i, f: tg.gradient_and_hessian(p, i, f), (prob, it, fr)),
+        "factorise + solve": (lambda h, r: banded_solve(*h, r), (H, g)),
+        "retract": (lambda p, i, f, z: tg.retract(p, i, f, z), (prob, it, fr, Z)),
+        "J_h at the trial's nodes": (lambda p, i: tg.energy_at(p, i), (prob, trial)),
+        "segment test": (lambda p, x: segments_clear(p, x), (prob, trial.path)),
+    }
+    rows = {}
+    for part, (f, args) in parts.items():
+        exe, ops, kernels = _compiled(f, *args)
+        rows[part] = dict(ms=_median_ms(exe, args, repeats), stablehlo_ops=ops, kernels=kernels)
+    total = sum(r["ms"] for r in rows.values())
+    print(f"\n{name}: {sol.status}, {sol.iterations} iterations, {per_iteration:.3f} ms per iteration (the solver's)")
+    print(f"  {'part':<26} {'ms':>8} {'share':>7} {'ops':>7} {'kernels':>8}")
+    for part, r in rows.items():
+        print(f"  {part:<26} {r['ms']:8.3f} {r['ms'] / total:7.0%} {r['stablehlo_ops']:7d} {r['kernels']:8d}")
+    print(f"  {'sum of the parts':<26} {total:8.3f}")
+    return dict(iterations=sol.iterations, status=sol.status, ms_per_iteration=per_iteration, parts=rows)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--steps", type=int, default=128)
+    ap.add_argument("--repeats", type=int, default=50)
+    args = ap.parse_args()
+    sphere = sphere_example(steps=args.steps)
+    passing = passing_example(steps=args.steps)
+    out = dict(
+        meta=dict(machine=platform.machine(), jax=jax.__version__, steps=args.steps, repeats=args.repeats),
+        sphere_example=profile("sphere example (feasible detour start)", sphere, None, args.repeats),
+        passing_example=profile("passing a cap (latitude start)", passing, latitude_start(passing), args.repeats),
+    )
+    path = HERE / "results" / "newton_profile.json"
+    path.write_text(json.dumps(out, indent=1))
+    print(f"\nwrote {path}")
+
+
+if __name__ == "__main__":
+    main()
