@@ -31,7 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import rvplan as rv  # noqa: E402
-from rvplan._programs import CPU_OPTIONS  # noqa: E402
+from rvplan._programs import compile_lowered, sizes  # noqa: E402
 from rvplan.clearance import segments_clear  # noqa: E402
 from rvplan.examples import latitude_start, passing_example, sphere_example  # noqa: E402
 from rvplan.solvers import tangent as tg  # noqa: E402
@@ -41,12 +41,11 @@ HERE = pathlib.Path(__file__).resolve().parent
 
 
 def _compiled(f, *args):
+    """f compiled as rvplan compiles its programs, with its StableHLO ops and XLA:CPU kernels."""
     lowered = jax.jit(f).trace(*args).lower()
-    compiled = lowered.compile(compiler_options=CPU_OPTIONS)
-    ops = sum(line.count("stablehlo.") for line in lowered.as_text().splitlines())
-    hlo = (compiled.as_text() or "").splitlines()
-    kernels = sum(1 for line in hlo if " fusion(" in line or " custom-call(" in line)
-    return compiled, ops, kernels
+    compiled = compile_lowered(lowered)
+    size = sizes(lowered, compiled)
+    return compiled, size["stablehlo_ops"], size["kernels"]
 
 
 def _median_ms(f, args, repeats):

@@ -134,15 +134,19 @@ def build_log() -> list:
     return list(_LOG)
 
 
+def _logging() -> bool:
+    return os.environ.get("RVPLAN_PROGRAM_LOG", "0") not in ("", "0")
+
+
 def _record(entry):
     _LOG.append(entry)
-    if os.environ.get("RVPLAN_PROGRAM_LOG", "0") not in ("", "0"):
+    if _logging():
         times = " ".join(f"{k} {entry[k]:.3f}s" for k in ("trace", "lower", "compile", "load") if k in entry)
         size = "".join(f" {k} {entry[k]}" for k in ("stablehlo_ops", "kernels") if k in entry)
         print(f"rvplan program {entry['name']} [{entry['source']}]: {times}{size}", file=sys.stderr)
 
 
-def _sizes(lowered, compiled):
+def sizes(lowered, compiled):
     """Approximate sizes: StableHLO ops of the lowered program, XLA:CPU kernels of the compiled
     one (fusions and library calls). Only asked for where logging is on: the texts of large
     programs are megabytes."""
@@ -184,8 +188,8 @@ def _compile(fun, args, name, key):
     t3 = time.perf_counter()
     source = "jax cache" if from_jax_cache else "compiled"
     entry = {"name": name, "source": source, "trace": t1 - t0, "lower": t2 - t1, "compile": t3 - t2}
-    if os.environ.get("RVPLAN_PROGRAM_LOG", "0") not in ("", "0"):
-        entry.update(_sizes(lowered, compiled))
+    if _logging():
+        entry.update(sizes(lowered, compiled))
     # an executable JAX loaded from its own persistent cache serialises without its kernels
     # (measured: the re-serialised entry fails with "Function ... not found"): not stored
     if key is not None and not from_jax_cache and _storable(compiled):

@@ -19,6 +19,8 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 
 def static_field(**kwargs):
@@ -76,3 +78,12 @@ def set_fields(obj, **values):
 def is_concrete(tree) -> bool:
     """Whether no leaf of ``tree`` is a tracer (we are not inside jit, grad, vmap, ...)."""
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
+
+
+def stack(trees):
+    """Pytrees of one structure stacked leaf by leaf along a new leading axis: on the host
+    (numpy, one transfer per leaf) where every leaf is concrete, since an eager ``jnp.stack``
+    compiles a program the first time it is used; with ``jnp`` (traceable) otherwise."""
+    if is_concrete(trees):
+        return jax.tree.map(lambda *leaves: jax.device_put(np.stack([np.asarray(v) for v in leaves])), *trees)
+    return jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(v) for v in leaves]), *trees)

@@ -13,9 +13,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from ._pytree import is_concrete, pytree_dataclass, static_field
+from ._pytree import pytree_dataclass, stack, static_field
 from .manifolds import SE2, Euclidean, Manifold, Sphere
 from .manifolds._numerics import safe_norm as _safe_norm
 
@@ -231,11 +230,7 @@ def obstacle_groups(obstacles):
     groups = {}
     for ob in obstacles:
         groups.setdefault(jax.tree.structure(ob), []).append(ob)
-    if is_concrete(obstacles):  # stacked on the host: an eager jnp.stack compiles a program
-        return [
-            jax.tree.map(lambda *v: jax.device_put(np.stack([np.asarray(x) for x in v])), *g) for g in groups.values()
-        ]
-    return [jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(v) for v in leaves]), *g) for g in groups.values()]
+    return [stack(g) for g in groups.values()]
 
 
 def obstacles_value(M, obstacles, x):

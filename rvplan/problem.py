@@ -160,10 +160,7 @@ class Problem:
             if len(structures) > 1:
                 raise ValueError("agents: all agents must use the same kind of end_set")
             sets[0].check_manifold(M)
-            if concrete:
-                end_set = jax.tree.map(lambda *leaves: jax.device_put(np.stack([np.asarray(v) for v in leaves])), *sets)
-            else:
-                end_set = jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(v) for v in leaves]), *sets)
+            end_set = _pytree.stack(sets)
         else:
             end_set = None
 

@@ -147,8 +147,7 @@ def _scores(prob, paths, v_ends, first_suffices):
     count = paths.shape[0]
 
     def score(i, J):
-        Ji = energy_of_path(prob, paths[i], v_ends[i])
-        return J.at[i].set(jnp.where(jnp.isfinite(Ji) & segments_clear(prob, paths[i]), Ji, jnp.inf))
+        return J.at[i].set(_score(prob, paths[i], v_ends[i]))
 
     def more(carry):
         i, J = carry
@@ -203,9 +202,16 @@ def agent_detours(prob, it: Iterate):
     return jax.vmap(agent)(prob.start, prob.start_velocity, it.path, normals, it.v_end)
 
 
+def _score(prob, path, v_end):
+    """Traceable: J_h of a candidate path, +∞ unless it is finite at the nodes and the path
+    is clear along every segment (all pairs)."""
+    J = energy_of_path(prob, path, v_end)
+    return jnp.where(jnp.isfinite(J) & segments_clear(prob, path), J, jnp.inf)
+
+
 def _clear(prob, path, v_end):
     """Traceable: finite J_h at the nodes and clear along every segment (all pairs)."""
-    return jnp.isfinite(energy_of_path(prob, path, v_end)) & segments_clear(prob, path)
+    return jnp.isfinite(_score(prob, path, v_end))
 
 
 @program(static_argnames=("always",))
