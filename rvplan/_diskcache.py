@@ -337,7 +337,7 @@ def discard(key):
 def _prune(root):
     """Drop the least recently used entries beyond ``MAX_BYTES``."""
     try:
-        entries = [(p.stat().st_mtime, p.stat().st_size, p) for p in root.glob("*/*.xla")]
+        entries = [(info.st_mtime, info.st_size, p) for p in root.glob("*/*.xla") for info in (p.stat(),)]
     except OSError:
         return
     total = sum(size for _, size, _ in entries)
