@@ -31,20 +31,22 @@ from .potentials import obstacles_value
 from .problem import check_path
 
 
-def node_potential(prob, X, pairs=None):
+def node_potential(prob, X, pairs=None, collisions=True):
     """V(x_{1,k}, …, x_{n,k}) at one time: obstacles + collision pairs (once each) + user V.
 
     ``pairs``: None (every pair) or this node's neighbour list ``(nbr, valid)``
     (``rvplan.neighbors``), which must hold every pair closer than the collision's cutoff.
+    ``collisions=False`` leaves the pair terms out (Newton–CG differentiates them itself).
     """
     M = prob.manifold
     total = jnp.zeros((), dtype=X.dtype)
     if prob.obstacles:
         total = total + jnp.sum(jax.vmap(lambda x: obstacles_value(M, prob.obstacles, x))(X))
-    n = X.shape[0]
-    if prob.collision is not None and n > 1 and pairs is not None:
+    with_pairs = collisions and prob.collision is not None and X.shape[0] > 1
+    if with_pairs and pairs is not None:
         total = total + pair_potential(M, prob.collision, X, *pairs)
-    elif prob.collision is not None and n > 1:
+    elif with_pairs:
+        n = X.shape[0]
         i, j = jnp.triu_indices(n, 1)
         total = total + jnp.sum(jax.vmap(lambda a, b: prob.collision.value(M, a, b))(X[i], X[j]))
     if prob.potential is not None:
@@ -127,11 +129,12 @@ def kinetic(prob, path, v_end):
     return jnp.sum(jax.vmap(lambda *a: agent_kinetic(prob, *a))(prob.start, prob.start_velocity, path, v_end))
 
 
-def energy_of_path(prob, path, v_end, nb=None):
+def energy_of_path(prob, path, v_end, nb=None, collisions=True):
     """J_h for a path (n, N + 1, *ps) and end velocities (n, *ps).
 
     ``nb``: None (every agent pair at every node) or ``rvplan.neighbors.Neighbors`` of this
-    path holding every pair within the collision's cutoff.
+    path holding every pair within the collision's cutoff. ``collisions=False``: J_h without
+    the pair terms.
 
     The kinetic terms and the trapezoid sum of V over the nodes are each one vmapped
     expression (V at the fixed start X_0 included, from ``prob.start``), so that every
@@ -143,9 +146,9 @@ def energy_of_path(prob, path, v_end, nb=None):
     nodes = jnp.concatenate([prob.start[None], jnp.moveaxis(path, 1, 0)[1:]])  # (N + 1, n, *ps)
     w = trapezoid_weights(prob, path.dtype)
     if nb is None:
-        V = jax.vmap(lambda X: node_potential(prob, X))(nodes)
+        V = jax.vmap(lambda X: node_potential(prob, X, collisions=collisions))(nodes)
     else:
-        V = jax.vmap(lambda X, q, v: node_potential(prob, X, (q, v)))(nodes, nb.nbr, nb.valid)
+        V = jax.vmap(lambda X, q, v: node_potential(prob, X, (q, v), collisions))(nodes, nb.nbr, nb.valid)
     return J + jnp.sum(w * V)
 
 

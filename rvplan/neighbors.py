@@ -6,8 +6,11 @@ each node only the pairs within reach enter J_h, its gradient and its Hessian. T
 finds them in a jit-friendly way, and holds the geometry of the lists only (the segment
 tests through lists are ``rvplan.clearance``'s):
 
-* ``build(M, col, path, reach, capacity)``: for every node k and agent i the agents j > i
-  with d_ij(t_k) < reach_k, in at most ``capacity`` slots per agent (``Neighbors``). The
+* ``build(M, col, path, reach, capacity)``: for every node k and agent i its partners j
+  with d_ij(t_k) < reach_k, each unordered pair listed once (``owns``: under the smaller
+  index when i + j is even, under the larger when odd, so that an agent holds about half
+  its neighbours whatever the numbering; "j > i" would give agent 0 all of its own), in at
+  most ``capacity`` slots per agent (``Neighbors``). The
   search compares each agent with all others in row chunks (O(n²) arithmetic as matrix
   products, O(n · chunk) transient memory, O(N n capacity) stored); the count per agent is
   kept, and ``overflow`` says when some agent had more neighbours than slots. Callers grow
@@ -48,7 +51,8 @@ CHUNK = 256
 
 
 class Neighbors(NamedTuple):
-    """Pairs within reach per node: agent i's partners ``nbr[k, i, :count[k, i]]`` (all > i)."""
+    """Pairs within reach per node: agent i's partners ``nbr[k, i, :count[k, i]]`` (each
+    unordered pair under one of its agents, ``owns``)."""
 
     nbr: jax.Array  # (K, n, capacity) int32; unused slots hold i itself
     valid: jax.Array  # (K, n, capacity) bool
@@ -92,8 +96,13 @@ def _row_chunks(n):
     return jnp.arange(n_pad).reshape(-1, chunk)
 
 
+def owns(i, j):
+    """Whether the pair {i, j} (i ≠ j) is listed under i: exactly one of owns(i, j), owns(j, i)."""
+    return jnp.where((i + j) % 2 == 0, j > i, j < i)
+
+
 def _node_slots(M, col, X, reach, capacity):
-    """Partners j > i with d_ij < reach of every agent i at one node: (n, capacity), (n,)."""
+    """Partners j of every agent i (``owns(i, j)``) with d_ij < reach at one node: (n, capacity), (n,)."""
     n = X.shape[0]
     r2 = reach**2
     tol = 1e-9 * r2 + 1e-14  # the matrix distances' rounding: list a little more, never less
@@ -114,7 +123,7 @@ def _node_slots(M, col, X, reach, capacity):
 
     def rows(idx):
         j = jnp.arange(n)
-        mask = within(X[jnp.minimum(idx, n - 1)]) & (j[None, :] > idx[:, None]) & (idx[:, None] < n)
+        mask = within(X[jnp.minimum(idx, n - 1)]) & owns(idx[:, None], j[None, :]) & (idx[:, None] < n)
         count = jnp.sum(mask, axis=1)
         nbr = jax.vmap(lambda m, i: jnp.nonzero(m, size=capacity, fill_value=i)[0])(mask, jnp.minimum(idx, n - 1))
         return nbr.astype(jnp.int32), count

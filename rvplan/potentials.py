@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from ._pytree import pytree_dataclass, stack, static_field
 from .manifolds import SE2, Euclidean, Manifold, Sphere
 from .manifolds._numerics import safe_norm as _safe_norm
+from .manifolds.euclidean import quadratic_pair_derivatives
 
 
 def barrier_potential(weight, b):
@@ -207,6 +208,14 @@ class Collision:
     def gap(self, M, x, y):
         """d_ij² − (2d)²: positive when the pair is apart."""
         return self.sqdist(M, x, y) - (2.0 * self.radius) ** 2
+
+    def gap_derivatives(self, M, x, bx, y, by):
+        """The gap's gradient (2, m) and Hessian (2, m, 2, m) in the pair's tangent coordinates
+        (``Manifold.sqdist_derivatives``; on SE(2) those of the plane distance)."""
+        if isinstance(M, SE2):
+            w = jnp.asarray([1.0, 1.0, 0.0], dtype=jnp.result_type(x, bx))
+            return quadratic_pair_derivatives(x, bx, y, by, w)
+        return M.sqdist_derivatives(x, bx, y, by)
 
     def _profile(self, s):
         ok = s > 0

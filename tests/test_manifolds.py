@@ -288,3 +288,40 @@ def test_belongs_rejects_wrong_points():
     assert not rv.Hyperbolic(2).belongs(jnp.array([-1.0, 0.0, 0.0]))  # lower sheet
     assert not rv.Euclidean(2).belongs(jnp.array([jnp.nan, 0.0]))
     assert rv.Product([rv.Sphere(2), rv.Euclidean(1)]).belongs((jnp.array([0.0, 0.0, 1.0]), jnp.array([2.0])))
+
+
+@pytest.mark.parametrize("name", ["sphere2", "sphere4", "euclidean", "se2"])
+def test_closed_form_pair_distance_derivatives_match_autodiff(name):
+    """``sqdist_derivatives`` (closed forms on flat spaces and spheres) against autodiff of
+    the squared distance through the retraction, at distances that take every branch: the
+    series near 0 (1e-7 … 1e-3), the exact formula, and close to the antipode."""
+    M = MANIFOLDS[name]
+    generic = jax.jit(lambda *a: rv.Manifold.sqdist_derivatives(M, *a))
+    closed = jax.jit(M.sqdist_derivatives)
+    key = jax.random.PRNGKey(7)
+    for r in (0.0, 1e-7, 1e-5, 1e-3, 0.011, 0.3, 1.5, 3.1):
+        key, k1, k2 = jax.random.split(key, 3)
+        x = M.random_point(k1)
+        v = M.random_tangent(k2, x)
+        y = M.exp(x, r * v / M.norm(x, v))
+        args = (x, M.tangent_basis(x), y, M.tangent_basis(y))
+        (g, H), (g_ref, H_ref) = closed(*args), generic(*args)
+        scale = 1.0 + float(jnp.max(jnp.abs(H_ref)))
+        assert g.shape == (2, M.dim) and H.shape == (2, M.dim, 2, M.dim)
+        assert maxabs(g, g_ref) <= 1e-12 * scale and maxabs(H, H_ref) <= 1e-11 * scale, (name, r)
+
+
+def test_se2_collision_gap_derivatives_are_those_of_the_plane_distance():
+    M = MANIFOLDS["se2"]
+    col = rv.Collision(sigma=1.0, radius=0.2)
+    x, y = jnp.array([0.3, -1.0, 2.0]), jnp.array([1.1, 0.4, -0.5])
+    bx, by = M.tangent_basis(x), M.tangent_basis(y)
+
+    def gap(z):
+        a = M.retraction(x, jnp.tensordot(z[0], bx, axes=1))
+        return col.gap(M, a, M.retraction(y, jnp.tensordot(z[1], by, axes=1)))
+
+    g, H = col.gap_derivatives(M, x, bx, y, by)
+    z = jnp.zeros((2, 3))
+    assert maxabs(g, jax.grad(gap)(z)) <= 1e-14 and maxabs(H, jax.hessian(gap)(z)) <= 1e-14
+    assert float(jnp.max(jnp.abs(g[:, 2]))) == 0.0  # the heading does not enter

@@ -65,12 +65,19 @@ def test_neighbour_lists_hold_exactly_the_pairs_within_reach():
     D = np.arccos(np.clip(np.asarray(X @ X.T), -1, 1))
     want = {(i, j) for i in range(300) for j in range(i + 1, 300) if D[i, j] < 0.3 - 1e-9}
     nbr, valid = np.asarray(nb.nbr[0]), np.asarray(nb.valid[0])
-    got = {(i, int(nbr[i, s])) for i in range(300) for s in range(nb.capacity) if valid[i, s]}
-    assert want <= got and all(D[i, j] < 0.3 + 1e-6 for i, j in got)
+    listed = [(i, int(nbr[i, s])) for i in range(300) for s in range(nb.capacity) if valid[i, s]]
+    got = [(min(i, j), max(i, j)) for i, j in listed]
+    assert len(got) == len(set(got)) and all(i != j for i, j in got)  # each unordered pair once
+    assert want <= set(got) and all(D[i, j] < 0.3 + 1e-6 for i, j in got)
     small = nbm.build(S2, col, path, 0.3, 1)
     assert bool(small.overflow())  # a full slot table is reported, never silently truncated
     every = nbm.build(S2, col, path[:40], 3.5, 64)  # a reach beyond π lists every pair
-    np.testing.assert_array_equal(np.asarray(every.count[0]), 39 - np.arange(40))
+    count = np.asarray(every.count[0])
+    assert count.sum() == 40 * 39 // 2 and count.max() <= 20  # once each, half of 39 per agent
+    idx = np.asarray(every.nbr[0])
+    assert {(min(i, int(j)), max(i, int(j))) for i in range(40) for j in idx[i, : count[i]]} == {
+        (i, j) for i in range(40) for j in range(i + 1, 40)
+    }
 
 
 def test_list_energy_equals_the_all_pairs_energy_with_a_cutoff():
@@ -89,6 +96,9 @@ def test_list_energy_equals_the_all_pairs_energy_with_a_cutoff():
     listed, g_l = value_and_grad(path, nb)
     dense, listed = float(dense), float(listed)
     assert abs(dense - listed) <= 1e-12 * abs(dense)
+    # J_h lives on the sphere: its ambient gradient's normal part depends on how each pair's
+    # distance is written (log_x y or log_y x), the tangent part is J_h's own
+    g_d, g_l = (jax.vmap(jax.vmap(S2.proj))(path, g) for g in (g_d, g_l))
     assert float(jnp.max(jnp.abs(g_d - g_l))) <= 1e-10 * float(jnp.max(jnp.abs(g_d)))
 
 
@@ -182,3 +192,47 @@ def test_batch_and_traced_solves_refuse_newton_cg_by_name():
         jax.grad(lambda s: rv.solve(prob.replace(kappa=s), method="newton-cg").energy)(0.1)
     with pytest.raises(ValueError, match="method"):
         rv.solve(prob, method="cg")
+
+
+@pytest.mark.parametrize("which", ["ring", "se2 case 3"])
+def test_newton_cg_pair_terms_are_the_hessian_of_the_listed_energy(which):
+    """Newton–CG writes the pair terms' gradient and Hessian out (closed-form distance
+    derivatives, the end node on S by autodiff): they must be J_h's, which autodiff of the
+    listed energy through ``retract`` gives independently."""
+    from rvplan.examples import se2_example
+    from rvplan.solvers import newton_cg as ncg
+    from rvplan.solvers import tangent as tg
+    from rvplan.starts import feasible_start
+
+    if which == "ring":
+        prob = ring_example(n_agents=10, steps=8, sigma=0.02).replace(collision=rv.Collision(sigma=0.02, cutoff=0.9))
+    else:  # the end node free on a circle, plane distances of SE(2) positions
+        prob = se2_example(steps=8, case=3)
+        prob = prob.replace(collision=rv.Collision(sigma=0.1, radius=0.15, cutoff=2.5))
+    it = feasible_start(prob)
+    nb = nbm.solver_lists(prob, it.path)
+    assert int(jnp.sum(nb.count)) > 0
+    K, n, m = prob.steps + 1, prob.n_agents, prob.manifold.dim
+
+    def parts(it, nb, v):
+        fr = tg.frame(prob, it)
+        used = tg.used_mask(prob, fr, it.path.dtype).reshape(K, n, m)
+        full = lambda Z: jax.grad(lambda z: ncg.energy(prob, tg.retract(prob, it, fr, z), nb))(Z) * used  # noqa: E731
+        g_ref, Hv_ref = jax.jvp(full, (jnp.zeros((K, n, m)),), (v * used,))
+        pt = ncg.pair_terms(prob, it, fr, nb)
+        rest = lambda Z: (
+            jax.grad(  # noqa: E731
+                lambda z: energy_of_path(prob, *tg.retract(prob, it, fr, z), collisions=False)
+            )(Z)
+            * used
+        )
+        g_rest, Hv_rest = jax.jvp(rest, (jnp.zeros((K, n, m)),), (v * used,))
+        g = g_rest + jnp.concatenate([pt.grad, jnp.zeros((1, n, m))]) * used
+        Hv = Hv_rest + ncg.pair_product(pt, v * used) * used
+        return g_ref, Hv_ref, g, Hv, g_ref - g_rest
+
+    v = jax.random.normal(jax.random.PRNGKey(2), (K, n, m))
+    g_ref, Hv_ref, g, Hv, g_pairs = jax.jit(parts)(it, nb, v)
+    assert float(jnp.max(jnp.abs(g_pairs))) > 1e-3 * float(jnp.max(jnp.abs(g_ref)))  # the pairs matter here
+    assert float(jnp.max(jnp.abs(g - g_ref))) <= 1e-10 * float(jnp.max(jnp.abs(g_ref)))
+    assert float(jnp.max(jnp.abs(Hv - Hv_ref))) <= 1e-10 * float(jnp.max(jnp.abs(Hv_ref)))

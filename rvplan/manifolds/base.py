@@ -25,6 +25,14 @@ import jax.numpy as jnp
 from ._numerics import safe_norm
 
 
+def pair_blocks(gx, gy, cxx, cxy, cyy):
+    """A pair term's gradient (2, m) and Hessian (2, m, 2, m) from its parts: the gradients
+    at x and y (m,) and the Hessian blocks xx, xy, yy (m, m)."""
+    top = jnp.stack([cxx, cxy], axis=1)
+    bottom = jnp.stack([cxy.T, cyy], axis=1)
+    return jnp.stack([gx, gy]), jnp.stack([top, bottom])
+
+
 class Manifold(abc.ABC):
     """Abstract Riemannian manifold (single-point API)."""
 
@@ -113,6 +121,19 @@ class Manifold(abc.ABC):
         """Squared geodesic distance, smooth at x = y (use it inside energies)."""
         v = self.log(x, y)
         return self.inner(x, v, v)
+
+    def sqdist_derivatives(self, x, bx, y, by):
+        """Gradient (2, m) and Hessian (2, m, 2, m) at z = 0 of
+        d(R(x, Σ z₀ₖ bxₖ), R(y, Σ z₁ₖ byₖ))² (bx, by: orthonormal tangent bases (m, *ps) at x
+        and y, R the retraction): a pair term's derivatives in its nodes' tangent
+        coordinates (Newton–CG). Autodiff here; flat spaces and the sphere write it out."""
+
+        def f(z):
+            a = self.retraction(x, jnp.tensordot(z[0], bx, axes=1))
+            return self.sqdist(a, self.retraction(y, jnp.tensordot(z[1], by, axes=1)))
+
+        z = jnp.zeros((2, self.dim), jnp.result_type(x, bx, y, by))
+        return jax.grad(f)(z), jax.jacfwd(jax.grad(f))(z)
 
     def dist(self, x, y):
         """Geodesic distance ``‖log_x y‖``."""

@@ -5,7 +5,22 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .base import Manifold
+from .base import Manifold, pair_blocks
+
+
+def _rows(b, u):
+    """b (m, d) applied to u (d,): (m,), as products and sums (these fuse; tiny dots do not)."""
+    return jnp.sum(b * u, axis=-1)
+
+
+def quadratic_pair_derivatives(x, bx, y, by, w):
+    """``Manifold.sqdist_derivatives`` of Σ w (x − y)² on a flat space (retraction x + v)."""
+    d = w * (x - y)
+    wx, wy = bx * w, by * w
+    cxx = 2.0 * jnp.sum(wx[:, None, :] * bx[None], axis=-1)
+    cxy = -2.0 * jnp.sum(wx[:, None, :] * by[None], axis=-1)
+    cyy = 2.0 * jnp.sum(wy[:, None, :] * by[None], axis=-1)
+    return pair_blocks(2.0 * _rows(bx, d), -2.0 * _rows(by, d), cxx, cxy, cyy)
 
 
 class _Flat(Manifold):
@@ -41,6 +56,9 @@ class _Flat(Manifold):
 
     def egrad_to_rgrad(self, x, g):
         return g / self._w(g)
+
+    def sqdist_derivatives(self, x, bx, y, by):
+        return quadratic_pair_derivatives(x, bx, y, by, self._w(x))
 
     def tangent_basis(self, x):
         dtype = jnp.asarray(x).dtype

@@ -6,7 +6,10 @@ import jax
 import jax.numpy as jnp
 
 from . import _numerics as nx
-from .base import Manifold
+from .base import Manifold, pair_blocks
+
+#: 2 (1 − cos θ · θ / sin θ) / sin²θ in powers of sin²θ
+_PHI2 = (2.0 / 3, 4.0 / 15, 16.0 / 105, 32.0 / 315)
 
 
 def _dot(u, v):
@@ -65,6 +68,28 @@ class Sphere(Manifold):
         # log is not differentiable at the antipode; the fallback direction is a constant
         # (stop_gradient spares autodiff from differentiating it everywhere else).
         return jnp.where(antipodal, jnp.pi * jax.lax.stop_gradient(self._default_direction(x)), v)
+
+    def sqdist_derivatives(self, x, bx, y, by):
+        # θ² = φ(c), c = ⟨a, b⟩ of the retracted points a = x + bxᵀ z₀ − ½|z₀|² x + O(3), b alike:
+        # ∇c = (bx y, by x), ∇²c = [[−c I, bx byᵀ], [by bxᵀ, −c I]], φ' = −2 θ/sin θ and
+        # φ'' = 2 (1 − c θ/sin θ) / sin²θ, both smooth in sin²θ (series near θ = 0).
+        dxy = y - x
+        w = dxy - _dot(x, dxy) * x
+        s2 = _dot(w, w)  # sin²θ, accurate for y near x
+        c = _dot(x, y)
+        dtype = s2.dtype
+        near = (s2 < nx.series_threshold(dtype)) & (c > 0)
+        antipodal = (s2 < nx.tiny_threshold(dtype)) & (c <= 0)  # no derivative there: finite values
+        safe = jnp.where(near | antipodal, jnp.ones_like(s2), s2)
+        r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) / jnp.sqrt(safe))
+        p1 = -2.0 * r
+        p2 = jnp.where(near, nx.poly(s2, _PHI2), 2.0 * (1.0 - c * r) / safe)
+        dcx, dcy = _dot(bx, y), _dot(by, x)
+        cxy = _dot(bx[:, None, :], by[None])
+        eye = jnp.eye(self.n, dtype=dtype)
+        cxx = p2 * dcx[:, None] * dcx[None] - p1 * c * eye
+        cyy = p2 * dcy[:, None] * dcy[None] - p1 * c * eye
+        return pair_blocks(p1 * dcx, p1 * dcy, cxx, p2 * dcx[:, None] * dcy[None] + p1 * cxy, cyy)
 
     def dist(self, x, y):
         dxy = y - x

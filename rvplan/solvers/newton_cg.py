@@ -118,7 +118,7 @@ def barrier_gauss_newton(potential_of_gap, gap_of_z, z):
     return jnp.where(apart & jnp.isfinite(G2), G2, 0.0), g
 
 
-def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
+def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, pair_diag=None):
     """Each agent's own block-pentadiagonal Hessian: (diag, sub1, sub2), each (n, K, m, m).
 
     The kinetic terms (accelerations, velocity term, start and end) enter by their
@@ -166,27 +166,6 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
             return H
 
         pot = pot + jax.vmap(jax.vmap(obs))(nodes[1:N], fr.nodes[1:N])
-    if nb is not None:
-        col = prob.collision
-
-        def pair(x, y, Bx, By):
-            def gap(z):
-                a = M.retraction(x, jnp.tensordot(z[0], Bx, axes=1))
-                b = M.retraction(y, jnp.tensordot(z[1], By, axes=1))
-                return col.gap(M, a, b)
-
-            G2, g = barrier_gauss_newton(col.of_gap, gap, jnp.zeros((2, m), dtype))
-            return h * G2 * jnp.outer(g[0], g[0]), h * G2 * jnp.outer(g[1], g[1])
-
-        def node_pairs(X, B, nbr, valid):
-            Hi, Hj = jax.vmap(lambda x, bx, ys, bys: jax.vmap(lambda y, by: pair(x, y, bx, by))(ys, bys))(
-                X, B, X[nbr], B[nbr]
-            )
-            w = valid[:, :, None, None]
-            Hi, Hj = jnp.where(w, Hi, 0.0), jnp.where(w, Hj, 0.0)
-            return jnp.sum(Hi, axis=1) + jnp.zeros((n, m, m), dtype).at[nbr.reshape(-1)].add(Hj.reshape(-1, m, m))
-
-        pot = pot + jax.lax.map(lambda a: node_pairs(*a), (nodes[1:N], fr.nodes[1:N], nb.nbr[1:N], nb.valid[1:N]))
     H_w[1, 1] = H_w[1, 1] + jnp.moveaxis(pot, 0, 1)
 
     # the start term a_0 (node 1 only)
@@ -227,8 +206,102 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, nb):
     sub2 = sub2.at[:, :2].set(0.0)
     sub1 = sub1.at[:, :1].set(0.0)
     used = _used(prob, fr, dtype)  # (K, n, m)
+    if pair_diag is not None:  # (N, n, m, m): nodes 1 … N, blocks 0 … N − 1
+        mask = used[:N, :, :, None] * used[:N, :, None, :]
+        diag = diag.at[:, :N].add(jnp.moveaxis(pair_diag * mask, 0, 1))
     diag = diag + jax.vmap(jax.vmap(jnp.diag))(jnp.moveaxis(1.0 - used, 1, 0))
     return diag, sub1, sub2
+
+
+# -- the collision term, differentiated pair by pair -----------------------------------------
+
+
+class PairTerms(NamedTuple):
+    """The listed pairs' collision terms' derivatives in the tangent coordinates of nodes
+    1 … N (blocks 0 … N − 1 of the unknowns), written out once per iteration."""
+
+    grad: jax.Array  # (N, n, m)
+    diag: jax.Array  # (N, n, m, m): each agent's own block, summed over its pairs
+    gauss_newton: jax.Array  # (N, n, m, m): the same from G''(s) ∇s ∇sᵀ only (for the preconditioner)
+    off: jax.Array  # (N, n, capacity, m, m): block (i, j) of slot (i, s), j = nbr[i, s]; 0 if unused
+    nbr: jax.Array  # (N, n, capacity)
+
+
+def _node_pairs(prob, X, P, nbr, valid, w, derivatives):
+    """One node's ``PairTerms`` rows. ``derivatives(x, px, y, py)``: the gap's gradient (2, m)
+    and Hessian (2, m, 2, m) in the pair's coordinates, px, py the agents' frame data (a
+    pytree per agent; ``P`` stacked over agents)."""
+    G1 = jax.grad(prob.collision.of_gap)
+    G2 = jax.grad(G1)
+
+    def pair(x, px, y, py, ok):
+        gs, Hs = derivatives(x, px, y, py)
+        s = jnp.where(ok, prob.collision.gap(prob.manifold, x, y), 1.0)  # an unused slot holds the agent itself
+        g1, g2 = w * G1(s), w * G2(s)
+        gn = g2 * gs[:, :, None, None] * gs[None, None]  # (2, m, 2, m)
+        H = gn + g1 * Hs
+        keep = lambda a: jnp.where(ok, a, 0.0)  # noqa: E731
+        return tuple(map(keep, (g1 * gs[0], g1 * gs[1], H[0, :, 0], H[1, :, 1], H[0, :, 1], gn[0, :, 0], gn[1, :, 1])))
+
+    Pj = jax.tree.map(lambda a: a[nbr], P)
+    rows = jax.vmap(lambda x, px, ys, pys, ok: jax.vmap(lambda y, py, o: pair(x, px, y, py, o))(ys, pys, ok))
+    gi, gj, Hii, Hjj, Hij, Gii, Gjj = rows(X, P, X[nbr], Pj, valid)
+    flat = nbr.reshape(-1)
+
+    def both(own, other):  # Σ over an agent's own slots + what its partners' slots give it
+        back = other.reshape(flat.shape + own.shape[2:])
+        return jnp.sum(own, axis=1) + jnp.zeros_like(own[:, 0]).at[flat].add(back)
+
+    return both(gi, gj), both(Hii, Hjj), both(Gii, Gjj), Hij
+
+
+def pair_terms(prob, it: tg.Iterate, fr: tg.Frame, nb) -> PairTerms:
+    """The collision term's gradient and Hessian from the lists ``nb``, pair by pair.
+
+    Each listed pair's V(s) of its gap s is differentiated in the 2m coordinates of its two
+    nodes (∇V = G'(s) ∇s, ∇²V = G''(s) ∇s ∇sᵀ + G'(s) ∇²s; nodes on the retraction, the end
+    node on S in cases 3 and 4, as ``tangent.retract`` places them): exact, and with the
+    blocks at hand a Hessian-vector product is two small gathers and a scatter per CG step
+    instead of a linear pass through the pair potential's autodiff graph (its gathers and
+    scatters over every slot).
+    """
+    M, h, N = prob.manifold, prob.h, prob.steps
+    nodes = jnp.moveaxis(it.path, 1, 0)
+
+    def interior(x, bx, y, by):  # on the retraction: closed forms for the built-in spaces
+        return prob.collision.gap_derivatives(M, x, bx, y, by)
+
+    inner = jax.vmap(lambda *a: _node_pairs(prob, *a, h, interior))(
+        nodes[1:N], fr.nodes[1:N], nb.nbr[1:N], nb.valid[1:N]
+    )
+    if prob.case in (3, 4):  # the end node, free on S (autodiff); in cases 1 and 2 it is no unknown
+
+        def on_set(x, px, y, py):
+            def gap(z):
+                a = tg.agent_end_node(prob, px[0], x, px[1], z[0])
+                return prob.collision.gap(M, a, tg.agent_end_node(prob, py[0], y, py[1], z[1]))
+
+            return tg.grad_and_hessian(gap, jnp.zeros((2, M.dim), x.dtype))
+
+        last = _node_pairs(prob, nodes[N], (prob.end_set, fr.end), nb.nbr[N], nb.valid[N], 0.5 * h, on_set)
+    else:
+        last = jax.tree.map(lambda a: jnp.zeros_like(a[0]), inner)
+    g, D, G, O = (jnp.concatenate([a, b[None]]) for a, b in zip(inner, last))
+    return PairTerms(g, D, G, O, nb.nbr[1:])
+
+
+def pair_product(pt: PairTerms, v):
+    """The collision term's Hessian times v (K, n, m) (zero on the end-velocity block)."""
+    N, n, m = pt.grad.shape
+
+    def node(D, O, nbr, u):
+        own = jnp.sum(D * u[:, None, :], axis=-1)
+        partners = jnp.sum(O * u[nbr][:, :, None, :], axis=(1, 3))
+        back = jnp.sum(O * u[:, None, :, None], axis=2)  # O_{ij}ᵀ u_i, added into row j
+        return own + partners + jnp.zeros_like(u).at[nbr.reshape(-1)].add(back.reshape(-1, m))
+
+    out = jax.vmap(node)(pt.diag, pt.off, pt.nbr, v[:N])
+    return jnp.concatenate([out, jnp.zeros_like(v[N:])])
 
 
 def _used(prob, fr, dtype):
@@ -396,19 +469,25 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     used = _used(prob, fr, dtype)
     Z0 = jnp.zeros((K, n, m), dtype)
 
-    def grad_fn(Z):
-        return jax.grad(lambda z: energy(prob, tg.retract(prob, it, fr, z), nb))(Z) * used
+    def grad_fn(Z):  # J_h but the pair terms, which ``pair_terms`` differentiates
+        return jax.grad(lambda z: energy_of_path(prob, *tg.retract(prob, it, fr, z), collisions=False))(Z) * used
 
     g, lin = jax.linearize(grad_fn, Z0)
+    pairs = None if nb is None else pair_terms(prob, it, fr, nb)
+    if pairs is not None:
+        g = g + jnp.concatenate([pairs.grad, jnp.zeros_like(g[N:])]) * used
     gn = tg.node_gradient_norm(prob, g.reshape(K, n * m))
     history = driver.record(s.history, s.iteration, s.energy, gn)
-    factors = factor_agents(agent_bands(prob, it, fr, nb))
+    factors = factor_agents(agent_bands(prob, it, fr, None if pairs is None else pairs.gauss_newton))
 
     def prec(r):
         return precondition(factors, r) * used
 
     def hvp(v):
-        return lin(v * used) * used + v * (1.0 - used)
+        Hv = lin(v * used)
+        if pairs is not None:
+            Hv = Hv + pair_product(pairs, v * used)
+        return Hv * used + v * (1.0 - used)
 
     gP = jnp.sqrt(jnp.maximum(_dot(g, prec(g)), 0.0))
     g0 = jnp.where(s.g0 > 0, s.g0, jnp.maximum(gP, 1e-300))

@@ -159,7 +159,7 @@ def _end_window_z(prob, it, fr, Zw):
     return end_window(prob, Xp, XN, _end_velocity(prob, XN, it.v_end, fr.end, Zw[2]))
 
 
-def _grad_and_hessian(f, z, *args):
+def grad_and_hessian(f, z, *args):
     """Gradient and Hessian in one forward-over-reverse pass."""
 
     def g(zz):
@@ -196,7 +196,7 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame):
     def agent(xs_a, bs_a, end_set, b_end):
         def one(x, B, fr_, on):
             f = lambda z: _agent_window_z(prob, z, x, B, fr_, on, end_set, b_end)  # noqa: E731
-            return _grad_and_hessian(f, jnp.zeros((3, m), dtype))
+            return grad_and_hessian(f, jnp.zeros((3, m), dtype))
 
         return jax.vmap(one)(xs_a, bs_a, free, on_set)
 
@@ -212,17 +212,17 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame):
     nodes = jnp.moveaxis(it.path, 1, 0)
     if has_potential(prob):
         g_p, H_p = jax.vmap(
-            lambda x, B: _grad_and_hessian(lambda z: _node_potential_z(prob, z, x, B), jnp.zeros((n, m), dtype))
+            lambda x, B: grad_and_hessian(lambda z: _node_potential_z(prob, z, x, B), jnp.zeros((n, m), dtype))
         )(nodes[1:N], fr.nodes[1:N])
         g_w = g_w.at[:, 1].add(g_p.reshape(N - 1, b))
         H_w[1, 1] = H_w[1, 1] + H_p.reshape(N - 1, b, b)
 
-    g_s, H_s = _grad_and_hessian(lambda z: _start_z(prob, z, nodes[1], fr.nodes[1]), jnp.zeros((n, m), dtype))
+    g_s, H_s = grad_and_hessian(lambda z: _start_z(prob, z, nodes[1], fr.nodes[1]), jnp.zeros((n, m), dtype))
     g_w = g_w.at[0, 1].add(g_s.reshape(b))
     H_w[1, 1] = H_w[1, 1].at[0].add(H_s.reshape(b, b))
 
     z3 = jnp.zeros((3, n, m), dtype)
-    g_e, H_e = _grad_and_hessian(lambda z: _end_window_z(prob, it, fr, z), z3)
+    g_e, H_e = grad_and_hessian(lambda z: _end_window_z(prob, it, fr, z), z3)
     g_e, H_e = g_e.reshape(3, b), H_e.reshape(3, b, 3, b)
     g_all = jnp.concatenate([g_w, g_e[None]])  # (N, 3, b): window c = 1 … N
     H_all = {ij: jnp.concatenate([H, H_e[None, ij[0], :, ij[1], :]]) for ij, H in H_w.items()}
