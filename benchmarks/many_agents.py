@@ -1,13 +1,21 @@
-"""Many agents (issue 8): rvplan Newton–CG on flights over the globe, n = 8 … 1024, vs IPOPT.
+"""Many agents (issues 8, 20): rvplan Newton–CG, n = 8 … 1024, vs IPOPT, in two scenarios.
+
+* ``--scenario flights`` (sparse, flatters rvplan): random regional flights over the globe
+  drawn conflict-free (``flights_example``), from rvplan's feasible start;
+* ``--scenario rings`` (dense, does not): two counter-rotating rings around a polar cap
+  whose agents pass ~2·0.15/spacing agents of the other ring (``dense_rings_example``, the
+  collision cut-off 0.3 up to 128 agents and 0.15 above, as issue 20 sets it), from the
+  agents' latitude circles (``latitude_start``).
 
 Every n runs in its own process (peak memory is that process's max RSS): a fresh first
-call (feasible start, compile, solve, certificate: what a user waits for), then the solve
-again (compiled). CasADi + IPOPT (exact Hessian, MUMPS) solves the same J_h (the same C²
-cut-off potentials, every pair written out) from the same feasible start for the n given by
-``--ipopt``. Writes results/many_agents.json and .png and prints a table.
+call (start, compile, solve, certificate: what a user waits for), then the solve again
+(compiled). CasADi + IPOPT (exact Hessian, MUMPS) solves the same J_h (the same C² cut-off
+potentials, every pair written out) from the same start for the n given by ``--ipopt``.
+Writes results/<out>.json and .png and prints a table with the CG steps per Newton
+iteration and the mean listed partners per agent (the density).
 
-    python benchmarks/many_agents.py                 # n = 8 … 1024, IPOPT for 8 and 16
-    python benchmarks/many_agents.py --agents 8 128 --ipopt 8
+    python benchmarks/many_agents.py                 # flights, n = 8 … 1024, IPOPT for 8 and 16
+    python benchmarks/many_agents.py --scenario rings --agents 8 32 128 1024 --ipopt 8 --out many_agents_rings
 """
 
 from __future__ import annotations
@@ -26,23 +34,35 @@ import numpy as np
 HERE = Path(__file__).parent
 
 
-def _rvplan(n, steps, seed):
+def _problem(scenario, n, steps, seed):
+    """The scenario's problem and start (None: rvplan's feasible start)."""
+    from rvplan.examples import dense_rings_example, flights_example, latitude_start
+
+    if scenario == "flights":
+        return flights_example(n_agents=n, steps=steps, seed=seed), None
+    prob = dense_rings_example(n, steps=steps, cutoff=0.3 if n <= 128 else 0.15)
+    return prob, latitude_start(prob)
+
+
+def _rvplan(scenario, n, steps, seed):
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import rvplan as rv
-    from rvplan.examples import flights_example
+    from rvplan import neighbors as nbm
 
     t0 = time.perf_counter()
-    prob = flights_example(n_agents=n, steps=steps, seed=seed)
+    prob, init = _problem(scenario, n, steps, seed)
     built = time.perf_counter() - t0
     t0 = time.perf_counter()
-    sol = rv.solve(prob)
+    sol = rv.solve(prob, init=init)
     rep_c = rv.clearance(prob, sol.path)
     first = time.perf_counter() - t0
-    again = rv.solve(prob)
+    again = rv.solve(prob, init=init)
+    partners = float(2 * np.mean(np.asarray(nbm.solver_lists(prob, sol.path).count)))
     return dict(
         agents=n,
+        partners=partners,
         method=sol.method,
         status=sol.status,
         converged=bool(sol.converged),
@@ -61,20 +81,19 @@ def _rvplan(n, steps, seed):
     )
 
 
-def _ipopt(n, steps, seed):
+def _ipopt(scenario, n, steps, seed):
     import casadi as ca
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import rvplan as rv
-    from rvplan.examples import flights_example
     from rvplan.starts import feasible_start
 
     sys.path.insert(0, str(HERE))
     from vs_ipopt import _dist, casadi_transcription
 
-    prob = flights_example(n_agents=n, steps=steps, seed=seed)
-    init = np.asarray(feasible_start(prob).path)
+    prob, init = _problem(scenario, n, steps, seed)
+    init = np.asarray(feasible_start(prob).path) if init is None else np.asarray(init)
     t0 = time.perf_counter()
     N = prob.steps
 
@@ -87,10 +106,14 @@ def _ipopt(n, steps, seed):
     def potential(nodes, k):
         V = 0
         for ob in prob.obstacles:
-            tau, r, c, rho = float(ob.tau), float(ob.radius), ca.DM(np.asarray(ob.center)), float(ob.cutoff)
+            tau, r, c = float(ob.tau), float(ob.radius), ca.DM(np.asarray(ob.center))
             for i in range(n):
                 gap = _dist(c, nodes[i][k]) - r
-                V += cut(lambda s: tau / s**2, lambda s: -2 * tau / s**3, lambda s: 6 * tau / s**4, gap, rho)
+                if ob.cutoff is None:  # the paper's τ/(θ − r)² (the rings' cap)
+                    V += tau / gap**2
+                else:
+                    rho = float(ob.cutoff)
+                    V += cut(lambda s: tau / s**2, lambda s: -2 * tau / s**3, lambda s: 6 * tau / s**4, gap, rho)
         for i in range(n):
             for j in range(i + 1, n):
                 s = _dist(nodes[i][k], nodes[j][k]) ** 2 - r2
@@ -119,9 +142,10 @@ def _ipopt(n, steps, seed):
     )
 
 
-def _child(kind, n, steps, seed):
+def _child(scenario, kind, n, steps, seed):
     out = subprocess.run(
-        [sys.executable, __file__, "--child", kind, str(n), "--steps", str(steps), "--seed", str(seed)],
+        [sys.executable, __file__, "--child", kind, str(n), "--steps", str(steps), "--seed", str(seed)]
+        + ["--scenario", scenario],
         capture_output=True,
         text=True,
         env=dict(os.environ),
@@ -137,34 +161,38 @@ def main():
     parser.add_argument("--ipopt", type=int, nargs="*", default=[8, 16])
     parser.add_argument("--steps", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scenario", choices=["flights", "rings"], default="flights")
     parser.add_argument("--child", nargs=2)
     parser.add_argument("--out", default="many_agents", help="results/<out>.json and .png")
     parser.add_argument("--replot", action="store_true", help="redraw the PNG from the JSON only")
     args = parser.parse_args()
     if args.replot:
         meta = json.loads((HERE / "results" / f"{args.out}.json").read_text())
-        plot(meta["rows"], meta["steps"], HERE / "results" / f"{args.out}.png")
+        plot(meta["rows"], meta["steps"], HERE / "results" / f"{args.out}.png", meta.get("scenario", "flights"))
         return
     if args.child:
         kind, n = args.child[0], int(args.child[1])
-        row = (_rvplan if kind == "rvplan" else _ipopt)(n, args.steps, args.seed)
+        row = (_rvplan if kind == "rvplan" else _ipopt)(args.scenario, n, args.steps, args.seed)
         print(json.dumps(row))
         return
     rows = []
     for n in args.agents:
-        row = {"agents": n, "rvplan": _child("rvplan", n, args.steps, args.seed)}
+        row = {"agents": n, "rvplan": _child(args.scenario, "rvplan", n, args.steps, args.seed)}
         if n in args.ipopt:
-            row["ipopt"] = _child("ipopt", n, args.steps, args.seed)
+            row["ipopt"] = _child(args.scenario, "ipopt", n, args.steps, args.seed)
         rows.append(row)
         print(json.dumps(row), flush=True)
     import jax
 
-    meta = dict(steps=args.steps, seed=args.seed, backend=jax.default_backend(), cpus=os.cpu_count(), rows=rows)
+    meta = dict(
+        scenario=args.scenario, steps=args.steps, seed=args.seed, backend=jax.default_backend(), cpus=os.cpu_count(),
+        rows=rows,
+    )  # fmt: skip
     out = HERE / "results" / f"{args.out}.json"
     out.write_text(json.dumps(meta, indent=1))
     print(
-        f"\n{'n':>5} {'method':>10} {'it':>4} {'cg':>5} {'first s':>8} {'compile s':>9} {'solve s':>8} {'RSS MB':>7}  "
-        f"{'IPOPT it':>8} {'IPOPT s':>8}  J (rvplan / IPOPT)"
+        f"\n{'n':>5} {'partners':>8} {'method':>10} {'it':>4} {'cg':>5} {'cg/it':>5} {'first s':>8} {'compile s':>9} "
+        f"{'solve s':>8} {'RSS MB':>7}  {'IPOPT it':>8} {'IPOPT s':>8}  J (rvplan / IPOPT)"
     )
     for r in rows:
         a, b = r["rvplan"], r.get("ipopt", {})
@@ -173,15 +201,16 @@ def main():
             continue
         ip = f"{b.get('iterations', ''):>8} {b.get('first_call_s', float('nan')):>8.2f}" if b else " " * 17
         je = f"{a['energy']:.8g}" + (f" / {b['energy']:.8g}" if b and "energy" in b else "")
+        per = a["cg_iterations"] / max(a["iterations"], 1)
         print(
-            f"{r['agents']:>5} {a['method']:>10} {a['iterations']:>4} {a['cg_iterations']:>5} "
-            f"{a['first_call_s']:>8.2f} {a['compile_s']:>9.2f} {a['solve_s']:>8.2f} {a['peak_rss_mb']:>7.0f}  "
-            f"{ip}  {je}  {a['status']}"
+            f"{r['agents']:>5} {a.get('partners', float('nan')):>8.1f} {a['method']:>10} {a['iterations']:>4} "
+            f"{a['cg_iterations']:>5} {per:>5.1f} {a['first_call_s']:>8.2f} {a['compile_s']:>9.2f} "
+            f"{a['solve_s']:>8.2f} {a['peak_rss_mb']:>7.0f}  {ip}  {je}  {a['status']}"
         )
-    plot(rows, args.steps, HERE / "results" / f"{args.out}.png")
+    plot(rows, args.steps, HERE / "results" / f"{args.out}.png", args.scenario)
 
 
-def plot(rows, steps, path):
+def plot(rows, steps, path, scenario="flights"):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -203,7 +232,7 @@ def plot(rows, steps, path):
     ax[0].set_xlabel("agents n")
     ax[0].set_ylabel("seconds")
     ax[0].legend()
-    ax[0].set_title(f"flights on S², N = {steps}")
+    ax[0].set_title(f"{'flights (sparse)' if scenario == 'flights' else 'dense rings'} on S², N = {steps}")
     # linear axes: linear growth in n reads as a straight line
     ax[1].plot(ns, [r["rvplan"]["peak_rss_mb"] for r in ok], "o-", label="rvplan peak RSS (MB)")
     ax[1].set_xlabel("agents n")

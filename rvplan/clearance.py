@@ -143,9 +143,20 @@ def pair_gap(M, col, x, y):
     return jnp.sqrt(jnp.maximum(nbm.pair_sqdist(M, col, x, y), 0.0)) - 2.0 * col.radius
 
 
-def pair_rate(M, col, xi, yi, xj, yj):
-    """A Lipschitz constant, per unit fraction of the segments x_i → y_i and x_j → y_j
-    (traversed together at constant speed), of ``pair_gap`` along them: their relative motion.
+def segment_motion(M, col, x, y):
+    """What ``motion_rate`` needs of one agent's segment x → y: on spheres the logs at both
+    ends (log_x y, log_y x), on flat spaces the position's displacement, elsewhere the
+    segment's length. Computed once per agent and segment, then shared by all its pairs."""
+    if isinstance(M, Sphere):
+        return M.log(x, y), M.log(y, x)
+    if isinstance(M, SE2 | Euclidean):
+        return position(M, y) - position(M, x)
+    return jnp.sqrt(jnp.maximum(nbm.pair_sqdist(M, col, x, y), 0.0))
+
+
+def motion_rate(M, mi, mj):
+    """A Lipschitz constant, per unit fraction of two segments traversed together at constant
+    speed, of ``pair_gap`` along them, from their ``segment_motion``s: their relative motion.
 
     Flat positions (ℝⁿ, SE(2)): the difference of the positions moves on a straight line,
     so the constant is ‖Δq_i − Δq_j‖. Spheres: the chord's derivative is r' = θ_i u_i − θ_j u_j
@@ -155,15 +166,22 @@ def pair_rate(M, col, xi, yi, xj, yj):
     of their speeds.
     """
     if isinstance(M, Sphere):
-        vi, vj = M.log(xi, yi), M.log(xj, yj)
-        wi, wj = M.log(yi, xi), M.log(yj, xj)
+        (vi, wi), (vj, wj) = mi, mj
         start, end = safe_norm(jnp.sum((vi - vj) ** 2)), safe_norm(jnp.sum((wi - wj) ** 2))
         return 0.5 * (start + end + jnp.sum(vi * vi) + jnp.sum(vj * vj))
     if isinstance(M, SE2 | Euclidean):
-        rel = (position(M, yi) - position(M, xi)) - (position(M, yj) - position(M, xj))
-        return safe_norm(jnp.sum(rel**2))
-    length = lambda x, y: jnp.sqrt(jnp.maximum(nbm.pair_sqdist(M, col, x, y), 0.0))  # noqa: E731
-    return length(xi, yi) + length(xj, yj)
+        return safe_norm(jnp.sum((mi - mj) ** 2))
+    return mi + mj
+
+
+def pair_rate(M, col, xi, yi, xj, yj):
+    """``motion_rate`` of the segments x_i → y_i and x_j → y_j."""
+    return motion_rate(M, segment_motion(M, col, xi, yi), segment_motion(M, col, xj, yj))
+
+
+def _motions(M, col, path):
+    """``segment_motion`` of every agent's every segment (a pytree of (n, N, …) arrays)."""
+    return jax.vmap(jax.vmap(lambda x, y: segment_motion(M, col, x, y)))(path[:, :-1], path[:, 1:])
 
 
 def over_points(M, f, *xs):
@@ -177,18 +195,28 @@ def over_points(M, f, *xs):
     return f(*xs)
 
 
-def _pair_bounds(M, col, X0, X1, Y0, Y1):
-    """Lower bounds of ``pair_gap`` along segments X0 → X1 and Y0 → Y1."""
-    gap = lambda a, b: pair_gap(M, col, a, b)  # noqa: E731
-    rate = over_points(M, lambda a, b, c, d: pair_rate(M, col, a, b, c, d), X0, X1, Y0, Y1)
-    return pair_segment_bound(over_points(M, gap, X0, Y0), over_points(M, gap, X1, Y1), rate, 0.0)
+def _rates(M, mi, mj):
+    """``motion_rate`` over the leading axes (the same for both) of two stacks of motions."""
+    trailing = 0 if not isinstance(M, Sphere | SE2 | Euclidean) else 1
+    f = lambda a, b: motion_rate(M, a, b)  # noqa: E731
+    for _ in range(jax.tree.leaves(mi)[0].ndim - trailing):
+        f = jax.vmap(f)
+    return f(mi, mj)
+
+
+def _take(tree, *index):
+    return jax.tree.map(lambda a: a[index], tree)
 
 
 def all_pair_bounds(prob, path):
     """Lower bounds of ``pair_gap`` along every segment of every pair i < j: (pairs, N), the
-    pairs in ``np.triu_indices`` order (``pair_segment_bound`` with ``pair_rate``)."""
+    pairs in ``np.triu_indices`` order (``pair_segment_bound`` with ``motion_rate``)."""
+    M, col = prob.manifold, prob.collision
     i, j = np.triu_indices(prob.n_agents, 1)
-    return _pair_bounds(prob.manifold, prob.collision, path[i, :-1], path[i, 1:], path[j, :-1], path[j, 1:])
+    motions = _motions(M, col, path)
+    gap = lambda a, b: pair_gap(M, col, a, b)  # noqa: E731
+    d0, d1 = over_points(M, gap, path[i, :-1], path[j, :-1]), over_points(M, gap, path[i, 1:], path[j, 1:])
+    return pair_segment_bound(d0, d1, _rates(M, _take(motions, i), _take(motions, j)), 0.0)
 
 
 def segments_settled(prob, path):
@@ -215,10 +243,8 @@ def _all_sampled(prob, path, samples):
         i, j = np.triu_indices(prob.n_agents, 1)
         pts = dense_points(M, path, samples)
         gap = over_points(M, lambda a, b: pair_gap(M, col, a, b), pts[i], pts[j])  # (pairs, N, S)
-        rate = over_points(
-            M, lambda a, b, c, d: pair_rate(M, col, a, b, c, d), path[i, :-1], path[i, 1:], path[j, :-1], path[j, 1:]
-        )
-        ok = ok & _pieces_proven(gap, rate, bound_margin(path))
+        motions = _motions(M, col, path)
+        ok = ok & _pieces_proven(gap, _rates(M, _take(motions, i), _take(motions, j)), bound_margin(path))
     return ok
 
 
@@ -258,47 +284,116 @@ def listed_pair_bounds(prob, path, nb: nbm.Neighbors):
     """Lower bounds of ``pair_gap`` along every segment of every listed pair: (N, n, capacity)
     (+∞ in unused slots; segment k uses the list of node k)."""
     M, col = prob.manifold, prob.collision
+    motions = _motions(M, col, path)
+    gap = lambda a, b: pair_gap(M, col, a, b)  # noqa: E731
 
     def bound(k):
-        X0, X1, j = path[:, k, None], path[:, k + 1, None], nb.nbr[k]
-        lb = _pair_bounds(M, col, X0, X1, path[j, k], path[j, k + 1])
+        j = nb.nbr[k]
+        d0 = over_points(M, gap, path[:, k, None], path[j, k])
+        d1 = over_points(M, gap, path[:, k + 1, None], path[j, k + 1])
+        lb = pair_segment_bound(d0, d1, _listed_rates(M, motions, k, j), 0.0)
         return jnp.where(nb.valid[k], lb, jnp.inf)
 
     return jax.lax.map(bound, jnp.arange(path.shape[1] - 1))
 
 
-def _listed_settled(prob, path, nb):
-    """Traceable: every listed pair of every segment settled by ``pair_segment_bound``."""
-    return jnp.all(listed_pair_bounds(prob, path, nb) > bound_margin(path))
+def _listed_rates(M, motions, k, j):
+    """``motion_rate`` of every agent's segment k with its listed partners' j (n, capacity)."""
+    mine = jax.tree.map(lambda a: jnp.broadcast_to(a[:, k, None], j.shape + a.shape[2:]), motions)
+    return _rates(M, mine, _take(motions, j, k))
 
 
 def _listed_sampled(prob, path, nb, samples):
     """Every listed pair clear at the samples and proven clear between them."""
     M, col = prob.manifold, prob.collision
     margin = bound_margin(path)
+    motions = _motions(M, col, path)
 
     def gap(a, b):
         return pair_gap(M, col, a, b)
-
-    def rate(a, b, c, d):
-        return pair_rate(M, col, a, b, c, d)
 
     def segment(k):
         P = jax.vmap(lambda a, b: segment_points(M, a, b, samples))(path[:, k], path[:, k + 1])  # (n, S, *ps)
         j = nb.nbr[k]
         g = jnp.where(nb.valid[k][..., None], over_points(M, gap, P[:, None], P[j]), jnp.inf)  # (n, capacity, S)
-        r = over_points(M, rate, path[:, k, None], path[:, k + 1, None], path[j, k], path[j, k + 1])
-        return _pieces_proven(g, r, margin)
+        return _pieces_proven(g, _listed_rates(M, motions, k, j), margin)
 
     return jnp.all(jax.lax.map(segment, jnp.arange(path.shape[1] - 1)))
 
 
+def _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin):
+    """One pair's segments x0 → x1, y0 → y1 proven clear at ``samples`` points and between them."""
+    P, Q = segment_points(M, x0, x1, samples), segment_points(M, y0, y1, samples)
+    gap = jax.vmap(lambda a, b: pair_gap(M, col, a, b))(P, Q)
+    return _pieces_proven(gap, pair_rate(M, col, x0, x1, y0, y1), margin)
+
+
+def _pair_pieces_proven(M, col, x0, x1, y0, y1, samples, margin):
+    """The same on each of the ``PIECES`` sub-arcs of the segments, each with its own rate:
+    the finer grid of ``_unless_settled``, for one pair."""
+    X, Y = segment_points(M, x0, x1, PIECES + 1), segment_points(M, y0, y1, PIECES + 1)
+    proven = jax.vmap(lambda a, b, c, d: _pair_segment_proven(M, col, a, b, c, d, samples, margin))
+    return jnp.all(proven(X[:-1], X[1:], Y[:-1], Y[1:]))
+
+
+def _compact(mask, size):
+    """The flat indices of ``mask``'s True entries, padded with −1 to ``size``."""
+    return jnp.nonzero(mask.reshape(-1), size=size, fill_value=-1)[0]
+
+
 def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_SAMPLES):
     """Traceable: every listed pair proven clear along every segment, as ``segments_clear``
-    proves (the bound, else ``samples`` points and the pieces between them). Pairs not listed
-    are clear when the lists' reach covers 2d plus both agents' segment lengths
-    (``neighbors.solver_reach``). Obstacles are ``obstacles_clear``'s."""
-    return _unless_settled(_listed_sampled, _listed_settled(prob, path, nb), samples, prob, path, nb)
+    proves (the bound, else ``samples`` points and the pieces between them, else the finer
+    grid). Pairs not listed are clear when the lists' reach covers 2d plus both agents'
+    segment lengths (``neighbors.solver_reach``). Obstacles are ``obstacles_clear``'s.
+
+    Only the pair segments the bound does not settle are sampled: they are gathered into a
+    buffer of ``_budget`` entries (and those the samples do not prove into one of an eighth
+    of it for the finer grid), so that a few close pairs among thousands cost a few hundred
+    sampled segments, not a resampling of every slot. Where a buffer would overflow, every
+    slot is sampled (``_listed_sampled`` under ``_unless_settled``), as before: the answer
+    is the same either way.
+    """
+    (prob, path, nb) = jax.lax.stop_gradient((prob, path, nb))  # a yes/no answer
+    M, col = prob.manifold, prob.collision
+    margin = bound_margin(path)
+    todo = nb.valid[:-1] & ~(listed_pair_bounds(prob, path, nb) > margin)  # (N, n, capacity)
+    size = _budget(todo.size, prob.n_agents)
+
+    def every():
+        return _unless_settled(_listed_sampled, jnp.asarray(False), samples, prob, path, nb)
+
+    def ends(flat):
+        k, i, s = jnp.unravel_index(jnp.maximum(flat, 0), todo.shape)
+        j = nb.nbr[k, i, s]
+        return path[i, k], path[i, k + 1], path[j, k], path[j, k + 1]
+
+    def few():
+        flat = _compact(todo, size)
+        ok = jax.vmap(lambda *e: _pair_segment_proven(M, col, *e, samples, margin))(*ends(flat)) | (flat < 0)
+        left = ~ok
+        n_left = jnp.sum(left)
+
+        def finer():
+            flat2 = flat[_compact(left, size // 8)]
+            ok2 = jax.vmap(lambda *e: _pair_pieces_proven(M, col, *e, samples, margin))(*ends(flat2))
+            return jnp.all(ok2 | (jnp.arange(size // 8) >= n_left))
+
+        return _by_count(n_left, size // 8, finer, every)
+
+    return jnp.all(jnp.isfinite(path)) & _by_count(jnp.sum(todo), size, few, every)
+
+
+def _by_count(count, limit, cheap, every):
+    """True where ``count`` is 0, else ``cheap()`` where count ≤ limit, else ``every()``
+    (only the chosen branch runs, outside ``vmap``)."""
+    branch = jnp.where(count == 0, 0, jnp.where(count <= limit, 1, 2))
+    return jax.lax.switch(branch, [lambda: jnp.asarray(True), cheap, every])
+
+
+def _budget(slots, n):
+    """Unsettled pair segments ``listed_segments_clear`` samples one by one (a power of two)."""
+    return int(min(max(64, 2 ** int(np.ceil(np.log2(max(1, 4 * n))))), max(64, slots)))
 
 
 # -- "sampled unless settled" -------------------------------------------------------------

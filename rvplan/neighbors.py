@@ -124,8 +124,13 @@ def _node_slots(M, col, X, reach, capacity):
     def rows(idx):
         j = jnp.arange(n)
         mask = within(X[jnp.minimum(idx, n - 1)]) & owns(idx[:, None], j[None, :]) & (idx[:, None] < n)
-        count = jnp.sum(mask, axis=1)
-        nbr = jax.vmap(lambda m, i: jnp.nonzero(m, size=capacity, fill_value=i)[0])(mask, jnp.minimum(idx, n - 1))
+        # the first ``capacity`` True columns of each row: where the running count steps to
+        # 1, 2, …: a binary search per slot (``jnp.nonzero(size=…)`` scatters every column,
+        # 2× slower for 1,024 agents)
+        running = jnp.cumsum(mask, axis=1, dtype=jnp.int32)
+        count = running[:, -1]
+        first = jax.vmap(lambda r: jnp.searchsorted(r, jnp.arange(1, capacity + 1, dtype=jnp.int32)))(running)
+        nbr = jnp.where(jnp.arange(capacity)[None] < count[:, None], first, jnp.minimum(idx, n - 1)[:, None])
         return nbr.astype(jnp.int32), count
 
     nbr, count = jax.lax.map(rows, _row_chunks(n))

@@ -149,8 +149,10 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
 
 
 def _capacity_for(count: int) -> int:
-    """Slots per agent for a largest partner count: a power of two with room to spare."""
-    return int(max(8, 2 ** np.ceil(np.log2(max(1.0, 1.25 * count)))))
+    """Slots per agent for a largest partner count: a quarter more, rounded up to a multiple
+    of 8 (a power of two wasted up to 2.5×: 64 slots for 26 partners; the pair work is
+    proportional to the slots, and a solve whose lists outgrow them resumes with more)."""
+    return int(max(8, 8 * np.ceil(1.25 * count / 8)))
 
 
 def _solve_cg(prob, it0, tol_arr, max_iter, max_step):

@@ -308,6 +308,8 @@ def test_closed_form_pair_distance_derivatives_match_autodiff(name):
         (g, H), (g_ref, H_ref) = closed(*args), generic(*args)
         scale = 1.0 + float(jnp.max(jnp.abs(H_ref)))
         assert g.shape == (2, M.dim) and H.shape == (2, M.dim, 2, M.dim)
+        log = M.log(x, y)
+        assert abs(float(M.sqdist(x, y) - M.inner(x, log, log))) <= 1e-14 * (1.0 + r * r)
         assert maxabs(g, g_ref) <= 1e-12 * scale and maxabs(H, H_ref) <= 1e-11 * scale, (name, r)
 
 

@@ -132,7 +132,8 @@ def test_list_certificate_and_segment_test_match_the_all_pairs_ones(gap):
     if gap == 0.0:
         assert c.verdict == "crossing" and c.pair_distance <= 1e-9
     else:
-        assert c.verdict == "proven clear" and gap - 1e-12 <= c.pair_distance <= float(jnp.min(dist))
+        # the same minimum by two code paths (lists and the all-pairs profile): to rounding
+        assert c.verdict == "proven clear" and gap - 1e-12 <= c.pair_distance <= float(jnp.min(dist)) * (1 + 1e-14)
     nb = nbm.build_complete(S2, prob.collision, path, nbm.solver_reach(prob, path))
     assert bool(listed_segments_clear(prob, path, nb, 16)) == bool(segments_clear(prob, path)) == (gap > 0.02)
     assert c.feasible == (gap > 0.02)
@@ -236,3 +237,23 @@ def test_newton_cg_pair_terms_are_the_hessian_of_the_listed_energy(which):
     assert float(jnp.max(jnp.abs(g_pairs))) > 1e-3 * float(jnp.max(jnp.abs(g_ref)))  # the pairs matter here
     assert float(jnp.max(jnp.abs(g - g_ref))) <= 1e-10 * float(jnp.max(jnp.abs(g_ref)))
     assert float(jnp.max(jnp.abs(Hv - Hv_ref))) <= 1e-10 * float(jnp.max(jnp.abs(Hv_ref)))
+
+
+@pytest.mark.parametrize("gap", [0.0, 0.0201, 0.021, 0.03, 0.05])
+def test_listed_segment_test_samples_only_the_unsettled_pairs(gap, monkeypatch):
+    """The trial test samples only the pair segments its bound leaves open (0.05: none; 0.03:
+    the 16 samples prove it; 0.021: the finer grid does; 0.0201 and 0.0: nothing can), and
+    answers as sampling every slot does, also when the buffer overflows."""
+    from rvplan.clearance import segments_clear
+    from rvplan.starts import geodesic_start
+
+    cl = importlib.import_module("rvplan.clearance")
+    prob = _crossing_problem(40, gap)
+    path = geodesic_start(prob).path
+    nb = nbm.build_complete(S2, prob.collision, path, nbm.solver_reach(prob, path))
+    every = jax.jit(lambda p, nb: cl._unless_settled(cl._listed_sampled, jnp.asarray(False), 16, prob, p, nb))
+    want = bool(every(path, nb))
+    assert want == bool(segments_clear(prob, path)) == (gap >= 0.021)
+    assert bool(jax.jit(lambda p, nb: listed_segments_clear(prob, p, nb))(path, nb)) == want
+    monkeypatch.setattr(cl, "_budget", lambda slots, n: 0)  # every buffer overflows: all slots sampled
+    assert bool(jax.jit(lambda p, nb: listed_segments_clear(prob, p, nb))(path, nb)) == want

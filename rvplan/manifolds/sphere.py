@@ -69,19 +69,31 @@ class Sphere(Manifold):
         # (stop_gradient spares autodiff from differentiating it everywhere else).
         return jnp.where(antipodal, jnp.pi * jax.lax.stop_gradient(self._default_direction(x)), v)
 
+    def sqdist(self, x, y):
+        # ‖log_x y‖² = (θ / sin θ)² sin²θ, without forming the tangent vector or the
+        # antipode's fallback direction (a collision term evaluates it for every listed pair)
+        s2, c, near, antipodal, r = self._angle_parts(x, y)
+        return jnp.where(antipodal, jnp.asarray(jnp.pi**2, s2.dtype), r * r * s2)
+
+    def _angle_parts(self, x, y):
+        """sin²θ (accurate for y near x), cos θ, the series and antipode masks, θ / sin θ."""
+        dxy = y - x
+        w = dxy - _dot(x, dxy) * x
+        s2 = _dot(w, w)
+        c = _dot(x, y)
+        near = (s2 < nx.series_threshold(s2.dtype)) & (c > 0)
+        antipodal = (s2 < nx.tiny_threshold(s2.dtype)) & (c <= 0)
+        safe = jnp.where(near | antipodal, jnp.ones_like(s2), s2)
+        r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) / jnp.sqrt(safe))
+        return s2, c, near, antipodal, r
+
     def sqdist_derivatives(self, x, bx, y, by):
         # θ² = φ(c), c = ⟨a, b⟩ of the retracted points a = x + bxᵀ z₀ − ½|z₀|² x + O(3), b alike:
         # ∇c = (bx y, by x), ∇²c = [[−c I, bx byᵀ], [by bxᵀ, −c I]], φ' = −2 θ/sin θ and
         # φ'' = 2 (1 − c θ/sin θ) / sin²θ, both smooth in sin²θ (series near θ = 0).
-        dxy = y - x
-        w = dxy - _dot(x, dxy) * x
-        s2 = _dot(w, w)  # sin²θ, accurate for y near x
-        c = _dot(x, y)
-        dtype = s2.dtype
-        near = (s2 < nx.series_threshold(dtype)) & (c > 0)
-        antipodal = (s2 < nx.tiny_threshold(dtype)) & (c <= 0)  # no derivative there: finite values
+        s2, c, near, antipodal, r = self._angle_parts(x, y)  # at the antipode: finite values
         safe = jnp.where(near | antipodal, jnp.ones_like(s2), s2)
-        r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) / jnp.sqrt(safe))
+        dtype = s2.dtype
         p1 = -2.0 * r
         p2 = jnp.where(near, nx.poly(s2, _PHI2), 2.0 * (1.0 - c * r) / safe)
         dcx, dcy = _dot(bx, y), _dot(by, x)

@@ -4,14 +4,21 @@ With n agents the banded Newton of ``newton.py`` factors (n·m)-sized blocks at 
 O(N (n m)³) work, hopeless for hundreds of agents. Here the Newton system is solved
 inexactly by conjugate gradients (Steihaug–Toint) inside a trust region:
 
-* Hessian-vector products come from autodiff: ``jax.linearize`` of the pulled-back gradient
-  once per iteration, then one linear pass per CG step. The collision term is summed over
-  neighbour lists (``rvplan.neighbors``; exact when the collision has a cutoff, since pairs
-  beyond it contribute nothing), so a product costs O(N n · capacity).
+* Hessian-vector products are exact. For everything but the collision term they come from
+  autodiff: ``jax.linearize`` of the pulled-back gradient once per iteration, then one
+  linear pass per CG step. The collision term is summed over neighbour lists
+  (``rvplan.neighbors``; exact when the collision has a cutoff, since pairs beyond it
+  contribute nothing) and written out pair by pair once per iteration (``pair_terms``: each
+  listed pair's gradient and 2m × 2m Hessian in its nodes' tangent coordinates, closed-form
+  distance derivatives on the built-in spaces), so that a CG step multiplies by it with a
+  gather and a scatter over the slots (``pair_product``): O(N n · capacity) either way, but
+  a linear pass through the pair potential's autodiff graph was ~10× the work (measured on
+  128 dense agents: 48 ms per product against 3.7 ms).
 * The preconditioner is block-diagonal over agents: each agent's own block-banded
   Gauss–Newton Hessian (its acceleration and velocity windows, the start and end terms as
   weighted squares; its obstacles and the diagonal blocks of its pair terms as G'' ∇s ∇sᵀ of
-  their barriers G(s); ``agent_bands``), factored by the banded Cholesky of ``linalg``
+  their barriers G(s), the latter from ``pair_terms``; ``agent_bands``), factored by the
+  banded Cholesky of ``linalg``
   (vmapped over agents, an m-sized band), shifted by a multiple of its mean diagonal where it
   is numerically singular. It removes the O(N⁴) conditioning of J_h, leaving CG to resolve
   the coupling between agents; the Hessian-vector products themselves are exact.
@@ -48,6 +55,8 @@ from .status import NON_FINITE, OVERFLOW, RUNNING
 #: consecutive rejected trials after which the solve reports "step failed"
 MAX_REJECTS = 40
 _SHIFTS = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+#: pair slots ``pair_terms`` differentiates in one vectorised batch (``_node_batch``)
+PAIR_SLOTS_AT_ONCE = 1 << 18
 
 
 def uses_lists(prob) -> bool:
@@ -127,8 +136,9 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, pair_diag=None):
     forward-mode Jacobian is a much smaller program than a second derivative. Obstacles and
     the agent's own blocks of its pair terms, barriers V = G(s) of a gap s, enter by their
     Gauss–Newton parts G''(s) ∇s ∇sᵀ (``barrier_gauss_newton``: first derivatives of the
-    gap only). Every block is positive semidefinite; ``factor_agents`` still shifts a band
-    that is numerically singular.
+    gap only; the pairs' come as ``pair_diag`` (N, n, m, m), nodes 1 … N, from
+    ``pair_terms``). Every block is positive semidefinite; ``factor_agents`` still shifts a
+    band that is numerically singular.
     """
     M, h = prob.manifold, prob.h
     n, N, m = prob.n_agents, prob.steps, M.dim
@@ -255,6 +265,12 @@ def _node_pairs(prob, X, P, nbr, valid, w, derivatives):
     return both(gi, gj), both(Hii, Hjj), both(Gii, Gjj), Hij
 
 
+def _node_batch(nb):
+    """Nodes whose pair slots are processed together: about 2¹⁸ slots at a time (whole
+    stacks of every slot at once run from memory, node by node pays a loop step per node)."""
+    return max(1, min(nb.nbr.shape[0], PAIR_SLOTS_AT_ONCE // (nb.nbr.shape[1] * nb.nbr.shape[2])))
+
+
 def pair_terms(prob, it: tg.Iterate, fr: tg.Frame, nb) -> PairTerms:
     """The collision term's gradient and Hessian from the lists ``nb``, pair by pair.
 
@@ -271,8 +287,10 @@ def pair_terms(prob, it: tg.Iterate, fr: tg.Frame, nb) -> PairTerms:
     def interior(x, bx, y, by):  # on the retraction: closed forms for the built-in spaces
         return prob.collision.gap_derivatives(M, x, bx, y, by)
 
-    inner = jax.vmap(lambda *a: _node_pairs(prob, *a, h, interior))(
-        nodes[1:N], fr.nodes[1:N], nb.nbr[1:N], nb.valid[1:N]
+    inner = jax.lax.map(
+        lambda a: _node_pairs(prob, *a, h, interior),
+        (nodes[1:N], fr.nodes[1:N], nb.nbr[1:N], nb.valid[1:N]),
+        batch_size=_node_batch(nb),
     )
     if prob.case in (3, 4):  # the end node, free on S (autodiff); in cases 1 and 2 it is no unknown
 
