@@ -218,15 +218,15 @@ def test_newton_cg_pair_terms_are_the_hessian_of_the_listed_energy(which):
     def parts(it, nb, v):
         fr = tg.frame(prob, it)
         used = tg.used_mask(prob, fr, it.path.dtype).reshape(K, n, m)
-        full = lambda Z: jax.grad(lambda z: ncg.energy(prob, tg.retract(prob, it, fr, z), nb))(Z) * used  # noqa: E731
+
+        def full(Z):
+            return jax.grad(lambda z: ncg.energy(prob, tg.retract(prob, it, fr, z), nb))(Z) * used
+
+        def rest(Z):
+            return jax.grad(lambda z: energy_of_path(prob, *tg.retract(prob, it, fr, z), collisions=False))(Z) * used
+
         g_ref, Hv_ref = jax.jvp(full, (jnp.zeros((K, n, m)),), (v * used,))
         pt = ncg.pair_terms(prob, it, fr, nb)
-        rest = lambda Z: (
-            jax.grad(  # noqa: E731
-                lambda z: energy_of_path(prob, *tg.retract(prob, it, fr, z), collisions=False)
-            )(Z)
-            * used
-        )
         g_rest, Hv_rest = jax.jvp(rest, (jnp.zeros((K, n, m)),), (v * used,))
         g = g_rest + jnp.concatenate([pt.grad, jnp.zeros((1, n, m))]) * used
         Hv = Hv_rest + ncg.pair_product(pt, v * used) * used
