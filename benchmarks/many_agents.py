@@ -3,9 +3,10 @@
 * ``--scenario flights`` (sparse, flatters rvplan): random regional flights over the globe
   drawn conflict-free (``flights_example``), from rvplan's feasible start;
 * ``--scenario rings`` (dense, does not): two counter-rotating rings around a polar cap
-  whose agents pass ~2·0.15/spacing agents of the other ring (``dense_rings_example``, the
-  collision cut-off 0.3 up to 128 agents and 0.15 above, as issue 20 sets it), from the
-  agents' latitude circles (``latitude_start``).
+  whose agents pass agents of the other ring (``dense_rings_example``: up to 128 agents 1.5
+  spacings of travel and the collision cut off at 0.3, above that 0.15 rad of travel and a
+  cut-off of 0.15, as issue 20 sets them), from the agents' latitude circles
+  (``latitude_start``).
 
 Every n runs in its own process (peak memory is that process's max RSS): a fresh first
 call (start, compile, solve, certificate: what a user waits for), then the solve again
@@ -40,7 +41,10 @@ def _problem(scenario, n, steps, seed):
 
     if scenario == "flights":
         return flights_example(n_agents=n, steps=steps, seed=seed), None
-    prob = dense_rings_example(n, steps=steps, cutoff=0.3 if n <= 128 else 0.15)
+    if n <= 128:  # 1.5 spacings, the collision cut off at 0.3 (issue 20's 8 … 128 agents)
+        prob = dense_rings_example(n, steps=steps, travel=1.5, cutoff=0.3)
+    else:  # the same 0.15 rad as 128 agents travel, cut off at 0.15 (issue 20's 1,024)
+        prob = dense_rings_example(n, steps=steps, travel=0.15 / (4 * np.pi / n), cutoff=0.15)
     return prob, latitude_start(prob)
 
 

@@ -303,24 +303,6 @@ def _listed_rates(M, motions, k, j):
     return _rates(M, mine, _take(motions, j, k))
 
 
-def _listed_sampled(prob, path, nb, samples):
-    """Every listed pair clear at the samples and proven clear between them."""
-    M, col = prob.manifold, prob.collision
-    margin = bound_margin(path)
-    motions = _motions(M, col, path)
-
-    def gap(a, b):
-        return pair_gap(M, col, a, b)
-
-    def segment(k):
-        P = jax.vmap(lambda a, b: segment_points(M, a, b, samples))(path[:, k], path[:, k + 1])  # (n, S, *ps)
-        j = nb.nbr[k]
-        g = jnp.where(nb.valid[k][..., None], over_points(M, gap, P[:, None], P[j]), jnp.inf)  # (n, capacity, S)
-        return _pieces_proven(g, _listed_rates(M, motions, k, j), margin)
-
-    return jnp.all(jax.lax.map(segment, jnp.arange(path.shape[1] - 1)))
-
-
 def _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin):
     """One pair's segments x0 → x1, y0 → y1 proven clear at ``samples`` points and between them."""
     P, Q = segment_points(M, x0, x1, samples), segment_points(M, y0, y1, samples)
@@ -336,63 +318,52 @@ def _pair_pieces_proven(M, col, x0, x1, y0, y1, samples, margin):
     return jnp.all(proven(X[:-1], X[1:], Y[:-1], Y[1:]))
 
 
-def _compact(mask, size):
-    """The flat indices of ``mask``'s True entries, padded with −1 to ``size``."""
-    return jnp.nonzero(mask.reshape(-1), size=size, fill_value=-1)[0]
-
-
 def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_SAMPLES):
     """Traceable: every listed pair proven clear along every segment, as ``segments_clear``
     proves (the bound, else ``samples`` points and the pieces between them, else the finer
     grid). Pairs not listed are clear when the lists' reach covers 2d plus both agents'
     segment lengths (``neighbors.solver_reach``). Obstacles are ``obstacles_clear``'s.
 
-    Only the pair segments the bound does not settle are sampled: they are gathered into a
-    buffer of ``_budget`` entries (and those the samples do not prove into one of an eighth
-    of it for the finer grid), so that a few close pairs among thousands cost a few hundred
-    sampled segments, not a resampling of every slot. Where a buffer would overflow, every
-    slot is sampled (``_listed_sampled`` under ``_unless_settled``), as before: the answer
-    is the same either way.
+    Only the pair segments the bound does not settle are sampled: they are taken in batches
+    of ``_budget`` entries (a loop that stops at the first batch not proven), and a batch goes
+    to the finer grid only where its 16 samples leave one open, so that a few close pairs
+    among thousands cost a few hundred sampled segments, not a resampling of every slot.
     """
     (prob, path, nb) = jax.lax.stop_gradient((prob, path, nb))  # a yes/no answer
     M, col = prob.manifold, prob.collision
     margin = bound_margin(path)
-    todo = nb.valid[:-1] & ~(listed_pair_bounds(prob, path, nb) > margin)  # (N, n, capacity)
+    todo = (nb.valid[:-1] & ~(listed_pair_bounds(prob, path, nb) > margin)).reshape(-1)  # (N · n · capacity,)
     size = _budget(todo.size, prob.n_agents)
+    rank = jnp.cumsum(todo, dtype=jnp.int32)  # the r-th open entry is where rank steps to r
+    total = rank[-1]
+    shape = nb.valid[:-1].shape
 
-    def every():
-        return _unless_settled(_listed_sampled, jnp.asarray(False), samples, prob, path, nb)
-
-    def ends(flat):
-        k, i, s = jnp.unravel_index(jnp.maximum(flat, 0), todo.shape)
+    def batch(b):
+        want = b * size + jnp.arange(1, size + 1, dtype=jnp.int32)
+        k, i, s = jnp.unravel_index(jnp.minimum(jnp.searchsorted(rank, want), todo.size - 1), shape)
         j = nb.nbr[k, i, s]
-        return path[i, k], path[i, k + 1], path[j, k], path[j, k + 1]
-
-    def few():
-        flat = _compact(todo, size)
-        ok = jax.vmap(lambda *e: _pair_segment_proven(M, col, *e, samples, margin))(*ends(flat)) | (flat < 0)
-        left = ~ok
-        n_left = jnp.sum(left)
+        ends = (path[i, k], path[i, k + 1], path[j, k], path[j, k + 1])
+        done = (want > total) | jax.vmap(lambda *e: _pair_segment_proven(M, col, *e, samples, margin))(*ends)
 
         def finer():
-            flat2 = flat[_compact(left, size // 8)]
-            ok2 = jax.vmap(lambda *e: _pair_pieces_proven(M, col, *e, samples, margin))(*ends(flat2))
-            return jnp.all(ok2 | (jnp.arange(size // 8) >= n_left))
+            return jnp.all(done | jax.vmap(lambda *e: _pair_pieces_proven(M, col, *e, samples, margin))(*ends))
 
-        return _by_count(n_left, size // 8, finer, every)
+        return jax.lax.cond(jnp.all(done), lambda: jnp.asarray(True), finer)
 
-    return jnp.all(jnp.isfinite(path)) & _by_count(jnp.sum(todo), size, few, every)
+    def more(c):
+        b, clear = c
+        return clear & (b * size < total)
 
+    def body(c):
+        b, _ = c
+        return b + 1, batch(b)
 
-def _by_count(count, limit, cheap, every):
-    """True where ``count`` is 0, else ``cheap()`` where count ≤ limit, else ``every()``
-    (only the chosen branch runs, outside ``vmap``)."""
-    branch = jnp.where(count == 0, 0, jnp.where(count <= limit, 1, 2))
-    return jax.lax.switch(branch, [lambda: jnp.asarray(True), cheap, every])
+    _, clear = jax.lax.while_loop(more, body, (jnp.asarray(0, jnp.int32), jnp.asarray(True)))
+    return jnp.all(jnp.isfinite(path)) & clear
 
 
 def _budget(slots, n):
-    """Unsettled pair segments ``listed_segments_clear`` samples one by one (a power of two)."""
+    """Open pair segments ``listed_segments_clear`` samples in one batch (a power of two)."""
     return int(min(max(64, 2 ** int(np.ceil(np.log2(max(1, 4 * n))))), max(64, slots)))
 
 
@@ -417,11 +388,9 @@ def _unless_settled(sampled, settled, samples, prob, path, *rest):
     # a yes/no answer: no derivative flows through it
     (prob, path, rest), settled = jax.lax.stop_gradient(((prob, path, rest), settled))
     M = prob.manifold
-    reindex = _REINDEX.get(sampled, lambda rest, segment: rest)
 
     def round_ok(r):
-        chunk, segment = _chunk(M, path, r)
-        return sampled(prob, chunk, *reindex(rest, segment), samples)
+        return sampled(prob, _chunk(M, path, r), *rest, samples)
 
     def more(c):
         r, done, _, _ = c
@@ -441,24 +410,14 @@ def _unless_settled(sampled, settled, samples, prob, path, *rest):
 
 def _chunk(M, path, r):
     """Round r's path: the path itself (r = 0), else chunk r − 1 of the path refined into
-    PIECES pieces per segment (N + 1 refined nodes); and, per segment of it, the segment of
-    ``path`` it lies on (N + 1 entries, indexing per-node data such as neighbour lists)."""
+    PIECES pieces per segment (N + 1 refined nodes)."""
     N = path.shape[1] - 1
     f = jnp.maximum(r - 1, 0) * N + jnp.arange(N + 1)  # refined node indices 0 … PIECES · N
     seg = jnp.minimum(f // PIECES, N - 1)
     t = (f - seg * PIECES).astype(path.dtype) / PIECES
     along = jax.vmap(jax.vmap(lambda x, y, s: M.exp(x, s * M.log(x, y))), in_axes=(0, 0, None))
     refined = along(path[:, seg], path[:, seg + 1], t)
-    return jnp.where(r == 0, path, refined), jnp.where(r == 0, jnp.arange(N + 1), seg)
-
-
-def _listed_reindex(rest, segment):
-    (nb,) = rest
-    return (nbm.Neighbors(nb.nbr[segment], nb.valid[segment], nb.count[segment]),)
-
-
-#: how a sampled test's extra operands follow a chunk's segments back to the path's
-_REINDEX = {_listed_sampled: _listed_reindex}
+    return jnp.where(r == 0, path, refined)
 
 
 # -- the certificate ----------------------------------------------------------------------

@@ -174,20 +174,21 @@ def ring_example(n_agents=8, steps=64, horizon=4.0, tau=0.1, sigma=0.01, sweep=n
 
 
 def dense_rings_example(
-    n_agents=128, steps=64, travel=0.15, cutoff=0.3, gap=0.05, sigma=0.05, tau=1e-3, kappa=0.1, cap_radius=np.pi / 5
+    n_agents=128, steps=64, travel=1.5, cutoff=0.3, gap=0.05, sigma=0.05, tau=1e-3, kappa=0.1, cap_radius=np.pi / 5
 ):  # fmt: skip
     """Two counter-rotating rings of agents around a polar cap that really interact (dense).
 
     ``n_agents // 2`` agents per ring, on colatitudes π/3 − ``gap`` and π/3 + ``gap``, evenly
     spaced in longitude (the second ring offset by half a spacing); every agent flies
-    ``travel`` rad of longitude (east on the first ring, west on the second) from rest to
-    rest in time 1 (case 2), so that it passes about 2 · travel / spacing agents of the
-    other ring and keeps its own ring's neighbours at one spacing. The great circles between
-    start and end bend towards the pole, where the cap of geodesic radius ``cap_radius``
-    (the paper's τ/(θ − r)²) pushes them back; pairs repel by σ/d², cut off C² at ``cutoff``.
-    Issue 20's scenario: with 128 agents and cutoff 0.3 each agent has about 12 partners
-    within reach at every node; with 1,024 and cutoff 0.15, about 48. Start the solver from
-    ``latitude_start``.
+    ``travel`` spacings of longitude (east on the first ring, west on the second) from rest
+    to rest in time 1 (case 2), so that it passes about 2 · travel agents of the other ring
+    and keeps its own ring's neighbours at one spacing. The great circles between start and
+    end bend towards the pole, where the cap of geodesic radius ``cap_radius`` (the paper's
+    τ/(θ − r)²) pushes them back; pairs repel by σ/d², cut off C² at ``cutoff``. Issue 20's
+    scenarios: 8 … 128 agents travelling 1.5 spacings with cutoff 0.3 (128 agents: about 12
+    partners within reach at every node, 0.15 rad of travel), and 1,024 travelling those
+    0.15 rad (``travel=0.15 / (2π / 512)``, 12 spacings) with cutoff 0.15 (about 48
+    partners). Start the solver from ``latitude_start``.
     """
     if int(n_agents) != n_agents or n_agents < 2 or n_agents % 2:
         raise ValueError(f"n_agents: must be an even integer >= 2, got {n_agents!r}")
@@ -199,7 +200,7 @@ def dense_rings_example(
             lon = spacing * (i + 0.5 * ring)
             agents.append(
                 Agent(start=sphere_point(colat, lon), start_velocity=np.zeros(3),
-                      end=sphere_point(colat, lon + direction * travel), end_velocity=np.zeros(3))
+                      end=sphere_point(colat, lon + direction * travel * spacing), end_velocity=np.zeros(3))
             )  # fmt: skip
     return Problem(
         Sphere(2),

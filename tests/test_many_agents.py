@@ -239,21 +239,38 @@ def test_newton_cg_pair_terms_are_the_hessian_of_the_listed_energy(which):
     assert float(jnp.max(jnp.abs(Hv - Hv_ref))) <= 1e-10 * float(jnp.max(jnp.abs(Hv_ref)))
 
 
-@pytest.mark.parametrize("gap", [0.0, 0.0201, 0.021, 0.03, 0.05])
-def test_listed_segment_test_samples_only_the_unsettled_pairs(gap, monkeypatch):
-    """The trial test samples only the pair segments its bound leaves open (0.05: none; 0.03:
-    the 16 samples prove it; 0.021: the finer grid does; 0.0201 and 0.0: nothing can), and
-    answers as sampling every slot does, also when the buffer overflows."""
+def _two_crossings(gaps):
+    """40 agents; agents 0, 1 and agents 2, 3 swap colatitudes on meridians ``gaps[0]`` and
+    ``gaps[1]`` apart, half the globe from each other (two pairs that pass close)."""
+    agents = []
+    for i in range(40):
+        if i < 4:
+            base, g = (0.0, gaps[0]) if i < 2 else (np.pi, gaps[1])
+            up = i % 2
+            a = sphere_point(np.pi / 2 - 0.2 + 0.4 * up, base + g * up)
+            b = sphere_point(np.pi / 2 + 0.2 - 0.4 * up, base + g * up)
+        else:
+            a, b = sphere_point(1.0, 0.5 * i), sphere_point(1.1, 0.5 * i)
+        agents.append(rv.Agent(start=a, start_velocity=jnp.zeros(3), end=b, end_velocity=jnp.zeros(3)))
+    return rv.Problem(S2, agents, horizon=1.0, steps=9, collision=rv.Collision(sigma=1e-3, radius=0.01, cutoff=0.2))
+
+
+@pytest.mark.parametrize("gaps", [(0.05, 0.3), (0.03, 0.021), (0.021, 0.0201), (0.03, 0.0), (0.0, 0.0)])
+def test_listed_segment_test_samples_only_the_unsettled_pairs(gaps, monkeypatch):
+    """The trial test samples only the pair segments its bound leaves open (a gap of 0.05 and
+    more: none; 0.03: the 16 samples prove it; 0.021: the finer grid does; 0.0201 and 0: nothing
+    can), and answers as the all-pairs test does, also one open pair segment per batch."""
     from rvplan.clearance import segments_clear
     from rvplan.starts import geodesic_start
 
     cl = importlib.import_module("rvplan.clearance")
-    prob = _crossing_problem(40, gap)
+    prob = _two_crossings(gaps)
     path = geodesic_start(prob).path
+    want = bool(segments_clear(prob, path))  # every pair, independently of the lists
+    assert want == (min(gaps) >= 0.021)
     nb = nbm.build_complete(S2, prob.collision, path, nbm.solver_reach(prob, path))
-    every = jax.jit(lambda p, nb: cl._unless_settled(cl._listed_sampled, jnp.asarray(False), 16, prob, p, nb))
-    want = bool(every(path, nb))
-    assert want == bool(segments_clear(prob, path)) == (gap >= 0.021)
+    open_ = nb.valid[:-1] & ~(cl.listed_pair_bounds(prob, path, nb) > cl.bound_margin(path))
+    assert int(jnp.sum(open_)) == sum(g < 0.05 for g in gaps)
     assert bool(jax.jit(lambda p, nb: listed_segments_clear(prob, p, nb))(path, nb)) == want
-    monkeypatch.setattr(cl, "_budget", lambda slots, n: 0)  # every buffer overflows: all slots sampled
+    monkeypatch.setattr(cl, "_budget", lambda slots, n: 1)  # one open pair segment per batch
     assert bool(jax.jit(lambda p, nb: listed_segments_clear(prob, p, nb))(path, nb)) == want
