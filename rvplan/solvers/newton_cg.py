@@ -12,8 +12,8 @@ inexactly by conjugate gradients (Steihaug–Toint) inside a trust region:
   listed pair's gradient and 2m × 2m Hessian in its nodes' tangent coordinates, closed-form
   distance derivatives on the built-in spaces), so that a CG step multiplies by it with a
   gather and a scatter over the slots (``pair_product``): O(N n · capacity) either way, but
-  a linear pass through the pair potential's autodiff graph was ~10× the work (measured on
-  128 dense agents: 48 ms per product against 3.7 ms).
+  a linear pass through the pair potential's autodiff graph was 7× the work (measured on
+  128 dense agents with 32 slots: 44 ms per product against 6.3 ms).
 * The preconditioner is block-diagonal over agents: each agent's own block-banded
   Gauss–Newton Hessian (its acceleration and velocity windows, the start and end terms as
   weighted squares; its obstacles and the diagonal blocks of its pair terms as G'' ∇s ∇sᵀ of
