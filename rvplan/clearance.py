@@ -163,14 +163,14 @@ def motion_rate(M, mi, mj):
     (θ: segment lengths, u: unit velocities) and ‖r''‖ ≤ θ_i² + θ_j², so ‖r'‖ is at most
     (‖r'(0)‖ + ‖r'(1)‖ + θ_i² + θ_j²) / 2 along the segments. Elsewhere δ_i + δ_j (triangle
     inequality). Agents flying side by side thus get a bound of their relative speed, not
-    of their speeds.
+    of their speeds. Motions with leading axes (stacks of segments) broadcast.
     """
     if isinstance(M, Sphere):
         (vi, wi), (vj, wj) = mi, mj
-        start, end = safe_norm(jnp.sum((vi - vj) ** 2)), safe_norm(jnp.sum((wi - wj) ** 2))
-        return 0.5 * (start + end + jnp.sum(vi * vi) + jnp.sum(vj * vj))
+        start, end = safe_norm(jnp.sum((vi - vj) ** 2, -1)), safe_norm(jnp.sum((wi - wj) ** 2, -1))
+        return 0.5 * (start + end + jnp.sum(vi * vi, -1) + jnp.sum(vj * vj, -1))
     if isinstance(M, SE2 | Euclidean):
-        return safe_norm(jnp.sum((mi - mj) ** 2))
+        return safe_norm(jnp.sum((mi - mj) ** 2, -1))
     return mi + mj
 
 
@@ -195,15 +195,6 @@ def over_points(M, f, *xs):
     return f(*xs)
 
 
-def _rates(M, mi, mj):
-    """``motion_rate`` over the leading axes (the same for both) of two stacks of motions."""
-    trailing = 0 if not isinstance(M, Sphere | SE2 | Euclidean) else 1
-    f = lambda a, b: motion_rate(M, a, b)  # noqa: E731
-    for _ in range(jax.tree.leaves(mi)[0].ndim - trailing):
-        f = jax.vmap(f)
-    return f(mi, mj)
-
-
 def _take(tree, *index):
     return jax.tree.map(lambda a: a[index], tree)
 
@@ -216,7 +207,7 @@ def all_pair_bounds(prob, path):
     motions = _motions(M, col, path)
     gap = lambda a, b: pair_gap(M, col, a, b)  # noqa: E731
     d0, d1 = over_points(M, gap, path[i, :-1], path[j, :-1]), over_points(M, gap, path[i, 1:], path[j, 1:])
-    return pair_segment_bound(d0, d1, _rates(M, _take(motions, i), _take(motions, j)), 0.0)
+    return pair_segment_bound(d0, d1, motion_rate(M, _take(motions, i), _take(motions, j)), 0.0)
 
 
 def segments_settled(prob, path):
@@ -244,7 +235,7 @@ def _all_sampled(prob, path, samples):
         pts = dense_points(M, path, samples)
         gap = over_points(M, lambda a, b: pair_gap(M, col, a, b), pts[i], pts[j])  # (pairs, N, S)
         motions = _motions(M, col, path)
-        ok = ok & _pieces_proven(gap, _rates(M, _take(motions, i), _take(motions, j)), bound_margin(path))
+        ok = ok & _pieces_proven(gap, motion_rate(M, _take(motions, i), _take(motions, j)), bound_margin(path))
     return ok
 
 
@@ -291,16 +282,11 @@ def listed_pair_bounds(prob, path, nb: nbm.Neighbors):
         j = nb.nbr[k]
         d0 = over_points(M, gap, path[:, k, None], path[j, k])
         d1 = over_points(M, gap, path[:, k + 1, None], path[j, k + 1])
-        lb = pair_segment_bound(d0, d1, _listed_rates(M, motions, k, j), 0.0)
+        rate = motion_rate(M, _take(motions, slice(None), k, None), _take(motions, j, k))  # (n, capacity)
+        lb = pair_segment_bound(d0, d1, rate, 0.0)
         return jnp.where(nb.valid[k], lb, jnp.inf)
 
     return jax.lax.map(bound, jnp.arange(path.shape[1] - 1))
-
-
-def _listed_rates(M, motions, k, j):
-    """``motion_rate`` of every agent's segment k with its listed partners' j (n, capacity)."""
-    mine = jax.tree.map(lambda a: jnp.broadcast_to(a[:, k, None], j.shape + a.shape[2:]), motions)
-    return _rates(M, mine, _take(motions, j, k))
 
 
 def _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin):
