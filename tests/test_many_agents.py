@@ -102,14 +102,16 @@ def test_list_energy_equals_the_all_pairs_energy_with_a_cutoff():
     assert float(jnp.max(jnp.abs(g_d - g_l))) <= 1e-10 * float(jnp.max(jnp.abs(g_d)))
 
 
-def _crossing_problem(n, gap):
-    """n agents; agents 0 and 1 swap colatitudes on meridians ``gap`` apart (gap 0: through each other)."""
+def _crossing_problem(n, *gaps):
+    """n agents; agents 0 and 1 swap colatitudes on meridians ``gaps[0]`` apart (0: through each
+    other), and with a second gap agents 2 and 3 likewise half the globe away."""
     agents = []
     for i in range(n):
         lon = 0.5 * i
-        if i < 2:  # agent 1 flies the mirror route at longitude ``gap``
-            a = sphere_point(np.pi / 2 - 0.2 + 0.4 * i, gap * i)
-            b = sphere_point(np.pi / 2 + 0.2 - 0.4 * i, gap * i)
+        if i < 2 * len(gaps):  # agent 2p + 1 flies the mirror route of agent 2p, ``gaps[p]`` apart
+            base, g, up = np.pi * (i // 2), gaps[i // 2], i % 2
+            a = sphere_point(np.pi / 2 - 0.2 + 0.4 * up, base + g * up)
+            b = sphere_point(np.pi / 2 + 0.2 - 0.4 * up, base + g * up)
         else:
             a, b = sphere_point(1.0, lon), sphere_point(1.1, lon)
         agents.append(rv.Agent(start=a, start_velocity=jnp.zeros(3), end=b, end_velocity=jnp.zeros(3)))
@@ -239,22 +241,6 @@ def test_newton_cg_pair_terms_are_the_hessian_of_the_listed_energy(which):
     assert float(jnp.max(jnp.abs(Hv - Hv_ref))) <= 1e-10 * float(jnp.max(jnp.abs(Hv_ref)))
 
 
-def _two_crossings(gaps):
-    """40 agents; agents 0, 1 and agents 2, 3 swap colatitudes on meridians ``gaps[0]`` and
-    ``gaps[1]`` apart, half the globe from each other (two pairs that pass close)."""
-    agents = []
-    for i in range(40):
-        if i < 4:
-            base, g = (0.0, gaps[0]) if i < 2 else (np.pi, gaps[1])
-            up = i % 2
-            a = sphere_point(np.pi / 2 - 0.2 + 0.4 * up, base + g * up)
-            b = sphere_point(np.pi / 2 + 0.2 - 0.4 * up, base + g * up)
-        else:
-            a, b = sphere_point(1.0, 0.5 * i), sphere_point(1.1, 0.5 * i)
-        agents.append(rv.Agent(start=a, start_velocity=jnp.zeros(3), end=b, end_velocity=jnp.zeros(3)))
-    return rv.Problem(S2, agents, horizon=1.0, steps=9, collision=rv.Collision(sigma=1e-3, radius=0.01, cutoff=0.2))
-
-
 @pytest.mark.parametrize("gaps", [(0.05, 0.3), (0.03, 0.021), (0.021, 0.0201), (0.03, 0.0), (0.0, 0.0)])
 def test_listed_segment_test_samples_only_the_unsettled_pairs(gaps, monkeypatch):
     """The trial test samples only the pair segments its bound leaves open (a gap of 0.05 and
@@ -264,7 +250,7 @@ def test_listed_segment_test_samples_only_the_unsettled_pairs(gaps, monkeypatch)
     from rvplan.starts import geodesic_start
 
     cl = importlib.import_module("rvplan.clearance")
-    prob = _two_crossings(gaps)
+    prob = _crossing_problem(40, *gaps)
     path = geodesic_start(prob).path
     want = bool(segments_clear(prob, path))  # every pair, independently of the lists
     assert want == (min(gaps) >= 0.021)
