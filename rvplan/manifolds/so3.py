@@ -41,24 +41,29 @@ def rotation_exp(w):
 def rotation_to_quaternion(r):
     """Unit quaternion (w, x, y, z), w ≥ 0, of a rotation matrix (Shepperd's method).
 
-    Each of the four candidate formulas divides by the square root of one of
-    ``1 + tr r``, ``1 + 2 r_ii − tr r``; the largest is selected, and the others are fed a
-    harmless 1 under the square root so that no branch produces NaN gradients.
+    The symmetric matrix Q = 4 q qᵀ is linear in r; its row of the largest diagonal entry
+    (``1 + tr r`` or ``1 + 2 r_ii − tr r``), divided by twice that entry's square root, is
+    q. The row is picked by a one-hot weight (constant under differentiation), so only one
+    candidate is ever differentiated (four candidates and a select made the SO(3) Newton
+    program 3× the sphere's), and a non-positive entry is replaced by a harmless 1 under
+    the square root so that no NaN gradient appears.
     """
     tr = jnp.trace(r)
     d = jnp.diagonal(r)
-    cand = jnp.stack([1.0 + tr, 1.0 + 2.0 * d[0] - tr, 1.0 + 2.0 * d[1] - tr, 1.0 + 2.0 * d[2] - tr])
-    best = jnp.argmax(cand)
-    sel = jnp.arange(4) == best
-    root = jnp.sqrt(jnp.where(sel & (cand > 0), cand, jnp.ones_like(cand)))  # 2|q_best|
     a, b, c = r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]
     e, f, g = r[0, 1] + r[1, 0], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1]
-    # 4 q_i q_j for each candidate, divided by 4 q_best = 2 root.
-    q0 = jnp.stack([root[0] ** 2, a, b, c]) / (2.0 * root[0])
-    q1 = jnp.stack([a, root[1] ** 2, e, f]) / (2.0 * root[1])
-    q2 = jnp.stack([b, e, root[2] ** 2, g]) / (2.0 * root[2])
-    q3 = jnp.stack([c, f, g, root[3] ** 2]) / (2.0 * root[3])
-    q = jnp.select([sel[0], sel[1], sel[2]], [q0, q1, q2], q3)
+    diag = jnp.stack([1.0 + tr, 1.0 + 2.0 * d[0] - tr, 1.0 + 2.0 * d[1] - tr, 1.0 + 2.0 * d[2] - tr])
+    Q = jnp.stack(
+        [
+            jnp.stack([diag[0], a, b, c]),
+            jnp.stack([a, diag[1], e, f]),
+            jnp.stack([b, e, diag[2], g]),
+            jnp.stack([c, f, g, diag[3]]),
+        ]
+    )
+    sel = (jnp.arange(4) == jnp.argmax(diag)).astype(r.dtype)
+    row, top = sel @ Q, sel @ diag
+    q = row / (2.0 * jnp.sqrt(jnp.where(top > 0, top, jnp.ones_like(top))))
     q = q / jnp.sqrt(jnp.dot(q, q))
     return jnp.where(q[0] < 0, -q, q)
 
