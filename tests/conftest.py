@@ -11,6 +11,12 @@ if "xla_force_host_platform_device_count" not in _flags:
 # ~20 % less compile time (90 -> 70 s for two implicit tests, cold cache), same results.
 if "xla_cpu_use_fusion_emitters" not in _flags:
     _flags += " --xla_cpu_use_fusion_emitters=false"
+# The suite's time is XLA:CPU compile time, not run time (solves of milliseconds): LLVM's
+# optimisation level 0 compiles the same programs (XLA never enables fast-math; the
+# arithmetic is the same, the kernels slower) in ~30 % less time (the SO(3) Newton
+# program: 8.6 -> 6 s). Users' programs compile at XLA's default.
+if "xla_backend_optimization_level" not in _flags:
+    _flags += " --xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = _flags.strip()
 
 import jax  # noqa: E402
