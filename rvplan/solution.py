@@ -84,7 +84,9 @@ class Solution(_PerProblem):
       grad_norm: max_k ‖Riemannian gradient at node k‖ / h.
       status: why the solver stopped (``solvers.status.LABELS``; "traced" in a traced solve).
       end_velocity: (n_agents, *point_shape): v_N (free in cases 1 and 3).
-      history: per-iteration (energy, grad_norm, step length) rows (NaN after the end).
+      history: per-iteration (energy, grad_norm, step length) rows (NaN after the end);
+        Newton–CG adds CG steps, the trust radius, the ratio ρ of actual to predicted decrease
+        (−∞: an infeasible trial) and 1 where CG stopped on the boundary.
       compile_time, solve_time: seconds: building the solver program (tracing and compiling it,
         or loading it from the disk cache; 0 once a process holds it) and running it.
       problem: the Problem solved.

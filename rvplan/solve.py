@@ -140,7 +140,8 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
     fields = result_fields(out) | {
         "iterations": k,
         "grad_norm": float(out.gnorm),
-        "history": np.asarray(out.history)[: k + 1, :3],
+        # Newton–CG keeps its trust-region columns (newton_cg.HISTORY_COLUMNS)
+        "history": np.asarray(out.history)[: k + 1, : (None if solver == "newton-cg" else 3)],
     }
     return Solution(
         **fields, times=prob.times, converged=converged, status=label, compile_time=compile_time,
@@ -165,7 +166,7 @@ def _solve_cg(prob, it0, tol_arr, max_iter, max_step):
     resume = newton_cg.Resume(
         delta=jax.device_put(np.asarray(-1.0, dtype)),
         iteration=jax.device_put(np.asarray(0, jax.dtypes.canonicalize_dtype(np.int64))),
-        history=jax.device_put(np.full((int(max_iter) + 1, 4), np.nan, dtype)),
+        history=jax.device_put(np.full((int(max_iter) + 1, newton_cg.HISTORY_COLUMNS), np.nan, dtype)),
     )
     it = it0
     compile_time = solve_time = 0.0

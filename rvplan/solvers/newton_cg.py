@@ -55,6 +55,10 @@ from .status import NON_FINITE, OVERFLOW, RUNNING
 #: consecutive rejected trials after which the solve reports "step failed"
 MAX_REJECTS = 40
 _SHIFTS = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+#: a Newton–CG history row: the energy after the trial, the gradient measure before it, the
+#: accepted step's length (0: rejected), CG steps, the radius it ran in, the ratio ρ of actual
+#: to predicted decrease (−∞: the trial was infeasible) and whether CG stopped on the boundary
+HISTORY_COLUMNS = 7
 #: pair slots ``pair_terms`` differentiates in one vectorised batch (``_node_batch``)
 PAIR_SLOTS_AT_ONCE = 1 << 18
 
@@ -434,7 +438,7 @@ class State(NamedTuple):
     delta: jax.Array  # trust-region radius (preconditioner norm); ≤ 0: set at the first iteration
     iteration: jax.Array
     status: jax.Array
-    history: jax.Array  # (max_iter + 1, 4): energy, gradient measure, step length, CG steps
+    history: jax.Array  # (max_iter + 1, HISTORY_COLUMNS): see ``HISTORY_COLUMNS``
     blocked: jax.Array
     rejects: jax.Array
     cg_total: jax.Array
@@ -543,7 +547,7 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     status = driver.next_status(stop, gn, failing, blocked, overflow=over)
     # an overflowing trial is not an iteration: it is redone with more capacity
     step_len = jnp.where(accept, jnp.sqrt(_dot(p, p)), 0.0)
-    row = jnp.stack([J, jnp.nan, step_len, k_cg.astype(dtype)])
+    row = jnp.stack([J, jnp.nan, step_len, k_cg.astype(dtype), delta, jnp.where(usable, rho, -jnp.inf), boundary.astype(dtype)])
     k, history = driver.advance(s.iteration, history, stop.any | (status == OVERFLOW), row)
     return State(
         it=driver.select(accept, trial, it),
