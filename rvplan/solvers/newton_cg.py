@@ -547,7 +547,9 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     status = driver.next_status(stop, gn, failing, blocked, overflow=over)
     # an overflowing trial is not an iteration: it is redone with more capacity
     step_len = jnp.where(accept, jnp.sqrt(_dot(p, p)), 0.0)
-    row = jnp.stack([J, jnp.nan, step_len, k_cg.astype(dtype), delta, jnp.where(usable, rho, -jnp.inf), boundary.astype(dtype)])
+    row = jnp.stack(
+        [J, jnp.nan, step_len, k_cg.astype(dtype), delta, jnp.where(usable, rho, -jnp.inf), boundary.astype(dtype)]
+    )
     k, history = driver.advance(s.iteration, history, stop.any | (status == OVERFLOW), row)
     return State(
         it=driver.select(accept, trial, it),
