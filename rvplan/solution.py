@@ -86,7 +86,8 @@ class Solution(_PerProblem):
       end_velocity: (n_agents, *point_shape): v_N (free in cases 1 and 3).
       history: per-iteration (energy, grad_norm, step length) rows (NaN after the end);
         Newton–CG adds CG steps, the trust radius, the ratio ρ of actual to predicted decrease
-        (−∞: an infeasible trial) and 1 where CG stopped on the boundary.
+        (−∞: an infeasible trial), 1 where CG stopped on the boundary, and why a trial was
+        infeasible (1 at a node, 2 an obstacle between nodes, 3 a pair between nodes; 0 not).
       compile_time, solve_time: seconds: building the solver program (tracing and compiling it,
         or loading it from the disk cache; 0 once a process holds it) and running it.
       problem: the Problem solved.

@@ -154,6 +154,16 @@ def test_newton_cg_reaches_the_banded_newton_solution():
     assert float(jnp.max(jnp.abs(a.path - b.path))) < 1e-6
     assert b.cg_iterations >= b.iterations - 1 and b.capacity >= 1
     assert min(reference.dense_clearance(prob, b.path)) > 0  # numpy, 257 points per segment
+    # the trust-region history: an accepted step was feasible with ρ above the threshold (or a
+    # negligible one at the floor); an infeasible trial has ρ = −∞ and was not taken
+    rows = b.history[1:]
+    assert rows.shape == (b.iterations, 8)
+    J, step, cg, radius, rho, why = rows[:, 0], rows[:, 2], rows[:, 3], rows[:, 4], rows[:, 5], rows[:, 7]
+    taken = step > 0
+    assert taken.sum() >= 1 and np.all(why[taken] == 0) and np.all(radius > 0) and np.all(cg >= 1)
+    assert np.all((rho[taken] > 1e-4) | (np.abs(np.diff(np.r_[b.history[0, 0], J])[taken]) < 1e-9 * abs(J[-1])))
+    assert np.all(np.isneginf(rho[why > 0])) and not np.any(taken[why > 0])
+    assert np.all(np.diff(J) <= 1e-9 * abs(J[-1]))  # the energy never rises
 
 
 def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):

@@ -57,8 +57,10 @@ MAX_REJECTS = 40
 _SHIFTS = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 #: a Newton–CG history row: the energy after the trial, the gradient measure before it, the
 #: accepted step's length (0: rejected), CG steps, the radius it ran in, the ratio ρ of actual
-#: to predicted decrease (−∞: the trial was infeasible) and whether CG stopped on the boundary
-HISTORY_COLUMNS = 7
+#: to predicted decrease (−∞: the trial was infeasible), whether CG stopped on the boundary
+#: and why an infeasible trial was (``trial_energy``: 1 a node, 2 an obstacle between nodes,
+#: 3 a pair between nodes; 0 feasible)
+HISTORY_COLUMNS = 8
 #: pair slots ``pair_terms`` differentiates in one vectorised batch (``_node_batch``)
 PAIR_SLOTS_AT_ONCE = 1 << 18
 
@@ -79,12 +81,14 @@ def energy(prob, it: tg.Iterate, nb):
 
 
 def trial_energy(prob, it: tg.Iterate, nb):
-    """J_h, +∞ unless clear of obstacles and of the listed pairs along every segment."""
-    clear = obstacles_clear(prob, it.path)
-    if nb is not None:
-        clear = clear & listed_segments_clear(prob, it.path, nb)
+    """(J_h, +∞ unless clear of obstacles and of the listed pairs along every segment;
+    why not: 0 clear, 1 infeasible at a node, 2 an obstacle between nodes, 3 a pair between
+    nodes)."""
+    obstacles = obstacles_clear(prob, it.path)
+    pairs = jnp.asarray(True) if nb is None else listed_segments_clear(prob, it.path, nb)
     J = energy(prob, it, nb)
-    return jnp.where(clear, J, jnp.inf), jnp.isfinite(J) & ~clear
+    why = jnp.where(~jnp.isfinite(J), 1, jnp.where(~obstacles, 2, jnp.where(~pairs, 3, 0)))
+    return jnp.where(obstacles & pairs, J, jnp.inf), why
 
 
 # -- the per-agent preconditioner ---------------------------------------------------------
@@ -528,7 +532,8 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     trial = tg.retract(prob, it, fr, p)
     nb_t = neighbour_lists(prob, trial.path, capacity)
     over = jnp.asarray(False) if nb_t is None else nb_t.overflow()
-    J_t, between = trial_energy(prob, trial, nb_t)
+    J_t, why = trial_energy(prob, trial, nb_t)
+    between = why >= 2
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
     usable = jnp.isfinite(J_t) & ~over
     accept = stop.go & usable & ((rho > 1e-4) | negligible)
@@ -548,7 +553,16 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     # an overflowing trial is not an iteration: it is redone with more capacity
     step_len = jnp.where(accept, jnp.sqrt(_dot(p, p)), 0.0)
     row = jnp.stack(
-        [J, jnp.nan, step_len, k_cg.astype(dtype), delta, jnp.where(usable, rho, -jnp.inf), boundary.astype(dtype)]
+        [
+            J,
+            jnp.nan,
+            step_len,
+            k_cg.astype(dtype),
+            delta,
+            jnp.where(usable, rho, -jnp.inf),
+            boundary.astype(dtype),
+            why.astype(dtype),
+        ]
     )
     k, history = driver.advance(s.iteration, history, stop.any | (status == OVERFLOW), row)
     return State(
