@@ -124,7 +124,7 @@ def test_reverse_and_forward_mode_agree_with_finite_differences_of_re_solves(bui
     """Every parameter kind: weights (τ, σ, κ), the horizon, obstacle position and radius,
     the collision radius, start data, end velocity, end-set data. The energy's row is the
     envelope theorem's derivative, checked against re-solves like the path's. Reverse mode
-    under ``jax.jit``; forward mode gives the path's own derivative too, which must be
+    under ``jax.jit``; forward mode (SE(2)) gives the path's own derivative too, which must be
     tangent to M at every node, not zero, and equal to differences of re-solved paths."""
     loss, loss_concrete = make_loss(build, theta0)
     fd = sphere_differences() if build is sphere_problem else central_differences(loss_concrete, theta0)
@@ -133,8 +133,11 @@ def test_reverse_and_forward_mode_agree_with_finite_differences_of_re_solves(bui
         scale = np.max(np.abs(fd[:, out]))
         assert scale > 1e-3  # the derivatives are not all zero
         np.testing.assert_allclose(jac[:, out], fd[:, out], rtol=1e-5, atol=1e-5 * scale)
-    if build is so3_problem:
-        return  # forward mode on S² and SE(2) (each mode is one more compiled program)
+    if build is not se2_problem:
+        # forward mode here on SE(2); on S² notebook 05 checks it (jacfwd of a solve in the cap's
+        # tilt: tangent to S², and its first-order prediction of re-solves off at second order),
+        # each mode is one more compiled program
+        return
     u = np.random.default_rng(1).normal(size=len(theta0))
 
     def with_path(theta):

@@ -142,7 +142,9 @@ def test_list_certificate_and_segment_test_match_the_all_pairs_ones(gap):
 
 
 def _cg_ring():
-    return ring_example(n_agents=6, steps=16, sigma=0.01).replace(collision=rv.Collision(sigma=0.01, cutoff=0.6))
+    # a reach of 1.1 lists two partners for some agent at the start (the overflow test's one
+    # slot overflows at once); one problem for both tests, so their programs are shared
+    return ring_example(n_agents=6, steps=16, sigma=0.01).replace(collision=rv.Collision(sigma=0.01, cutoff=1.1))
 
 
 def test_newton_cg_reaches_the_banded_newton_solution():
@@ -171,9 +173,8 @@ def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):
 
     solve_mod = importlib.import_module("rvplan.solve")
 
-    # a reach of 1.1 lists two partners for some agent at the start: one slot overflows at once
-    prob = _cg_ring().replace(collision=rv.Collision(sigma=0.01, cutoff=1.1))
-    ref = rv.solve(prob, method="newton-cg")
+    prob = _cg_ring()
+    ref = rv.solve(prob, method="newton-banded")  # the reference the test above checks newton-cg against
     calls = []
     real = solve_mod._capacity_for
 
