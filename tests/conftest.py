@@ -17,6 +17,14 @@ if "xla_cpu_use_fusion_emitters" not in _flags:
 # program: 8.6 -> 6 s). Users' programs compile at XLA's default.
 if "xla_backend_optimization_level" not in _flags:
     _flags += " --xla_backend_optimization_level=0"
+# Of XLA's own passes, three optional loop optimisations were ~40 % of the SO(3) Newton
+# program's compile at that level (while-loop-invariant-code-motion 1.2 s, simplify-while-loops
+# 0.9 s, the post-scatter-expansion simplification 0.8 s of 6.2 s): off here, 6.2 -> 3.8 s.
+# (For users' programs, at XLA's default level: the sphere demo's compile 5.8 -> 4.7 s, its
+# warm solve 6.6 -> 7.6 ms, so rvplan leaves them on.)
+_LOOP_PASSES = ("while-loop-invariant-code-motion", "simplify-while-loops", "post_scatter_expansion_simplification")
+if "xla_disable_hlo_passes" not in _flags:
+    _flags += " --xla_disable_hlo_passes=" + ",".join(_LOOP_PASSES)
 os.environ["XLA_FLAGS"] = _flags.strip()
 
 import jax  # noqa: E402
