@@ -36,9 +36,7 @@ jax.config.update("jax_enable_x64", True)
 # programs to JAX's persistent cache (the tests may set JAX's configuration; the library never does).
 os.environ.setdefault("RVPLAN_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"rvplan-test-cache-{os.getuid()}"))
 jax.config.update("jax_compilation_cache_dir", os.path.join(tempfile.gettempdir(), "rvplan-test-jax-cache"))
-# every program, however small: the two workers and the kernels share the eager ops' programs
-# too (measured on four small-op test files, 2 workers, cold: 93 -> 87 s)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 import hypothesis  # noqa: E402
 

@@ -21,7 +21,7 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     # the kernel shares the suite's persistent compilation cache (see conftest.py)
     cache = jax.config.jax_compilation_cache_dir or os.path.join(tempfile.gettempdir(), "rvplan-test-jax-cache")
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", cache)
-    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
     monkeypatch.setenv("RVPLAN_NOTEBOOK_QUICK", "1")  # notebooks with a full-size run shrink it here
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
