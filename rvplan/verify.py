@@ -113,6 +113,24 @@ def _node_coefficients(path, h, nodes):
     return jnp.einsum("kjl,nkl...->nkj...", Wt, windows)
 
 
+def rounding_floor(path, h) -> float:
+    """The absolute rounding floor of the EL residual at the interior nodes: the largest over
+    agents and nodes of 24 ε Σ_l |w₄,l| max|x_l| / h⁴, the error a relative rounding ε of every
+    sample x_l (ε the dtype's machine epsilon) makes in D_t³ẋ ≈ 24 c₄ through the Taylor
+    weights w₄ of the s⁴ coefficient c₄ (``_stencils``; the lower derivatives are amplified
+    less). The nodes of a converged solve are not more accurate than that rounding. On two
+    SE(2) bodies circling each other the EL residual falls at O(h²) to N = 128 and stalls at
+    N = 256 (2.2e-3 … 3.5e-5, then 1.9e-5), where the exact samples' own residual, rounding
+    alone, is 1.3e-5: that stall is this floor."""
+    path = np.asarray(path)
+    N = path.shape[1] - 1
+    idx, W = _stencils(N)
+    mag = np.max(np.abs(path.reshape(path.shape[0], N + 1, -1)), axis=-1)  # (n, N + 1)
+    w4 = np.abs(W[1:N, 4, :])  # (N − 1, P): the s⁴ coefficient's weights at the interior nodes
+    per_node = np.einsum("kl,nkl->nk", w4, mag[:, idx[1:N]])
+    return float(24.0 * np.finfo(path.dtype).eps * np.max(per_node) / float(h) ** 4)
+
+
 # -- the residual report ------------------------------------------------------------------
 
 
@@ -125,6 +143,9 @@ class Report:
         divided by ``scale`` (so it reads as a relative error).
       el_max: max over agents and nodes of ‖el‖ (relative).
       el_nodes: (n_agents, N − 1) ‖el‖ per node (relative).
+      el_floor: the residual's rounding floor (relative; ``rounding_floor``): the 4th-derivative
+        stencil amplifies the rounding of the nodes by ~1/h⁴, so an ``el_max`` within a small
+        multiple of it is at the floor and a finer N will not lower it (it rises as h⁻⁴).
       scale: the largest norm, over the path, of the four EL terms and of ‖ẋ‖/T³ and
         ‖D_tẋ‖/T² (the size D_t³ẋ has for the curve's speed over the horizon T; it keeps the
         scale meaningful where every term vanishes, as on a cubic geodesic).
@@ -143,6 +164,7 @@ class Report:
     el: np.ndarray
     el_max: float
     el_nodes: np.ndarray
+    el_floor: float
     scale: float
     terms: dict
     boundary: dict
@@ -272,6 +294,7 @@ def residual(sol, samples: int = SEGMENT_SAMPLES) -> Report:
         el=el,
         el_max=float(np.max(el_nodes)),
         el_nodes=el_nodes,
+        el_floor=rounding_floor(path, prob.h) / scale,
         scale=scale,
         terms=terms,
         boundary=boundary,

@@ -135,6 +135,32 @@ def harmonic_problem(N, stiffness=(3.0, 5.0, 2.0), kappa=0.7, T=1.5, mass=2.0, i
     return prob, exact
 
 
+def circling_problem(N, mass=2.0, inertia=0.5, kappa=0.5, sigma=0.5, omega=1.0, T=2.0, turn=(0.3, -0.7)):
+    """Two SE(2) bodies circling their midpoint, V = σ/‖p₁ − p₂‖² (issue 21's case): p₁ = −p₂ =
+    R(cos ωt, sin ωt), headings 0.2 + turn_i t. Each p solves p⁗ − κp̈ + ∇V/m = 0 with
+    ∇_{p₁}V = −σ p₁/(4R⁴), so ω⁴ + κω² = σ/(4 m R⁴) fixes R; a linear heading is free.
+    Returns (problem, exact) with exact(t) of shape (2, len(t), 3)."""
+    R = (sigma / (4.0 * mass * (omega**4 + kappa * omega**2))) ** 0.25
+
+    def exact(t):
+        t = np.asarray(t, dtype=float)
+        out = []
+        for i, s in enumerate((1.0, -1.0)):
+            p = s * R * np.stack([np.cos(omega * t), np.sin(omega * t)], -1)
+            out.append(np.concatenate([p, (0.2 + turn[i] * t)[..., None]], -1))
+        return np.stack(out)
+
+    def velocity(t, i):
+        s = 1.0 if i == 0 else -1.0
+        return np.array([-s * R * omega * np.sin(omega * t), s * R * omega * np.cos(omega * t), turn[i]])
+
+    x0, xT = exact(np.array([0.0]))[:, 0], exact(np.array([T]))[:, 0]
+    agents = [rv.Agent(x0[i], velocity(0.0, i), end=xT[i], end_velocity=velocity(T, i)) for i in range(2)]
+    prob = rv.Problem(rv.SE2(mass=mass, inertia=inertia), agents, horizon=T, steps=N, kappa=kappa,
+                      collision=rv.Collision(sigma=sigma))  # fmt: skip
+    return prob, exact
+
+
 def fitted_order(steps, errors):
     """Slope of log(error) against log(h), fitted to three N or more (two points always fit
     a line, so they could not show that the errors follow one)."""

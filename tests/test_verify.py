@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference
-from exact import fitted_order, geodesic_problem, harmonic_problem, latitude_problem
+from exact import circling_problem, fitted_order, geodesic_problem, harmonic_problem, latitude_problem
 
 import rvplan as rv
 from rvplan.manifolds.so3 import hat, rotation_exp
@@ -44,6 +44,20 @@ def test_evaluator_is_fourth_order_on_exact_samples(name):
     # on geodesics the residual is relative to the small κ θ'' terms, while the ambient
     # derivatives the stencils see are O(θ'⁴): larger relative errors
     assert errors[-1] < (2e-3 if "geodesic" in name else 1e-5), errors
+
+
+def test_the_report_names_the_residuals_rounding_floor():
+    """Two SE(2) bodies circling each other (exact): on exact samples the residual is the
+    stencils' truncation at N = 32, far above ``el_floor``, and rounding at N = 512, where it
+    sits at the floor (measured: 0.96–1.05 of it at N = 128, 256); the floor rises as h⁻⁴."""
+    reports = {}
+    for N in (32, 256, 512):
+        prob, exact = circling_problem(N)
+        reports[N] = rv.residual(SimpleNamespace(problem=prob, path=jnp.asarray(exact(prob.times)),
+                                                 end_velocity=prob.end_velocity))  # fmt: skip
+    assert reports[32].el_max > 100 * reports[32].el_floor
+    assert 0.3 * reports[512].el_floor <= reports[512].el_max <= 3.0 * reports[512].el_floor
+    assert abs(reports[512].el_floor / reports[256].el_floor / 16.0 - 1.0) < 0.1
 
 
 def test_boundary_evaluator_on_an_exact_curve():
