@@ -213,6 +213,34 @@ def dense_rings_example(
     )
 
 
+def alternating_start(prob, amplitude=0.03) -> np.ndarray:
+    """``latitude_start`` of a ``dense_rings_example`` problem with its symmetry broken: every
+    other agent of each ring bent out by ``amplitude`` · sin(π t / T) rad of colatitude, the
+    first ring's towards the pole, the second's towards the equator — the pattern the minimum
+    has (notebook 06: every other agent swings out, the others stay near their circles).
+
+    From the latitude circles themselves the solver must break that symmetry on its own, and
+    on 1,024 agents it does so ring segment by ring segment: 200 Newton–CG iterations leave
+    J_h at 90,308 and falling by ~10 per iteration; from this start the same solve converges
+    (151 iterations, J_h = 82,329, certified). Agents are taken in ``dense_rings_example``'s
+    order (the first half is the first ring).
+    """
+    path = latitude_start(prob)
+    if prob.n_agents % 2:
+        raise ValueError(f"prob: alternating_start needs dense_rings_example's two rings, got {prob.n_agents} agents")
+    per = prob.n_agents // 2
+    bump = float(amplitude) * np.sin(np.pi * np.linspace(0.0, 1.0, prob.steps + 1))
+    for i in range(prob.n_agents):
+        ring, j = divmod(i, per)
+        if j % 2:
+            continue
+        x = path[i]
+        colat = np.arccos(np.clip(x[:, 2], -1.0, 1.0)) + (-bump if ring == 0 else bump)
+        lon = np.arctan2(x[:, 1], x[:, 0])
+        path[i] = np.stack([np.sin(colat) * np.cos(lon), np.sin(colat) * np.sin(lon), np.cos(colat)], -1)
+    return path
+
+
 #: no-fly zones of ``flights_example``: (colatitude, longitude, geodesic radius), radians
 NO_FLY = (
     (0.55, 0.3, 0.2),

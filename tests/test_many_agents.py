@@ -12,7 +12,14 @@ import rvplan as rv
 from rvplan import neighbors as nbm
 from rvplan.clearance import clearance_profile, listed_segments_clear
 from rvplan.energy import energy_of_path
-from rvplan.examples import flights_example, ring_example, sphere_point
+from rvplan.examples import (
+    alternating_start,
+    dense_rings_example,
+    flights_example,
+    latitude_start,
+    ring_example,
+    sphere_point,
+)
 
 S2 = rv.Sphere(2)
 
@@ -271,3 +278,18 @@ def test_listed_segment_test_samples_only_the_unsettled_pairs(gaps, monkeypatch)
     assert bool(jax.jit(lambda p, nb: listed_segments_clear(prob, p, nb))(path, nb)) == want
     monkeypatch.setattr(cl, "_budget", lambda slots, n: 1)  # one open pair segment per batch
     assert bool(jax.jit(lambda p, nb: listed_segments_clear(prob, p, nb))(path, nb)) == want
+
+
+def test_alternating_start_breaks_the_rings_symmetry():
+    prob = dense_rings_example(16, steps=8)
+    P, L = alternating_start(prob, amplitude=0.03), latitude_start(prob)
+    assert P.shape == L.shape == (16, 9, 3)
+    np.testing.assert_allclose(np.linalg.norm(P, axis=-1), 1.0, atol=1e-14)
+    np.testing.assert_allclose(P[:, 0], np.asarray(prob.start), atol=1e-14)
+    np.testing.assert_allclose(P[:, -1], np.asarray(prob.end), atol=1e-14)
+    colat = lambda X: np.arccos(np.clip(X[..., 2], -1.0, 1.0))  # noqa: E731
+    moved = colat(P[:, 4]) - colat(L[:, 4])  # mid-time: sin(π/2) = 1
+    np.testing.assert_allclose(moved[0:8:2], -0.03, atol=1e-12)  # first ring's even agents: poleward
+    np.testing.assert_allclose(moved[8:16:2], 0.03, atol=1e-12)  # second ring's: equatorward
+    np.testing.assert_allclose(P[1::2], L[1::2], atol=0)  # the others stay on their circles
+    assert min(reference.dense_clearance(prob, P)) > 0  # feasible along every segment (numpy)
