@@ -225,9 +225,12 @@ def alternating_start(prob, amplitude=0.03) -> np.ndarray:
     (151 iterations, J_h = 82,329, certified). Agents are taken in ``dense_rings_example``'s
     order (the first half is the first ring).
     """
+    if not isinstance(prob.manifold, Sphere) or prob.manifold.dim != 2 or prob.n_agents % 2:
+        raise ValueError(
+            f"prob: alternating_start needs dense_rings_example's two rings on S², got {prob.n_agents} agents "
+            f"on {prob.manifold!r}"
+        )
     path = latitude_start(prob)
-    if prob.n_agents % 2:
-        raise ValueError(f"prob: alternating_start needs dense_rings_example's two rings, got {prob.n_agents} agents")
     per = prob.n_agents // 2
     bump = float(amplitude) * np.sin(np.pi * np.linspace(0.0, 1.0, prob.steps + 1))
     for i in range(prob.n_agents):

@@ -293,3 +293,5 @@ def test_alternating_start_breaks_the_rings_symmetry():
     np.testing.assert_allclose(moved[8:16:2], 0.03, atol=1e-12)  # second ring's: equatorward
     np.testing.assert_allclose(P[1::2], L[1::2], atol=0)  # the others stay on their circles
     assert min(reference.dense_clearance(prob, P)) > 0  # feasible along every segment (numpy)
+    with pytest.raises(ValueError, match="alternating_start"):
+        alternating_start(ring_example(n_agents=3, steps=8))  # no two rings
