@@ -12,8 +12,8 @@ from .sets import Circle
 
 def sphere_point(colatitude, longitude):
     """Point of S² at the given colatitude (from the north pole e_z) and longitude."""
-    return np.array(
-        [np.sin(colatitude) * np.cos(longitude), np.sin(colatitude) * np.sin(longitude), np.cos(colatitude)]
+    return np.stack(
+        [np.sin(colatitude) * np.cos(longitude), np.sin(colatitude) * np.sin(longitude), np.cos(colatitude)], -1
     )
 
 
@@ -232,15 +232,14 @@ def alternating_start(prob, amplitude=0.03) -> np.ndarray:
         )
     path = latitude_start(prob)
     per = prob.n_agents // 2
-    bump = float(amplitude) * np.sin(np.pi * np.linspace(0.0, 1.0, prob.steps + 1))
+    bump = float(amplitude) * np.sin(np.pi * np.linspace(0.0, 1.0, prob.steps + 1)[1:-1])
     for i in range(prob.n_agents):
         ring, j = divmod(i, per)
         if j % 2:
             continue
-        x = path[i]
+        x = path[i, 1:-1]  # the interior nodes: the ends stay exactly the problem's
         colat = np.arccos(np.clip(x[:, 2], -1.0, 1.0)) + (-bump if ring == 0 else bump)
-        lon = np.arctan2(x[:, 1], x[:, 0])
-        path[i] = np.stack([np.sin(colat) * np.cos(lon), np.sin(colat) * np.sin(lon), np.cos(colat)], -1)
+        path[i, 1:-1] = sphere_point(colat, np.arctan2(x[:, 1], x[:, 0]))
     return path
 
 
