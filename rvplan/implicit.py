@@ -36,7 +36,9 @@ from .starts import traced_initial
 
 def _run(config, prob, it0):
     solver, tol, max_iter, max_step = config
-    return minimise(solver, prob, it0, jnp.asarray(tol, prob.start.dtype), max_iter, max_step)
+    # Newton hands back its last linearisation (at the final iterate) for the JVP to reuse
+    options = {"linearisation": True} if solver == "newton" else {}
+    return minimise(solver, prob, it0, jnp.asarray(tol, prob.start.dtype), max_iter, max_step, **options)
 
 
 def _zero_tangent(x):
@@ -59,8 +61,12 @@ def _solve_arrays_jvp(config, primals, tangents):
     it = out.it
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     K = N + 1
-    fr = tg.frame(prob, it)
-    _, H, used = tg.gradient_and_hessian(prob, it, fr)
+    if "hess" in out.stats:  # Newton's own, formed at ``it``: not a second Hessian in the program
+        fr, H = out.stats["frame"], out.stats["hess"]
+        used = tg.used_mask(prob, fr, it.path.dtype)
+    else:
+        fr = tg.frame(prob, it)
+        _, H, used = tg.gradient_and_hessian(prob, it, fr)
     zero = jnp.zeros((K, n, m), it.path.dtype)
 
     def G(p):

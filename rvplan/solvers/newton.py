@@ -167,11 +167,13 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     )
 
 
-def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None) -> driver.Result:
+def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None, linearisation=False) -> driver.Result:
     """Run damped Newton from a feasible iterate.
 
     Every exit happens right after a linearisation at the final iterate (or after rejected
     steps, which leave it unchanged): the result's gradient measure belongs to its iterate.
+    With ``linearisation`` the result's stats hold that linearisation's "frame" and banded
+    "hess" (``tangent.gradient_and_hessian``'s) for the implicit derivatives to reuse.
     """
     state = driver.run(lambda s: _step(prob, tol, max_iter, max_step, s), _init(prob, it0, max_iter))
-    return driver.result(state)
+    return driver.result(state, **({"frame": state.frame, "hess": state.hess} if linearisation else {}))
