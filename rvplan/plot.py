@@ -419,8 +419,26 @@ def animate(sol, save=None, fps=20, frames=None, trail=True):
 
     anim = animation.FuncAnimation(fig, update, frames=frames, interval=1000.0 / fps, blit=False)
     if save is not None:
-        anim.save(str(save), writer=animation.PillowWriter(fps=fps))
+        _freeze_layout(fig)
+        # One draw per frame (``FuncAnimation.save`` draws each frame twice, laying it out each time)
+        writer = animation.PillowWriter(fps=fps)
+        with writer.saving(fig, str(save), dpi=fig.dpi):
+            for f in range(frames):
+                update(f)
+                writer.grab_frame()
     return anim
+
+
+def _freeze_layout(fig):
+    """Lay the figure out once and keep it: no layout engine, legends where "best" put them
+    (the frames of an animation change only their moving artists)."""
+    fig.canvas.draw()
+    fig.set_layout_engine("none")
+    for ax in fig.axes:
+        legend = ax.get_legend()
+        if legend is not None:
+            box = legend.get_window_extent().transformed(ax.transAxes.inverted())
+            legend.set_loc((box.x0, box.y0))
 
 
 # -- convergence --------------------------------------------------------------------------
