@@ -189,6 +189,10 @@ class Problem:
         for k in changes:
             if k not in arrays:
                 raise ValueError(f"replace: {k!r} is not an array field of Problem")
+        if "obstacles" in changes:  # as the constructor holds them (one program per structure)
+            changes["obstacles"] = _on_device(tuple(changes["obstacles"]), Obstacle | Disk | Cap)
+        if "collision" in changes:
+            changes["collision"] = _on_device(changes["collision"], Collision)
         return _pytree.replace(self, **changes)
 
     def __repr__(self):
@@ -320,11 +324,23 @@ class Problem:
 def _on_device(data, kind):
     """Concrete obstacles or collision data with their leaves on the device (numpy arrays and
     Python numbers as jax arrays, so that every problem of a structure shares one program);
-    anything else (traced, or not rvplan's: validation says what is wrong) as it is."""
+    anything else (traced, or not rvplan's: validation says what is wrong) as it is.
+
+    Python numbers become arrays of the default float type and weakly typed arrays (jnp of
+    Python numbers) strongly typed ones: a weak type is part of a program's key, so
+    ``Cap(c, 0.8, 1.0)`` and the same cap with its τ computed by jnp (as under ``jax.grad``)
+    would otherwise compile two programs."""
     items = data if isinstance(data, tuple) else (data,)
     if data is None or not all(isinstance(x, kind) for x in items) or not is_concrete(data):
         return data
-    return jax.device_put(data)
+    dtype = jnp.result_type(float)
+
+    def strong(x):
+        if isinstance(x, (int, float)) and not isinstance(x, bool):
+            return np.asarray(x, dtype)
+        return np.asarray(x) if getattr(x, "weak_type", False) else x
+
+    return jax.device_put(jax.tree.map(strong, data))
 
 
 def _scalar(value, dtype):

@@ -50,6 +50,27 @@ def test_programs_beyond_the_bound_are_dropped_and_rebuilt_on_demand(small_cache
         rv.set_max_programs(0)
 
 
+def test_python_numbers_and_jnp_values_of_a_problem_share_one_program():
+    # A weak type (a Python number, or jnp of one) is part of a program's key: the problem
+    # holds every obstacle and collision leaf strongly typed, from the constructor and from
+    # replace, so a cap written with floats and one computed by jnp (as under jax.grad) run
+    # the same programs.
+    from rvplan.examples import sphere_example
+
+    base = sphere_example(steps=8, tau=0.9, sigma=0.75)
+    first = rv.solve(base)
+    built = _programs.compiles()
+    computed = sphere_example(steps=8, tau=jnp.exp(jnp.log(0.9)), sigma=jnp.asarray(0.75))
+    tilted = base.replace(obstacles=(rv.Cap(jnp.stack([jnp.sin(0.0), 0.0, jnp.cos(0.0)]), jnp.pi / 4, 1.0),))
+    for prob in (computed, tilted):
+        sol = rv.solve(prob)
+        assert sol.converged
+    assert _programs.compiles() == built
+    np.testing.assert_allclose(rv.solve(computed).path, first.path, atol=1e-12)
+    leaves = jax.tree.leaves((computed.obstacles, computed.collision, tilted.obstacles))
+    assert not any(getattr(x, "weak_type", True) for x in leaves)
+
+
 @pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="needs Linux /proc")
 def test_memory_mappings_stay_bounded_over_many_program_structures(small_cache):
     f = _programs.program(many_kernels)
