@@ -7,6 +7,7 @@ import pytest
 from exact import fitted_order, geodesic_problem, harmonic_problem, latitude_problem
 
 import rvplan as rv
+from rvplan.energy import agent_window
 from rvplan.solvers import tangent as tg
 from rvplan.solvers.linalg import banded_to_dense
 from rvplan.starts import feasible_start
@@ -148,6 +149,86 @@ def test_banded_hessian_matches_finite_differences_and_dense_autodiff(case):
     if case == 3:  # the dense autodiff Hessian agrees to rounding
         H_dense = np.asarray(jax.jit(jax.hessian(f))(z0))[u][:, u]
         np.testing.assert_allclose(H, H_dense, atol=1e-9 * np.abs(H_dense).max())
+
+
+def _window_by_autodiff(M, h, kappa, X, B, free):
+    """One window's gradient and Hessian by autodiff through the retraction and log."""
+
+    def f(z):
+        Y = [M.retraction(X[i], jnp.tensordot(free[i] * z[i], B[i], axes=1)) for i in range(3)]
+        return agent_window(M, h, kappa, *Y)
+
+    return tg.grad_and_hessian(f, jnp.zeros((3, M.dim)))
+
+
+@pytest.mark.parametrize(
+    "manifold", [rv.Sphere(2), rv.Sphere(3), rv.Euclidean(3), rv.SE2(mass=2.0, inertia=0.3)], ids=repr
+)
+def test_closed_form_windows_agree_with_autodiff(manifold):
+    # Node spacings in the series branch of θ/sin θ (1e-3), near its threshold, typical, and
+    # wide (2.5 rad on the sphere); node 0 fixed (window 1) or free.
+    M, rng = manifold, np.random.default_rng(7)
+    for spacing in (1e-3, 1.2e-2, 0.3, 2.5):
+        for fixed_start in (False, True):
+            x1 = M.random_point(jax.random.PRNGKey(int(rng.integers(1 << 30))))
+            X = [None, x1, None]
+            for i in (0, 2):
+                v = M.random_tangent(jax.random.PRNGKey(int(rng.integers(1 << 30))), x1)
+                X[i] = M.exp(x1, spacing * v / M.norm(x1, v))
+            X = jnp.stack(X)
+            B = jax.vmap(M.tangent_basis)(X)
+            free = jnp.array([0.0 if fixed_start else 1.0, 1.0, 1.0])
+            D, T = jax.vmap(M.retraction_derivatives)(X, B)
+            D, T = D * free[:, None, None], T * free[:, None, None, None]
+            h, kappa = 0.05, 0.7
+            g, H = jax.jit(M.window_derivatives, static_argnums=(0, 1))(h, kappa, X, D, T)
+            g_ad, H_ad = jax.jit(_window_by_autodiff, static_argnums=(0, 1, 2))(M, h, kappa, X, B, free)
+            scale = float(jnp.max(jnp.abs(H_ad)))
+            np.testing.assert_allclose(g, g_ad, atol=1e-10 * scale, err_msg=f"{spacing}")
+            np.testing.assert_allclose(H, H_ad, atol=1e-10 * scale, err_msg=f"{spacing}")
+            np.testing.assert_allclose(H, jnp.moveaxis(H, (0, 1), (2, 3)), atol=1e-12 * scale)
+
+
+def test_closed_form_windows_of_free_and_fixed_ends_agree_with_autodiff():
+    # Every window of a problem as the Newton system forms it: an end node free on S (cases
+    # 3, 4) enters through its projection's derivatives, a fixed end (cases 1, 2) with zeros.
+    # On the plane the end set is a circle (its curvature is the only second derivative of a
+    # node in a flat space). (The whole banded system is checked against dense autodiff in
+    # test_banded_hessian_matches_finite_differences_and_dense_autodiff.)
+    circle = rv.Circle(jnp.array([0.5, 0.5]), 1.0)
+
+    def plane(**kw):
+        agent = rv.Agent(start=jnp.array([-2.0, -1.0]), start_velocity=jnp.array([2.0, 1.5]), **kw)
+        return rv.Problem(rv.Euclidean(2), [agent], horizon=2.0, steps=8, kappa=1.0)
+
+    def iterate(prob, seed):  # nodes scattered about a line (no solve: small programs only)
+        M, N = prob.manifold, prob.steps
+        t = np.linspace(0.0, 1.0, N + 1)[:, None]
+        rng = np.random.default_rng(seed)
+        paths = []
+        for i in range(prob.n_agents):
+            x0 = np.asarray(prob.start[i])
+            nodes = x0 + t * (np.roll(x0, 1) - x0) + 0.05 * rng.normal(size=(N + 1, x0.size))
+            if isinstance(M, rv.Sphere):
+                nodes /= np.linalg.norm(nodes, axis=-1, keepdims=True)
+            nodes[0] = x0
+            if prob.case in (1, 2):
+                nodes[N] = np.asarray(prob.end[i])
+            else:  # the end node on S
+                nodes[N] = np.asarray(jax.tree.map(lambda a: a[i], prob.end_set).project(M, jnp.asarray(nodes[N])))
+            paths.append(nodes)
+        return tg.Iterate(jnp.asarray(np.stack(paths)), jnp.zeros_like(prob.start))
+
+    problems = [two_agents_on_sphere(4, N=8), plane(end_set=circle), plane(end=jnp.array([1.5, 0.5]), end_set=circle)]
+    for k, prob in enumerate(problems):
+        it = iterate(prob, k)
+        fr = tg.frame(prob, it)
+        data = tg.window_data(prob, it, fr)
+        closed = jax.jit(lambda *a, p=prob: tg._windows_closed_form(p, *a))(*data, fr)
+        auto = jax.jit(lambda *a, p=prob: tg._windows_autodiff(p, *a))(*data, fr)
+        scale = float(jnp.max(jnp.abs(auto[1])))
+        for a, b in zip(closed, auto):
+            np.testing.assert_allclose(a, b, atol=1e-12 * scale, err_msg=f"problem {k}")
 
 
 @pytest.mark.parametrize("case", [1, 2, 3, 4])

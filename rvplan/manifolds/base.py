@@ -33,6 +33,45 @@ def pair_blocks(gx, gy, cxx, cxy, cyy):
     return jnp.stack([gx, gy]), jnp.stack([top, bottom])
 
 
+#: The three inner products of a window's nodes x₀, x₁, x₂ that J_h's window on the sphere
+#: depends on, as pairs of nodes: ⟨x₁, x₀⟩, ⟨x₁, x₂⟩, ⟨x₀, x₂⟩.
+GRAM_PAIRS = ((1, 0), (1, 2), (0, 2))
+
+
+def gram_window_derivatives(F1, F2, X, D, T, dot):
+    """Gradient (3, m) and Hessian (3, m, 3, m) at z = 0 of F(p₀, p₁, p₂), p_k = ⟨x_a(z_a),
+    x_b(z_b)⟩ for the pairs (a, b) of ``GRAM_PAIRS``, by the chain rule.
+
+    F1 (3,), F2 (3, 3): F's derivatives; X (3, *ps) the nodes, D (3, m, *ps) and
+    T (3, m, m, *ps) their first and second derivatives in their coordinates (ambient);
+    ``dot`` the ambient inner product over the trailing point axes. The nodes stay on a
+    sphere of the inner product (⟨x, x⟩ constant), so ⟨D_a, x_a⟩ = 0 and ∇_{z_a} p_k is
+    taken as ⟨D_a, x_b − x_a⟩ (no cancellation for close nodes).
+    """
+    m = D.shape[1]
+    zero = jnp.zeros((m,), F1.dtype)
+    G = []  # G[k][i] = ∇_{z_i} p_k
+    for a, b in GRAM_PAIRS:
+        row = [zero, zero, zero]
+        row[a] = dot(D[a], X[b] - X[a])
+        row[b] = dot(D[b], X[a] - X[b])
+        G.append(jnp.stack(row))
+    G = jnp.stack(G)  # (3 pairs, 3 nodes, m)
+    grad = jnp.sum(F1[:, None, None] * G, axis=0)
+    # Σ_kl F_kl ∇p_k ∇p_lᵀ (products and sums: tiny dots under vmap are separate kernels)
+    FG = jnp.sum(F2[:, :, None, None] * G[None], axis=1)  # (k, i, m): Σ_l F_kl ∇_{z_i} p_l
+    H = jnp.sum(G[:, :, :, None, None] * FG[:, None, None, :, :], axis=0)  # (i, m, j, m)
+    # + Σ_k F_k ∇²p_k: ⟨T_a, x_b⟩ on the diagonal blocks, ⟨D_a, D_bᵀ⟩ off them
+    blocks = [[jnp.zeros((m, m), F1.dtype) for _ in range(3)] for _ in range(3)]
+    for k, (a, b) in enumerate(GRAM_PAIRS):
+        blocks[a][a] = blocks[a][a] + F1[k] * dot(T[a], X[b])
+        blocks[b][b] = blocks[b][b] + F1[k] * dot(T[b], X[a])
+        cross = F1[k] * dot(D[a][:, None], D[b][None])
+        blocks[a][b] = blocks[a][b] + cross
+        blocks[b][a] = blocks[b][a] + cross.T
+    return grad, H + jnp.stack([jnp.stack(row, axis=1) for row in blocks])
+
+
 class Manifold(abc.ABC):
     """Abstract Riemannian manifold (single-point API)."""
 
@@ -40,6 +79,9 @@ class Manifold(abc.ABC):
     dim: int
     #: shape of one point (and of one tangent vector) in its ambient representation
     point_shape: tuple
+    #: whether ``window_derivatives`` is written out (else J_h's windows are differentiated
+    #: by autodiff through ``retraction`` and ``log``)
+    closed_form_windows: bool = False
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -134,6 +176,24 @@ class Manifold(abc.ABC):
 
         z = jnp.zeros((2, self.dim), jnp.result_type(x, bx, y, by))
         return jax.grad(f)(z), jax.jacfwd(jax.grad(f))(z)
+
+    def retraction_derivatives(self, x, basis):
+        """First (m, *ps) and second (m, m, *ps) derivatives at z = 0 of R(x, Σ z_k b_k)
+        (ambient; ``basis`` (m, *ps)). Autodiff here; the sphere and flat spaces write it out."""
+
+        def f(z):
+            return self.retraction(x, jnp.tensordot(z, basis, axes=1))
+
+        z = jnp.zeros(basis.shape[0], jnp.result_type(x, basis))
+        return jnp.moveaxis(jax.jacfwd(f)(z), -1, 0), jnp.moveaxis(jax.hessian(f)(z), (-2, -1), (0, 1))
+
+    def window_derivatives(self, h, kappa, X, D, T):
+        """Gradient (3, m) and Hessian (3, m, 3, m) at z = 0 of one agent's window of J_h,
+        h ½‖(log_{x₁} x₂ + log_{x₁} x₀)/h²‖² + κ/(2h) d(x₀, x₁)², in coordinates z (3, m) of
+        its nodes x_i(z_i), given by the nodes X (3, *ps) and their first and second
+        derivatives D (3, m, *ps), T (3, m, m, *ps) at z = 0 (``retraction_derivatives``; a
+        fixed node has zeros). Only where ``closed_form_windows``: the sphere and flat spaces."""
+        raise NotImplementedError(f"{type(self).__name__} differentiates J_h's windows by autodiff")
 
     def dist(self, x, y):
         """Geodesic distance ``‖log_x y‖``."""

@@ -26,6 +26,8 @@ def quadratic_pair_derivatives(x, bx, y, by, w):
 class _Flat(Manifold):
     """ℝ^d with the metric ``diag(weights)``; geodesics are straight lines."""
 
+    closed_form_windows = True
+
     def __init__(self, weights):
         self._weights = tuple(float(w) for w in weights)
         if any(not w > 0 for w in self._weights):
@@ -59,6 +61,27 @@ class _Flat(Manifold):
 
     def sqdist_derivatives(self, x, bx, y, by):
         return quadratic_pair_derivatives(x, bx, y, by, self._w(x))
+
+    def retraction_derivatives(self, x, basis):
+        return basis, jnp.zeros((basis.shape[0],) + basis.shape, basis.dtype)
+
+    def window_derivatives(self, h, kappa, X, D, T):
+        # The window is a quadratic form in the nodes: |a|²_w / (2h³) + κ |b|²_w / (2h) with
+        # a = (x₀ − x₁) + (x₂ − x₁), b = x₀ − x₁; its ambient gradient at node i is
+        # w (α_i a / h³ + κ β_i b / h), α = (1, −2, 1), β = (1, −1, 0), its Hessian
+        # C ⊗ diag(w), C = α αᵀ / h³ + κ β βᵀ / h; composed with the nodes' derivatives.
+        w = self._w(X)
+        b = X[0] - X[1]
+        a = b + (X[2] - X[1])
+        alpha = jnp.asarray([1.0, -2.0, 1.0], X.dtype)
+        beta = jnp.asarray([1.0, -1.0, 0.0], X.dtype)
+        ambient = w * (alpha[:, None] * a / h**3 + (kappa / h) * beta[:, None] * b)  # (3, d)
+        grad = jnp.sum(D * ambient[:, None, :], axis=-1)
+        C = alpha[:, None] * alpha[None] / h**3 + (kappa / h) * beta[:, None] * beta[None]
+        DwD = jnp.sum(D[:, :, None, None, :] * (w * D)[None, None], axis=-1)  # (i, m, j, m)
+        curved = jnp.sum(T * ambient[:, None, None, :], axis=-1)  # (i, m, m): a node on a curved end set
+        eye = jnp.eye(3, dtype=X.dtype)
+        return grad, C[:, None, :, None] * DwD + eye[:, None, :, None] * curved[:, :, None, :]
 
     def tangent_basis(self, x):
         dtype = jnp.asarray(x).dtype

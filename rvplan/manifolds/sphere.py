@@ -6,10 +6,12 @@ import jax
 import jax.numpy as jnp
 
 from . import _numerics as nx
-from .base import Manifold, pair_blocks
+from .base import Manifold, gram_window_derivatives, pair_blocks
 
 #: 2 (1 − cos θ · θ / sin θ) / sin²θ in powers of sin²θ
 _PHI2 = (2.0 / 3, 4.0 / 15, 16.0 / 105, 32.0 / 315)
+#: d²(θ / sin θ) / d(cos θ)² in powers of sin²θ
+_R2 = (4.0 / 15, 6.0 / 35, 5.0 / 42, 35.0 / 396)
 
 
 def _dot(u, v):
@@ -22,6 +24,8 @@ def _dot(u, v):
 
 class Sphere(Manifold):
     """Unit sphere Sⁿ; points are unit vectors of ℝⁿ⁺¹, tangents are ambient vectors ⟂ x."""
+
+    closed_form_windows = True
 
     def __init__(self, n: int = 2):
         if int(n) != n or n < 1:
@@ -86,6 +90,61 @@ class Sphere(Manifold):
         safe = jnp.where(near | antipodal, jnp.ones_like(s2), s2)
         r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) / jnp.sqrt(safe))
         return s2, c, near, antipodal, r
+
+    def retraction_derivatives(self, x, basis):
+        # (x + v)/|x + v| = x + v − ½|v|² x + O(|v|³), the basis orthonormal
+        eye = jnp.eye(basis.shape[0], dtype=basis.dtype)
+        return basis, -eye[:, :, None] * x
+
+    def window_derivatives(self, h, kappa, X, D, T):
+        # On the sphere log_{x₁} x_j = r(c_j) (x_j − c_j x₁), c_j = ⟨x₁, x_j⟩, r = θ/sin θ, and
+        # θ² = φ(c) with φ' = −2r: the window is a function of its nodes' inner products,
+        #   F = A (φ(c₀) + φ(c₂) + 2 r₀ r₂ q) + K φ(c₀),  q = e − c₀c₂, e = ⟨x₀, x₂⟩,
+        # A = 1/(2h³), K = κ/(2h); its first and second derivatives in (c₀, c₂, e) are
+        # written below and composed with the inner products' (``gram_window_derivatives``).
+        # q = ⟨P x₀, P x₂⟩ (P the projection onto T_{x₁}) and sin²θ are computed without
+        # cancellation.
+        x0, x1, x2 = X
+
+        def projected(y):
+            dxy = y - x1
+            w = dxy - _dot(x1, dxy) * x1
+            return w, _dot(w, w)
+
+        w0, s0 = projected(x0)
+        w2, s2 = projected(x2)
+        c0, c2 = _dot(x1, x0), _dot(x1, x2)
+        q = _dot(w0, w2)
+        r0, d0, dd0 = self._theta_over_sin(s0, c0)
+        r2, d2, dd2 = self._theta_over_sin(s2, c2)
+        A, K = 1.0 / (2.0 * h**3), kappa / (2.0 * h)
+        F1 = jnp.stack([
+            A * (-2.0 * r0 + 2.0 * d0 * r2 * q - 2.0 * r0 * r2 * c2) - 2.0 * K * r0,
+            A * (-2.0 * r2 + 2.0 * r0 * d2 * q - 2.0 * r0 * r2 * c0),
+            2.0 * A * r0 * r2,
+        ])  # fmt: skip
+        f00 = A * (-2.0 * d0 + 2.0 * dd0 * r2 * q - 4.0 * d0 * r2 * c2) - 2.0 * K * d0
+        f22 = A * (-2.0 * d2 + 2.0 * r0 * dd2 * q - 4.0 * r0 * d2 * c0)
+        f02 = 2.0 * A * (d0 * d2 * q - d0 * r2 * c0 - r0 * d2 * c2 - r0 * r2)
+        f0e, f2e = 2.0 * A * d0 * r2, 2.0 * A * r0 * d2
+        F2 = jnp.stack([
+            jnp.stack([f00, f02, f0e]),
+            jnp.stack([f02, f22, f2e]),
+            jnp.stack([f0e, f2e, jnp.zeros_like(f0e)]),
+        ])  # fmt: skip
+        return gram_window_derivatives(F1, F2, X, D, T, _dot)
+
+    @staticmethod
+    def _theta_over_sin(s2, c):
+        """r = θ / sin θ and its first two derivatives in c = cos θ, from sin²θ and cos θ:
+        r' = −(1 − c r) / sin²θ, r'' = (r + 3 c r') / sin²θ (series in sin²θ near θ = 0;
+        finite at the antipode)."""
+        near = (s2 < nx.series_threshold(s2.dtype)) & (c > 0)
+        safe = jnp.where(near | (s2 < nx.tiny_threshold(s2.dtype)), jnp.ones_like(s2), s2)
+        r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) / jnp.sqrt(safe))
+        d = jnp.where(near, -0.5 * nx.poly(s2, _PHI2), -(1.0 - c * r) / safe)
+        dd = jnp.where(near, nx.poly(s2, _R2), (r + 3.0 * c * d) / safe)
+        return r, d, dd
 
     def sqdist_derivatives(self, x, bx, y, by):
         # θ² = φ(c), c = ⟨a, b⟩ of the retracted points a = x + bxᵀ z₀ − ½|z₀|² x + O(3), b alike:

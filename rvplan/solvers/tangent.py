@@ -159,6 +159,46 @@ def _end_window_z(prob, it, fr, Zw):
     return end_window(prob, Xp, XN, _end_velocity(prob, XN, it.v_end, fr.end, Zw[2]))
 
 
+def _windows_autodiff(prob, xs, bs, free, on_set, fr):
+    """Every agent's window gradients (n, N − 1, 3, m) and Hessians (n, N − 1, 3, m, 3, m)
+    by forward-over-reverse autodiff through the retraction and log (any manifold)."""
+    m, dtype = prob.manifold.dim, xs.dtype
+
+    def agent(xs_a, bs_a, end_set, b_end):
+        def one(x, B, fr_, on):
+            f = lambda z: _agent_window_z(prob, z, x, B, fr_, on, end_set, b_end)  # noqa: E731
+            return grad_and_hessian(f, jnp.zeros((3, m), dtype))
+
+        return jax.vmap(one)(xs_a, bs_a, free, on_set)
+
+    return jax.vmap(agent, in_axes=(2, 2, 0, 0))(xs, bs, prob.end_set, fr.end)
+
+
+def _windows_closed_form(prob, xs, bs, free, on_set, fr):
+    """Every agent's window gradients (n, N − 1, 3, m) and Hessians (n, N − 1, 3, m, 3, m)
+    from the manifold's closed form (``Manifold.window_derivatives``): the nodes' derivatives
+    from the retraction (zero for a fixed node) and, for an end node free on S, from autodiff
+    of its projection (one point per agent)."""
+    M, N = prob.manifold, prob.steps
+    D, T = jax.vmap(jax.vmap(jax.vmap(M.retraction_derivatives)))(xs, bs)  # (N − 1, 3, n, m, [m,] *ps)
+    lift = lambda f, a: f.reshape(f.shape + (1,) * (a.ndim - 2))  # noqa: E731
+    D, T = D * lift(free, D), T * lift(free, T)
+    if prob.case in (3, 4):
+        m = M.dim
+
+        def end(S, x, B):
+            f = lambda z: agent_end_node(prob, S, x, B, z)  # noqa: E731
+            z = jnp.zeros(m, x.dtype)
+            return jnp.moveaxis(jax.jacfwd(f)(z), -1, 0), jnp.moveaxis(jax.hessian(f)(z), (-2, -1), (0, 1))
+
+        D_end, T_end = jax.vmap(end)(prob.end_set, xs[N - 2, 2], fr.end)
+        D = D.at[N - 2, 2].set(D_end)
+        T = T.at[N - 2, 2].set(T_end)
+    del on_set  # the end node's window is the last one (``window_data``)
+    windows = jax.vmap(lambda X, D_, T_: M.window_derivatives(prob.h, prob.kappa, X, D_, T_))
+    return jax.vmap(windows, in_axes=(2, 2, 2))(xs, D, T)
+
+
 def grad_and_hessian(f, z, *args):
     """Gradient and Hessian in one forward-over-reverse pass."""
 
@@ -175,7 +215,7 @@ def _place(blocks, before, after):
     return jnp.pad(blocks, [(before, after)] + [(0, 0)] * (blocks.ndim - 1))
 
 
-def gradient_and_hessian(prob, it: Iterate, fr: Frame):
+def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     """Gradient (K, b) and block-pentadiagonal Hessian of J_h at Z = 0.
 
     J_h is split by structure (DESIGN.md §2): each agent's share of window c depends on its
@@ -187,21 +227,19 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame):
     come from forward-over-reverse autodiff and are added into the bands by shifted
     padding. Returns ``(grad, (diag, sub1, sub2), used)`` where ``used`` (K, b) marks the
     coordinates that are real unknowns.
+
+    On the sphere and flat spaces the windows' derivatives are written out
+    (``Manifold.window_derivatives``: a much smaller program than autodiff through log);
+    ``closed_form=False`` differentiates them by autodiff everywhere (the tests' oracle).
     """
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     b = n * m
     dtype = it.path.dtype
     xs, bs, free, on_set = window_data(prob, it, fr)
 
-    def agent(xs_a, bs_a, end_set, b_end):
-        def one(x, B, fr_, on):
-            f = lambda z: _agent_window_z(prob, z, x, B, fr_, on, end_set, b_end)  # noqa: E731
-            return grad_and_hessian(f, jnp.zeros((3, m), dtype))
-
-        return jax.vmap(one)(xs_a, bs_a, free, on_set)
-
     # (n, N − 1, 3, m) and (n, N − 1, 3, m, 3, m)
-    g_a, H_a = jax.vmap(agent, in_axes=(2, 2, 0, 0))(xs, bs, prob.end_set, fr.end)
+    windows = _windows_closed_form if closed_form and prob.manifold.closed_form_windows else _windows_autodiff
+    g_a, H_a = windows(prob, xs, bs, free, on_set, fr)
     eye_n = jnp.eye(n, dtype=dtype)
 
     def blockdiag(i, j):  # window blocks (i, j) of all agents: (N − 1, b, b)
