@@ -7,7 +7,7 @@ import pytest
 from exact import fitted_order, geodesic_problem, harmonic_problem, latitude_problem
 
 import rvplan as rv
-from rvplan.energy import agent_window
+from rvplan.energy import agent_start, agent_window
 from rvplan.solvers import tangent as tg
 from rvplan.solvers.linalg import banded_to_dense
 from rvplan.starts import feasible_start
@@ -164,7 +164,7 @@ def _window_by_autodiff(M, h, kappa, X, B, free):
 @pytest.mark.parametrize(
     "manifold", [rv.Sphere(2), rv.Sphere(3), rv.Euclidean(3), rv.SE2(mass=2.0, inertia=0.3)], ids=repr
 )
-def test_closed_form_windows_agree_with_autodiff(manifold):
+def test_closed_form_windows_and_start_agree_with_autodiff(manifold):
     # Node spacings in the series branch of θ/sin θ (1e-3), near its threshold, typical, and
     # wide (2.5 rad on the sphere); node 0 fixed (window 1) or free.
     M, rng = manifold, np.random.default_rng(7)
@@ -187,6 +187,14 @@ def test_closed_form_windows_agree_with_autodiff(manifold):
             np.testing.assert_allclose(g, g_ad, atol=1e-10 * scale, err_msg=f"{spacing}")
             np.testing.assert_allclose(H, H_ad, atol=1e-10 * scale, err_msg=f"{spacing}")
             np.testing.assert_allclose(H, jnp.moveaxis(H, (0, 1), (2, 3)), atol=1e-12 * scale)
+            # the start term a₀ (x₀ = X[0] fixed with a velocity v₀, x₁ = X[1] moving)
+            v0 = 0.8 * M.random_tangent(jax.random.PRNGKey(int(rng.integers(1 << 30))), X[0])
+            g, H = jax.jit(M.start_derivatives, static_argnums=0)(h, X[0], v0, X[1], D[1], T[1])
+            f = lambda z: agent_start(M, h, X[0], v0, M.retraction(X[1], jnp.tensordot(z, B[1], axes=1)))  # noqa: E731
+            g_ad, H_ad = jax.jit(lambda: tg.grad_and_hessian(f, jnp.zeros(M.dim)))()
+            scale = float(jnp.max(jnp.abs(H_ad)))
+            np.testing.assert_allclose(g, g_ad, atol=1e-10 * scale, err_msg=f"start, {spacing}")
+            np.testing.assert_allclose(H, H_ad, atol=1e-10 * scale, err_msg=f"start, {spacing}")
 
 
 def test_closed_form_windows_of_free_and_fixed_ends_agree_with_autodiff():

@@ -65,6 +65,13 @@ class _Flat(Manifold):
     def retraction_derivatives(self, x, basis):
         return basis, jnp.zeros((basis.shape[0],) + basis.shape, basis.dtype)
 
+    def start_derivatives(self, h, x0, v0, x1, D, T):
+        # ‖x₁ − x₀ − h v₀‖²_w / h³
+        u = (2.0 / h**3) * self._w(x1) * (x1 - x0 - h * v0)
+        grad = jnp.sum(D * u, axis=-1)
+        hess = (2.0 / h**3) * jnp.sum(D[:, None, :] * (self._w(x1) * D)[None], axis=-1) + jnp.sum(T * u, axis=-1)
+        return grad, hess
+
     def window_derivatives(self, h, kappa, X, D, T):
         # The window is a quadratic form in the nodes: |a|²_w / (2h³) + κ |b|²_w / (2h) with
         # a = (x₀ − x₁) + (x₂ − x₁), b = x₀ − x₁; its ambient gradient at node i is

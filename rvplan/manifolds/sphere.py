@@ -134,6 +134,26 @@ class Sphere(Manifold):
         ])  # fmt: skip
         return gram_window_derivatives(F1, F2, X, D, T, _dot)
 
+    def start_derivatives(self, h, x0, v0, x1, D, T):
+        # ‖log_{x₀} x₁ − h v₀‖² = φ(c) − 2h r(c) ⟨x₁ − c x₀, v₀⟩ + h²‖v₀‖², c = ⟨x₀, x₁⟩: a
+        # function S(c, g) of c and g = ⟨x₁, v₀⟩ (the term is S / h³), composed as the windows.
+        dxy = x1 - x0
+        w = dxy - _dot(x0, dxy) * x0  # P_{x₀} x₁, without cancellation
+        s2, c = _dot(w, w), _dot(x0, x1)
+        p = _dot(w, v0)  # g − c ⟨x₀, v₀⟩
+        k = _dot(x0, v0)
+        r, d, dd = self._theta_over_sin(s2, c)
+        a = 1.0 / h**3
+        fc = a * (-2.0 * r - 2.0 * h * (d * p - r * k))
+        fg = a * (-2.0 * h * r)
+        fcc = a * (-2.0 * d - 2.0 * h * (dd * p - 2.0 * d * k))
+        fcg = a * (-2.0 * h * d)
+        dc, dg = _dot(D, x0 - x1), _dot(D, v0)  # ⟨D, x₁⟩ = 0
+        grad = fc * dc + fg * dg
+        cross = fcg * dc[:, None] * dg[None]
+        hess = fc * _dot(T, x0) + fg * _dot(T, v0) + fcc * dc[:, None] * dc[None] + cross + cross.T
+        return grad, hess
+
     @staticmethod
     def _theta_over_sin(s2, c):
         """r = θ / sin θ and its first two derivatives in c = cos θ, from sin²θ and cos θ:
