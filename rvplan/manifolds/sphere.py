@@ -101,7 +101,8 @@ class Sphere(Manifold):
         # θ² = φ(c) with φ' = −2r: the window is a function of its nodes' inner products,
         #   F = A (φ(c₀) + φ(c₂) + 2 r₀ r₂ q) + K φ(c₀),  q = e − c₀c₂, e = ⟨x₀, x₂⟩,
         # A = 1/(2h³), K = κ/(2h); its first and second derivatives in (c₀, c₂, e) are
-        # written below and composed with the inner products' (``gram_window_derivatives``).
+        # written below and composed with the inner products' (``gram_window_derivatives``)
+        # into the Hessian; the gradient is written from the vectors (below).
         # q = ⟨P x₀, P x₂⟩ (P the projection onto T_{x₁}) and sin²θ are computed without
         # cancellation.
         x0, x1, x2 = X
@@ -132,7 +133,21 @@ class Sphere(Manifold):
             jnp.stack([f02, f22, f2e]),
             jnp.stack([f0e, f2e, jnp.zeros_like(f0e)]),
         ])  # fmt: skip
-        return gram_window_derivatives(F1, F2, X, D, T, _dot)
+        _, H = gram_window_derivatives(F1, F2, X, D, T, _dot)
+        # The gradient from the vectors: a = log_{x₁} x₀ + log_{x₁} x₂ = r₀ w₀ + r₂ w₂ first
+        # (accurate: O(θ²) to eps θ), then ⟨a, ∂a/∂z⟩ / h³ with ∂L_j/∂z = r' ∇c_j w_j + r ∂x_j
+        # − r c_j ∂x₁ (+ multiples of x₁, ⟂ a): the rounding of a enters the nodes through the
+        # (1, −2, 1) stencil, as in autodiff's, not node by node (which keeps Newton's steps at
+        # large N far above the rounding floor); the κ term K φ(c₀) by its c-derivative.
+        a = r0 * w0 + r2 * w2
+        aw0, aw2 = _dot(a, w0), _dot(a, w2)
+        aD = _dot(D, a)  # (3, m): ⟨∂x_i, a⟩
+        dc0_0, dc0_1 = _dot(D[0], x1 - x0), _dot(D[1], x0 - x1)  # ∇c₀ at z₀, z₁
+        dc2_2, dc2_1 = _dot(D[2], x1 - x2), _dot(D[1], x2 - x1)
+        g0 = (d0 * dc0_0 * aw0 + r0 * aD[0]) / h**3 - 2.0 * K * r0 * dc0_0
+        g2 = (d2 * dc2_2 * aw2 + r2 * aD[2]) / h**3
+        g1 = (d0 * dc0_1 * aw0 + d2 * dc2_1 * aw2 - (r0 * c0 + r2 * c2) * aD[1]) / h**3 - 2.0 * K * r0 * dc0_1
+        return jnp.stack([g0, g1, g2]), H
 
     def start_derivatives(self, h, x0, v0, x1, D, T):
         # ‖log_{x₀} x₁ − h v₀‖² = φ(c) − 2h r(c) ⟨x₁ − c x₀, v₀⟩ + h²‖v₀‖², c = ⟨x₀, x₁⟩: a

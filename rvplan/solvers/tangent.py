@@ -175,11 +175,10 @@ def _windows_autodiff(prob, xs, bs, free, on_set, fr):
 
 
 def _windows_closed_form(prob, xs, bs, free, on_set, fr):
-    """Every agent's window gradients (n, N − 1, 3, m) and Hessians (n, N − 1, 3, m, 3, m):
-    the Hessians from the manifold's closed form (``Manifold.window_derivatives``; the nodes'
-    derivatives from the retraction, zero for a fixed node, and for an end node free on S
-    from autodiff of its projection, one point per agent), the gradients by reverse mode
-    (``_windows_gradient``)."""
+    """Every agent's window gradients (n, N − 1, 3, m) and Hessians (n, N − 1, 3, m, 3, m)
+    from the manifold's closed form (``Manifold.window_derivatives``): the nodes' derivatives
+    from the retraction (zero for a fixed node) and, for an end node free on S, from autodiff
+    of its projection (one point per agent)."""
     M, N = prob.manifold, prob.steps
     D, T = jax.vmap(jax.vmap(jax.vmap(M.retraction_derivatives)))(xs, bs)  # (N − 1, 3, n, m, [m,] *ps)
     lift = lambda f, a: f.reshape(f.shape + (1,) * (a.ndim - 2))  # noqa: E731
@@ -195,40 +194,18 @@ def _windows_closed_form(prob, xs, bs, free, on_set, fr):
         D_end, T_end = jax.vmap(end)(prob.end_set, xs[N - 2, 2], fr.end)
         D = D.at[N - 2, 2].set(D_end)
         T = T.at[N - 2, 2].set(T_end)
-    windows = jax.vmap(lambda X, D_, T_: M.window_derivatives(prob.h, prob.kappa, X, D_, T_)[1])
-    H = jax.vmap(windows, in_axes=(2, 2, 2))(xs, D, T)
-    return _windows_gradient(prob, xs, bs, free, on_set, fr), H
-
-
-def _windows_gradient(prob, xs, bs, free, on_set, fr):
-    """Every agent's window gradients (n, N − 1, 3, m) by reverse-mode autodiff.
-
-    The closed forms' gradients agree with it to rounding, but not in the rounding's
-    structure: here the rounding of each window's acceleration enters the nodes through the
-    stencil's transpose (a high-pass filter), there it enters each node directly, and that
-    smoother noise keeps Newton's steps at large N (2,048 nodes) ~10³ times above the
-    rounding floor, which the solver then never detects. The gradient is the cheap part."""
-    m, dtype = prob.manifold.dim, xs.dtype
-
-    def agent(xs_a, bs_a, end_set, b_end):
-        def one(x, B, fr_, on):
-            f = lambda z: _agent_window_z(prob, z, x, B, fr_, on, end_set, b_end)  # noqa: E731
-            return jax.grad(f)(jnp.zeros((3, m), dtype))
-
-        return jax.vmap(one)(xs_a, bs_a, free, on_set)
-
-    return jax.vmap(agent, in_axes=(2, 2, 0, 0))(xs, bs, prob.end_set, fr.end)
+    del on_set  # the end node's window is the last one (``window_data``)
+    windows = jax.vmap(lambda X, D_, T_: M.window_derivatives(prob.h, prob.kappa, X, D_, T_))
+    return jax.vmap(windows, in_axes=(2, 2, 2))(xs, D, T)
 
 
 def _start_closed_form(prob, x1, B1):
     """The start terms' gradient (n, m) and Hessian (n, m, n, m) in the coordinates of node 1
-    (block-diagonal over agents): the Hessian from ``Manifold.start_derivatives``, the
-    gradient by reverse mode (see ``_windows_gradient``)."""
+    (block-diagonal over agents) from ``Manifold.start_derivatives``."""
     M = prob.manifold
     D, T = jax.vmap(M.retraction_derivatives)(x1, B1)
-    H = jax.vmap(lambda *a: M.start_derivatives(prob.h, *a)[1])(prob.start, prob.start_velocity, x1, D, T)
-    n, m = H.shape[:2]
-    g = jax.grad(lambda z: _start_z(prob, z, x1, B1))(jnp.zeros((n, m), H.dtype))  # see _windows_gradient
+    g, H = jax.vmap(lambda *a: M.start_derivatives(prob.h, *a))(prob.start, prob.start_velocity, x1, D, T)
+    n = g.shape[0]
     return g, H[:, :, None, :] * jnp.eye(n, dtype=H.dtype)[:, None, :, None]
 
 
