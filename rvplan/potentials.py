@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from ._pytree import pytree_dataclass, stack, static_field
 from .manifolds import SE2, Euclidean, Manifold, Sphere
 from .manifolds._numerics import safe_norm as _safe_norm
+from .manifolds._numerics import tiny_threshold
 from .manifolds.euclidean import quadratic_pair_derivatives
 
 
@@ -67,6 +68,22 @@ class _Obstacle:
 
     def value(self, M, x):
         return self.of_clearance(self.clearance(M, x))
+
+    def clearance_derivatives(self, M, x, B, D, T):
+        """The clearance at x and its gradient (m,) and Hessian (m, m) at z = 0 in the
+        coordinates z of R(x, Σ z_k B_k) (R the retraction; D (m, *ps), T (m, m, *ps) its
+        derivatives there). Autodiff here; ``Disk`` and ``Cap`` write them out."""
+
+        def f(z):
+            return self.clearance(M, M.retraction(x, jnp.tensordot(z, B, axes=1)))
+
+        z = jnp.zeros(B.shape[0], jnp.result_type(x, B))
+        return self.clearance(M, x), jax.grad(f)(z), jax.hessian(f)(z)
+
+    def barrier_derivatives(self, b):
+        """V and its first two derivatives as functions of the clearance, at b."""
+        G1 = jax.grad(self.of_clearance)
+        return self.of_clearance(b), G1(b), jax.grad(G1)(b)
 
     def cutoff_level(self):
         return self.cutoff
@@ -135,6 +152,15 @@ class Disk(_Obstacle):
         q = position(M, x) - self.center
         return jnp.dot(q, q) - (self.agent_radius + self.radius) ** 2
 
+    def clearance_derivatives(self, M, x, B, D, T):
+        # ‖q − c‖² − R² with q the position: ∇ = 2 ⟨D_q, q − c⟩, ∇² = 2 D_q D_qᵀ + 2 ⟨T_q, q − c⟩
+        k = jnp.size(self.center)
+        u = position(M, x) - self.center
+        Dq, Tq = D[..., :k], T[..., :k]
+        grad = 2.0 * jnp.sum(Dq * u, axis=-1)
+        hess = 2.0 * jnp.sum(Dq[:, None, :] * Dq[None], axis=-1) + 2.0 * jnp.sum(Tq * u, axis=-1)
+        return jnp.sum(u * u) - (self.agent_radius + self.radius) ** 2, grad, hess
+
     def lipschitz_gap(self, M, x):
         """‖q − c‖ − (d + r): positive exactly where ``clearance`` is, 1-Lipschitz in q."""
         q = position(M, x) - self.center
@@ -171,6 +197,23 @@ class Cap(_Obstacle):
     def lipschitz_gap(self, M, x):
         """θ − r itself: 1-Lipschitz in the geodesic distance."""
         return self.clearance(M, x)
+
+    def clearance_derivatives(self, M, x, B, D, T):
+        # θ = arccos p, p = ⟨x, c⟩: θ' = −1/sin θ, θ'' = −cos θ/sin³θ; ∇p = ⟨D, c − x⟩
+        # (⟨D, x⟩ = 0), ∇²p = ⟨T, c⟩; sin θ = ‖P_x c‖ without cancellation. At the centre
+        # and its antipode θ is not smooth: finite values there (a node at the centre is
+        # inside the cap).
+        d = self.center - x
+        w = d - jnp.sum(x * d) * x
+        s2 = jnp.sum(w * w)
+        p = jnp.sum(x * self.center)
+        safe = jnp.where(s2 < tiny_threshold(s2.dtype), jnp.ones_like(s2), s2)
+        sin = jnp.sqrt(safe)
+        t1, t2 = -1.0 / sin, -p / (safe * sin)
+        gp = jnp.sum(D * d, axis=-1)
+        hp = jnp.sum(T * self.center, axis=-1)
+        theta = jnp.arctan2(jnp.sqrt(s2), p)
+        return theta - self.radius, t1 * gp, t2 * gp[:, None] * gp[None] + t1 * hp
 
     @staticmethod
     def segment_length(M, x, y):
@@ -230,6 +273,11 @@ class Collision:
 
     def value(self, M, x, y):
         return self.of_gap(self.gap(M, x, y))
+
+    def barrier_derivatives(self, s):
+        """V and its first two derivatives as functions of the gap, at s."""
+        G1 = jax.grad(self.of_gap)
+        return self.of_gap(s), G1(s), jax.grad(G1)(s)
 
 
 def obstacle_groups(obstacles):

@@ -239,6 +239,44 @@ def test_closed_form_windows_of_free_and_fixed_ends_agree_with_autodiff():
             np.testing.assert_allclose(a, b, atol=1e-12 * scale, err_msg=f"problem {k}")
 
 
+def test_closed_form_node_potentials_agree_with_autodiff():
+    # h V at a node as the Newton system forms it without a user potential: obstacles of each
+    # kind (written out for Cap and Disk, autodiff for a general Obstacle), cut-offs, agent
+    # radii, a collision power, three agents (three pairs), nodes near the barriers
+    from rvplan.examples import se2_example
+
+    se2 = se2_example(steps=8).replace(
+        collision=rv.Collision(sigma=0.1, radius=0.15, power=2.0, cutoff=1.5),
+        obstacles=(
+            rv.Disk(jnp.array([-1.6, 0.55]), 0.6, tau=0.1, agent_radius=0.15, cutoff=0.4),
+            rv.Disk(jnp.array([0.6, 0.1]), 0.4, tau=0.2, agent_radius=0.15),
+            rv.Obstacle(0.05, barrier=lambda x: x[1] + 3.0 + 0.1 * jnp.sin(x[0] + x[2]), lipschitz=1.2),
+        ),
+    )
+    sphere = two_agents_on_sphere(1, N=8).replace(
+        obstacles=(
+            rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.3, 0.01),
+            rv.Cap(jnp.array([0.0, 0.6, 0.8]), 0.2, 0.1, cutoff=0.5),
+        ),
+        collision=rv.Collision(sigma=0.5, cutoff=1.0),
+    )
+    X_se2 = jnp.array([[-0.7, 0.6, 0.3], [0.2, 0.9, -1.0], [0.5, 0.75, 2.0]])  # a pair 0.34 apart
+    X_s2 = jnp.array([[0.5, 0.0, 0.866], [0.55, 0.35, 0.76]])
+    X_s2 = X_s2 / jnp.linalg.norm(X_s2, axis=-1, keepdims=True)
+    for prob, X in ((se2, X_se2), (sphere, X_s2)):
+        M = prob.manifold
+        B = jax.vmap(M.tangent_basis)(X)
+        z = jnp.zeros((X.shape[0], M.dim))
+        assert 0 < float(tg._node_potential_z(prob, z, X, B)) < np.inf  # feasible, barriers active
+        g, H = jax.jit(lambda X, B, p=prob: tg._potential_derivatives(p, X, B))(X, B)
+        autodiff = lambda X, B, p=prob: tg.grad_and_hessian(lambda z: tg._node_potential_z(p, z, X, B), z)  # noqa: E731
+        g_ad, H_ad = jax.jit(autodiff)(X, B)
+        assert float(jnp.max(jnp.abs(H_ad))) > 0 and np.all(np.isfinite(np.asarray(H_ad)))
+        scale = float(jnp.max(jnp.abs(H_ad)))
+        np.testing.assert_allclose(g, g_ad, atol=1e-11 * scale)
+        np.testing.assert_allclose(H, H_ad, atol=1e-11 * scale)
+
+
 @pytest.mark.parametrize("case", [1, 2, 3, 4])
 def test_boundary_cases_hold_and_energy_is_stationary_in_free_end_data(case):
     prob = two_agents_on_sphere(case)

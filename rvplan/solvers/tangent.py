@@ -21,9 +21,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..clearance import segments_clear
 from ..energy import agent_start, agent_window, end_window, energy_of_path, has_potential, node_potential
+from ..potentials import obstacle_groups
 
 
 class Iterate(NamedTuple):
@@ -199,6 +201,44 @@ def _windows_closed_form(prob, xs, bs, free, on_set, fr):
     return jax.vmap(windows, in_axes=(2, 2, 2))(xs, D, T)
 
 
+def _potential_derivatives(prob, X, B):
+    """h V at one node: gradient (n, m) and Hessian (n, m, n, m) in the agents' tangent
+    coordinates, V = Σ obstacles G(s(x_i)) + Σ_{i<j} G(s(x_i, x_j)) composed by the chain rule
+    from the clearances' and gaps' derivatives (``clearance_derivatives``, the collision's
+    ``gap_derivatives``; written out for the built-in shapes and spaces) and the barriers'
+    scalar derivatives (no user potential: that is differentiated by autodiff)."""
+    M, h = prob.manifold, prob.h
+    n, m = B.shape[0], M.dim
+    D, T = jax.vmap(M.retraction_derivatives)(X, B)
+    g = jnp.zeros((n, m), X.dtype)
+    diag = jnp.zeros((n, m, m), X.dtype)
+    for group in obstacle_groups(prob.obstacles):
+
+        def one(ob, x, b, d, t):
+            s, gs, Hs = ob.clearance_derivatives(M, x, b, d, t)
+            _, G1, G2 = ob.barrier_derivatives(s)
+            return G1 * gs, G2 * gs[:, None] * gs[None] + G1 * Hs
+
+        per = jax.vmap(lambda ob: jax.vmap(lambda *a: one(ob, *a))(X, B, D, T))(group)
+        g, diag = g + jnp.sum(per[0], axis=0), diag + jnp.sum(per[1], axis=0)
+    eye = jnp.eye(n, dtype=X.dtype)
+    H = diag[:, :, None, :] * eye[:, None, :, None]
+    col = prob.collision
+    if col is not None and n > 1:
+        i, j = np.triu_indices(n, 1)
+
+        def pair(xa, ba, xb, bb):
+            gs, Hs = col.gap_derivatives(M, xa, ba, xb, bb)
+            _, G1, G2 = col.barrier_derivatives(col.gap(M, xa, xb))
+            return G1 * gs, G2 * gs[:, :, None, None] * gs[None, None] + G1 * Hs
+
+        gp, Hp = jax.vmap(pair)(X[i], B[i], X[j], B[j])  # (P, 2, m), (P, 2, m, 2, m)
+        E = jnp.stack([eye[i], eye[j]], axis=1)  # (P, 2, n): the pair's agents, one-hot
+        g = g + jnp.sum(E[:, :, :, None] * gp[:, :, None, :], axis=(0, 1))
+        H = H + jnp.einsum("pai,paxby,pbj->ixjy", E, Hp, E)
+    return h * g, h * H
+
+
 def _start_closed_form(prob, x1, B1):
     """The start terms' gradient (n, m) and Hessian (n, m, n, m) in the coordinates of node 1
     (block-diagonal over agents) from ``Manifold.start_derivatives``."""
@@ -238,9 +278,11 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     padding. Returns ``(grad, (diag, sub1, sub2), used)`` where ``used`` (K, b) marks the
     coordinates that are real unknowns.
 
-    On the sphere and flat spaces the windows' derivatives are written out
-    (``Manifold.window_derivatives``: a much smaller program than autodiff through log);
-    ``closed_form=False`` differentiates them by autodiff everywhere (the tests' oracle).
+    On the sphere and flat spaces the windows' and the start term's derivatives are written
+    out (``Manifold.window_derivatives``, ``start_derivatives``: a much smaller program than
+    autodiff through log), and without a user potential the interior nodes' potentials are
+    composed from the clearances' and gaps' derivatives (``_potential_derivatives``);
+    ``closed_form=False`` differentiates all of them by autodiff (the tests' oracle).
     """
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     b = n * m
@@ -258,7 +300,11 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     g_w = jnp.moveaxis(g_a, 0, 2).reshape(N - 1, 3, b)
     H_w = {(i, j): blockdiag(i, j) for (i, j) in ((0, 0), (1, 1), (2, 2), (1, 0), (2, 1), (2, 0))}
     nodes = jnp.moveaxis(it.path, 1, 0)
-    if has_potential(prob):
+    if has_potential(prob) and closed_form and prob.potential is None:
+        g_p, H_p = jax.vmap(lambda x, B: _potential_derivatives(prob, x, B))(nodes[1:N], fr.nodes[1:N])
+        g_w = g_w.at[:, 1].add(g_p.reshape(N - 1, b))
+        H_w[1, 1] = H_w[1, 1] + H_p.reshape(N - 1, b, b)
+    elif has_potential(prob):
         g_p, H_p = jax.vmap(
             lambda x, B: grad_and_hessian(lambda z: _node_potential_z(prob, z, x, B), jnp.zeros((n, m), dtype))
         )(nodes[1:N], fr.nodes[1:N])
