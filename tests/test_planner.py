@@ -189,8 +189,13 @@ def test_closed_form_windows_and_start_agree_with_autodiff(manifold):
             np.testing.assert_allclose(H, jnp.moveaxis(H, (0, 1), (2, 3)), atol=1e-12 * scale)
             # the start term a₀ (x₀ = X[0] fixed with a velocity v₀, x₁ = X[1] moving)
             v0 = 0.8 * M.random_tangent(jax.random.PRNGKey(int(rng.integers(1 << 30))), X[0])
-            g, H = jax.jit(M.start_derivatives, static_argnums=0)(h, X[0], v0, X[1], D[1], T[1])
-            f = lambda z: agent_start(M, h, X[0], v0, M.retraction(X[1], jnp.tensordot(z, B[1], axes=1)))  # noqa: E731
+            # (and the end window of a fixed end: the same form with a κ term)
+            g, H = jax.jit(M.start_derivatives, static_argnums=(0, 6))(h, X[0], v0, X[1], D[1], T[1], kappa)
+
+            def f(z):
+                x1 = M.retraction(X[1], jnp.tensordot(z, B[1], axes=1))
+                return agent_start(M, h, X[0], v0, x1) + kappa / (2 * h) * M.sqdist(X[0], x1)
+
             g_ad, H_ad = jax.jit(lambda: tg.grad_and_hessian(f, jnp.zeros(M.dim)))()
             scale = float(jnp.max(jnp.abs(H_ad)))
             np.testing.assert_allclose(g, g_ad, atol=1e-10 * scale, err_msg=f"start, {spacing}")
@@ -228,6 +233,15 @@ def test_closed_form_windows_of_free_and_fixed_ends_agree_with_autodiff():
         return tg.Iterate(jnp.asarray(np.stack(paths)), jnp.zeros_like(prob.start))
 
     problems = [two_agents_on_sphere(4, N=8), plane(end_set=circle), plane(end=jnp.array([1.5, 0.5]), end_set=circle)]
+    # a fixed end with a nonzero end velocity (case 2): the whole system, end window included
+    fixed = two_agents_on_sphere(2, N=8)
+    fixed = fixed.replace(end_velocity=jax.vmap(fixed.manifold.proj)(fixed.end, jnp.array([[0.3, -0.2, 0.1]] * 2)))
+    it = iterate(fixed, 9)
+    fr = tg.frame(fixed, it)
+    closed = jax.jit(tg.gradient_and_hessian)(fixed, it, fr)
+    auto = jax.jit(lambda p, i, f: tg.gradient_and_hessian(p, i, f, closed_form=False))(fixed, it, fr)
+    for a, b in zip(jax.tree.leaves(closed), jax.tree.leaves(auto)):
+        np.testing.assert_allclose(a, b, atol=1e-12 * float(jnp.max(jnp.abs(auto[1][0]))), err_msg="case 2")
     for k, prob in enumerate(problems):
         it = iterate(prob, k)
         fr = tg.frame(prob, it)

@@ -195,10 +195,12 @@ class Manifold(abc.ABC):
         fixed node has zeros). Only where ``closed_form_windows``: the sphere and flat spaces."""
         raise NotImplementedError(f"{type(self).__name__} differentiates J_h's windows by autodiff")
 
-    def start_derivatives(self, h, x0, v0, x1, D, T):
-        """Gradient (m,) and Hessian (m, m) at z = 0 of one agent's start term
-        (h/2) ‖2 (log_{x₀} x₁ − h v₀) / h²‖² (x₀, v₀ fixed) in coordinates z of x₁(z), given
-        x₁ and its derivatives D (m, *ps), T (m, m, *ps). Only where ``closed_form_windows``."""
+    def start_derivatives(self, h, x0, v0, x1, D, T, kappa=0.0):
+        """Gradient (m,) and Hessian (m, m) at z = 0 of ‖log_{x₀} x₁ − h v₀‖² / h³ +
+        κ/(2h) d(x₀, x₁)² (x₀, v₀ fixed) in coordinates z of x₁(z), given x₁ and its
+        derivatives D (m, *ps), T (m, m, *ps): one agent's start term (h/2) ½‖a₀‖² (κ = 0),
+        and its end window with a fixed end (x₀ = x_N, v₀ = −v_N, x₁ = x_{N−1}). Only where
+        ``closed_form_windows``."""
         raise NotImplementedError(f"{type(self).__name__} differentiates J_h's start term by autodiff")
 
     def dist(self, x, y):

@@ -65,11 +65,13 @@ class _Flat(Manifold):
     def retraction_derivatives(self, x, basis):
         return basis, jnp.zeros((basis.shape[0],) + basis.shape, basis.dtype)
 
-    def start_derivatives(self, h, x0, v0, x1, D, T):
-        # ‖x₁ − x₀ − h v₀‖²_w / h³
-        u = (2.0 / h**3) * self._w(x1) * (x1 - x0 - h * v0)
+    def start_derivatives(self, h, x0, v0, x1, D, T, kappa=0.0):
+        # ‖x₁ − x₀ − h v₀‖²_w / h³ + κ/(2h) ‖x₁ − x₀‖²_w
+        w = self._w(x1)
+        u = w * ((2.0 / h**3) * (x1 - x0 - h * v0) + (kappa / h) * (x1 - x0))
         grad = jnp.sum(D * u, axis=-1)
-        hess = (2.0 / h**3) * jnp.sum(D[:, None, :] * (self._w(x1) * D)[None], axis=-1) + jnp.sum(T * u, axis=-1)
+        c = 2.0 / h**3 + kappa / h
+        hess = c * jnp.sum(D[:, None, :] * (w * D)[None], axis=-1) + jnp.sum(T * u, axis=-1)
         return grad, hess
 
     def window_derivatives(self, h, kappa, X, D, T):

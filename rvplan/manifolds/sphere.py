@@ -149,19 +149,20 @@ class Sphere(Manifold):
         g1 = (d0 * dc0_1 * aw0 + d2 * dc2_1 * aw2 - (r0 * c0 + r2 * c2) * aD[1]) / h**3 - 2.0 * K * r0 * dc0_1
         return jnp.stack([g0, g1, g2]), H
 
-    def start_derivatives(self, h, x0, v0, x1, D, T):
+    def start_derivatives(self, h, x0, v0, x1, D, T, kappa=0.0):
         # ‖log_{x₀} x₁ − h v₀‖² = φ(c) − 2h r(c) ⟨x₁ − c x₀, v₀⟩ + h²‖v₀‖², c = ⟨x₀, x₁⟩: a
-        # function S(c, g) of c and g = ⟨x₁, v₀⟩ (the term is S / h³), composed as the windows.
+        # function S(c, g) of c and g = ⟨x₁, v₀⟩ (the term is S / h³ + K φ(c), K = κ/(2h)),
+        # composed as the windows.
         dxy = x1 - x0
         w = dxy - _dot(x0, dxy) * x0  # P_{x₀} x₁, without cancellation
         s2, c = _dot(w, w), _dot(x0, x1)
         p = _dot(w, v0)  # g − c ⟨x₀, v₀⟩
         k = _dot(x0, v0)
         r, d, dd = self._theta_over_sin(s2, c)
-        a = 1.0 / h**3
-        fc = a * (-2.0 * r - 2.0 * h * (d * p - r * k))
+        a, K = 1.0 / h**3, kappa / (2.0 * h)
+        fc = a * (-2.0 * r - 2.0 * h * (d * p - r * k)) - 2.0 * K * r
         fg = a * (-2.0 * h * r)
-        fcc = a * (-2.0 * d - 2.0 * h * (dd * p - 2.0 * d * k))
+        fcc = a * (-2.0 * d - 2.0 * h * (dd * p - 2.0 * d * k)) - 2.0 * K * d
         fcg = a * (-2.0 * h * d)
         dc, dg = _dot(D, x0 - x1), _dot(D, v0)  # ⟨D, x₁⟩ = 0
         grad = fc * dc + fg * dg

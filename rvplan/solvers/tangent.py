@@ -249,6 +249,21 @@ def _start_closed_form(prob, x1, B1):
     return g, H[:, :, None, :] * jnp.eye(n, dtype=H.dtype)[:, None, :, None]
 
 
+def _fixed_end_closed_form(prob, x, B):
+    """Window N with the end node and velocity fixed (case 2): gradient (3, n, m) and Hessian
+    (3, n, m, 3, n, m) over its blocks (node N − 1, end node, end velocity), only node N − 1's
+    nonzero: ``Manifold.start_derivatives`` of (x_N, −v_N, x_{N−1}) with the κ term (V at
+    the fixed end node has no derivative)."""
+    M = prob.manifold
+    n, m = B.shape[0], M.dim
+    D, T = jax.vmap(M.retraction_derivatives)(x, B)
+    end = lambda *a: M.start_derivatives(prob.h, *a, kappa=prob.kappa)  # noqa: E731
+    g, H = jax.vmap(end)(prob.end, -prob.end_velocity, x, D, T)
+    G = jnp.zeros((3, n, m), g.dtype).at[0].set(g)
+    blocks = H[:, :, None, :] * jnp.eye(n, dtype=H.dtype)[:, None, :, None]  # (n, m, n, m)
+    return G, jnp.zeros((3, n, m, 3, n, m), H.dtype).at[0, :, :, 0].set(blocks)
+
+
 def grad_and_hessian(f, z, *args):
     """Gradient and Hessian in one forward-over-reverse pass."""
 
@@ -318,8 +333,11 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     g_w = g_w.at[0, 1].add(g_s.reshape(b))
     H_w[1, 1] = H_w[1, 1].at[0].add(H_s.reshape(b, b))
 
-    z3 = jnp.zeros((3, n, m), dtype)
-    g_e, H_e = grad_and_hessian(lambda z: _end_window_z(prob, it, fr, z), z3)
+    if closed_form and prob.manifold.closed_form_windows and prob.case == 2:
+        g_e, H_e = _fixed_end_closed_form(prob, nodes[N - 1], fr.nodes[N - 1])
+    else:
+        z3 = jnp.zeros((3, n, m), dtype)
+        g_e, H_e = grad_and_hessian(lambda z: _end_window_z(prob, it, fr, z), z3)
     g_e, H_e = g_e.reshape(3, b), H_e.reshape(3, b, 3, b)
     g_all = jnp.concatenate([g_w, g_e[None]])  # (N, 3, b): window c = 1 … N
     H_all = {ij: jnp.concatenate([H, H_e[None, ij[0], :, ij[1], :]]) for ij, H in H_w.items()}
