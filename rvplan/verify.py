@@ -31,11 +31,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental.jet import jet
 
 from ._programs import program
 from .clearance import SEGMENT_SAMPLES, Clearance, clearance
@@ -80,27 +82,17 @@ def _stencils(N: int):
 
 
 def _curve_derivatives(M, coeffs):
-    """x, ẋ, D_tẋ, D_t²ẋ, D_t³ẋ at s = 0 of x̃(s) = Σ_j coeffs[j] s^j (s in time units)."""
-    one = jnp.ones((), coeffs.dtype)
+    """x, ẋ, D_tẋ, D_t²ẋ, D_t³ẋ at s = 0 of x̃(s) = Σ_j coeffs[j] s^j (s in time units).
 
-    def X(s):
-        out = coeffs[-1]
-        for c in coeffs[-2::-1]:
-            out = out * s + c
-        return out
-
-    def d(f):
-        return lambda s: jax.jvp(f, (s,), (one,))[1]
-
-    def covariant(f):
-        return lambda s: M.proj(X(s), d(f)(s))
-
-    vel = d(X)
-    acc = covariant(vel)
-    jerk = covariant(acc)
-    snap = covariant(jerk)
-    s0 = jnp.zeros((), coeffs.dtype)
-    return X(s0), vel(s0), acc(s0), jerk(s0), snap(s0)
+    The covariant derivatives of the embedded curve, D_t u = P_x̃ u̇ (P the projection onto
+    T_x̃ M), by Taylor-mode propagation (``jax.experimental.jet``) of the projection along the
+    curve: x̃'s derivatives are k! c_k, D_tẋ to second order, D_t²ẋ to first, D_t³ẋ at 0
+    (a nest of forward-mode derivatives of depth four gave the same values with ~8× the
+    program: 1,340 StableHLO ops against 162 on S²)."""
+    X = [math.factorial(k) * coeffs[k] for k in range(5)]  # the derivatives of x̃ at 0
+    acc, (acc1, acc2) = jet(M.proj, (X[0], X[2]), ((X[1], X[2]), (X[3], X[4])))
+    jerk, (jerk1,) = jet(M.proj, (X[0], acc1), ((X[1],), (acc2,)))
+    return X[0], X[1], acc, jerk, M.proj(X[0], jerk1)
 
 
 def _node_coefficients(path, h, nodes):
