@@ -98,12 +98,24 @@ def lookup(key, build):
 #: 19.3 -> 14.8 s)
 CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
+#: and for the programs that run once per problem (validation, starts, certificates,
+#: residuals, neighbour lists: everything but the solvers' iterations), LLVM's optimisation
+#: level 0: the same arithmetic (XLA never enables fast-math), slower kernels, a much shorter
+#: compile (the sphere demo's start program 1.42 -> ~0.6 s, its run 2 -> 3 ms). The solvers'
+#: programs, which iterate and are re-run warm, keep XLA's default level.
+ONCE_OPTIONS = CPU_OPTIONS | {"xla_backend_optimization_level": 0}
 
-def compile_lowered(lowered):
-    """``lowered.compile()``, with ``CPU_OPTIONS`` on the CPU backend where XLA accepts them."""
+
+def cpu_options(once: bool) -> dict:
+    """The XLA:CPU options of a program (``ONCE_OPTIONS`` for one that runs once per problem)."""
+    return ONCE_OPTIONS if once else CPU_OPTIONS
+
+
+def compile_lowered(lowered, once=False):
+    """``lowered.compile()``, with ``cpu_options(once)`` on the CPU backend where XLA accepts them."""
     if jax.default_backend() == "cpu":
         try:
-            return lowered.compile(compiler_options=CPU_OPTIONS)
+            return lowered.compile(compiler_options=cpu_options(once))
         except Exception:  # an XLA that no longer knows an option: compile with its defaults
             pass
     return lowered.compile()
@@ -156,35 +168,36 @@ def sizes(lowered, compiled):
     return {"stablehlo_ops": stablehlo, "kernels": kernels}
 
 
-def build(fun, args, *, name, parts=(), disk=True):
+def build(fun, args, *, name, parts=(), disk=True, once=False):
     """The compiled program of ``fun`` for the structure of ``args`` (a tuple of positional
     pytrees): loaded from the disk cache where it holds one for this function, ``parts``
     (hashable, printable data the program depends on besides its arguments) and the
     arguments' structure; otherwise traced, lowered and compiled, and stored. ``disk``: False
-    for a function whose code the cache's fingerprint does not cover (not rvplan's)."""
+    for a function whose code the cache's fingerprint does not cover (not rvplan's).
+    ``once``: a program that runs once per problem (``ONCE_OPTIONS``)."""
     leaves, treedef = jax.tree.flatten(args)
     avals = [_disk_leaf(x) for x in leaves]
     key = None
     usable = disk and None not in avals and _diskcache.keyable(treedef, parts)
     if usable and _diskcache.directory() is not None:
-        options = CPU_OPTIONS if jax.default_backend() == "cpu" else {}
+        options = cpu_options(once) if jax.default_backend() == "cpu" else {}
         key = _diskcache.key_of((name, parts, str(treedef), tuple(avals), sorted(options.items())))
         t0 = time.perf_counter()
         loaded = _diskcache.load(key, name)
         if loaded is not None:
             _record({"name": name, "source": "disk", "load": time.perf_counter() - t0})
-            return _FromDisk(loaded, key, lambda: _compile(fun, args, name, None))
-    return _compile(fun, args, name, key)
+            return _FromDisk(loaded, key, lambda: _compile(fun, args, name, None, once))
+    return _compile(fun, args, name, key, once)
 
 
-def _compile(fun, args, name, key):
+def _compile(fun, args, name, key, once=False):
     """Trace, lower and compile ``fun`` for ``args``; store it under ``key`` (unless None)."""
     t0 = time.perf_counter()
     traced = jax.jit(fun, keep_unused=True).trace(*args)
     t1 = time.perf_counter()
     lowered = traced.lower()
     t2 = time.perf_counter()
-    compiled, from_jax_cache = _compiled_and_where_from(lowered)
+    compiled, from_jax_cache = _compiled_and_where_from(lowered, once)
     t3 = time.perf_counter()
     source = "jax cache" if from_jax_cache else "compiled"
     entry = {"name": name, "source": source, "trace": t1 - t0, "lower": t2 - t1, "compile": t3 - t2}
@@ -198,7 +211,7 @@ def _compile(fun, args, name, key):
     return compiled
 
 
-def _compiled_and_where_from(lowered):
+def _compiled_and_where_from(lowered, once=False):
     """(compiled program, whether JAX's persistent compilation cache served it)."""
     hits = []
 
@@ -208,7 +221,7 @@ def _compiled_and_where_from(lowered):
 
     jax.monitoring.register_event_listener(listener)
     try:
-        compiled = compile_lowered(lowered)
+        compiled = compile_lowered(lowered, once)
     finally:
         jax.monitoring.unregister_event_listener(listener)
     return compiled, bool(hits)
@@ -248,8 +261,9 @@ def _storable(compiled) -> bool:
         return False
 
 
-def program(fun=None, *, static_argnames=()):
-    """``jax.jit`` whose executables live in the bounded cache (and on disk).
+def program(fun=None, *, static_argnames=(), once=False):
+    """``jax.jit`` whose executables live in the bounded cache (and on disk); ``once``: a
+    program that runs once per problem in little time, compiled with ``ONCE_OPTIONS``.
 
     Called on concrete values, the program for their structure (pytree structure, shapes,
     dtypes, shardings and the static arguments' values) is looked up, loaded or compiled
@@ -257,7 +271,7 @@ def program(fun=None, *, static_argnames=()):
     as ``jax.jit``: the enclosing program owns the compiled code.
     """
     if fun is None:
-        return functools.partial(program, static_argnames=static_argnames)
+        return functools.partial(program, static_argnames=static_argnames, once=once)
     static_argnames = tuple(static_argnames)
     jitted = jax.jit(fun, static_argnames=static_argnames)
     signature = inspect.signature(fun)
@@ -282,7 +296,8 @@ def program(fun=None, *, static_argnames=()):
                 return fun(**dict(zip(names, values)), **dict(statics))
 
             fresh.__name__, fresh.__qualname__ = fun.__name__, fun.__qualname__
-            return build(fresh, dynamic, name=name, parts=(names, statics), disk=fun.__module__.startswith("rvplan."))
+            disk = fun.__module__.startswith("rvplan.")
+            return build(fresh, dynamic, name=name, parts=(names, statics), disk=disk, once=once)
 
         exe, _ = lookup(key, make)
         return exe(*dynamic)

@@ -417,7 +417,7 @@ class Profile(NamedTuple):
     radius: jax.Array  # the collision radius d (0 without a collision term)
 
 
-@program(static_argnames=("samples", "pairs"))
+@program(static_argnames=("samples", "pairs"), once=True)
 def clearance_profile(prob, path, samples: int = SEGMENT_SAMPLES, pairs: bool = True) -> Profile:
     """Obstacle clearance and pair distances at ``samples`` points of every segment
     (``pairs=False``: obstacles only). Every pair is evaluated: O(n²) memory."""
@@ -455,7 +455,7 @@ def _along(M, x, y, lo, hi):
     return jax.vmap(lambda t: M.exp(x, t * v))(s)
 
 
-@program
+@program(once=True)
 def _refine_obstacles(prob, path, group, agent, seg, index, lo, hi):
     """Pieces of segments against obstacles of one group: at PIECES + 1 points of each
     item's fraction [lo, hi] of segment ``seg`` of ``agent`` against obstacle ``index``, the
@@ -475,7 +475,7 @@ def _refine_obstacles(prob, path, group, agent, seg, index, lo, hi):
     return jax.vmap(one)(agent, seg, index, lo, hi)
 
 
-@program
+@program(once=True)
 def _refine_pairs(prob, path, first, second, seg, lo, hi):
     """Pieces of segments of agent pairs: at PIECES + 1 points of each item's fraction
     [lo, hi] of segment ``seg``, the ``pair_gap``, the distance d_ij and the lower bound of
@@ -535,7 +535,7 @@ def _prove(refine, items, bounds, margin) -> _Proof:
     return _Proof("uncertified", least, at)
 
 
-@program(static_argnames=("samples", "pairs"))
+@program(static_argnames=("samples", "pairs"), once=True)
 def _certificate_arrays(prob, path, samples, pairs):
     """The certificate's arrays in one program: the ``clearance_profile``, the whole-segment
     bounds of every obstacle group with a 1-Lipschitz gap (None for the others), and of every

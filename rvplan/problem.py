@@ -350,7 +350,7 @@ def _scalar(value, dtype):
     return jnp.asarray(value, dtype=jnp.result_type(value, dtype))
 
 
-@program
+@program(once=True)
 def _geometry(prob):
     """The geometric quantities ``Problem._validate`` checks, in one program: whether the
     fixed points lie on M and the velocities are tangent, end-set violations, the projection

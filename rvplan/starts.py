@@ -206,7 +206,10 @@ def _score(prob, path, v_end):
     """Traceable: J_h of a candidate path, +∞ unless it is finite at the nodes and the path
     is clear along every segment (all pairs)."""
     J = energy_of_path(prob, path, v_end)
-    return jnp.where(jnp.isfinite(J) & segments_clear(prob, path), J, jnp.inf)
+    # the segment test only where the nodes are feasible (a node inside a barrier settles it;
+    # a refuted segment test runs all its refinement rounds)
+    clear = jax.lax.cond(jnp.isfinite(J), lambda: segments_clear(prob, path), lambda: jnp.asarray(False))
+    return jnp.where(clear, J, jnp.inf)
 
 
 def _clear(prob, path, v_end):
@@ -286,7 +289,7 @@ def feasible_start(prob) -> Iterate:
     )
 
 
-@program(static_argnames=("feasibility",))
+@program(static_argnames=("feasibility",), once=True)
 def _checked(prob, path, feasibility=True):
     """A user's initial path in one program: whether it is finite, on M and starts at the
     start, its completed iterate (``_completed``) and (``feasibility``: few agents) whether

@@ -172,7 +172,7 @@ class Report:
         )
 
 
-@program
+@program(once=True)
 def _residual_arrays(prob, path, v_end):
     M, N = prob.manifold, prob.steps
     h = prob.h
