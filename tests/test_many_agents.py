@@ -20,6 +20,7 @@ from rvplan.examples import (
     ring_example,
     sphere_point,
 )
+from rvplan.solvers.linalg import banded_matvec
 
 S2 = rv.Sphere(2)
 
@@ -250,13 +251,19 @@ def test_newton_cg_pair_terms_are_the_hessian_of_the_listed_energy(which):
         g_rest, Hv_rest = jax.jvp(rest, (jnp.zeros((K, n, m)),), (v * used,))
         g = g_rest + jnp.concatenate([pt.grad, jnp.zeros((1, n, m))]) * used
         Hv = Hv_rest + ncg.pair_product(pt, v * used) * used
-        return g_ref, Hv_ref, g, Hv, g_ref - g_rest
+        # the solver's own form of the rest: every agent's banded system (written-out derivatives)
+        g_sys, bands = ncg.agent_systems(prob, it, fr)
+        Hv_sys = jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*bands, v * used), 0, 1) * used
+        return g_ref, Hv_ref, g, Hv, g_ref - g_rest, (g_rest, Hv_rest, g_sys * used, Hv_sys)
 
     v = jax.random.normal(jax.random.PRNGKey(2), (K, n, m))
-    g_ref, Hv_ref, g, Hv, g_pairs = jax.jit(parts)(it, nb, v)
+    g_ref, Hv_ref, g, Hv, g_pairs, rest = jax.jit(parts)(it, nb, v)
     assert float(jnp.max(jnp.abs(g_pairs))) > 1e-3 * float(jnp.max(jnp.abs(g_ref)))  # the pairs matter here
     assert float(jnp.max(jnp.abs(g - g_ref))) <= 1e-10 * float(jnp.max(jnp.abs(g_ref)))
     assert float(jnp.max(jnp.abs(Hv - Hv_ref))) <= 1e-10 * float(jnp.max(jnp.abs(Hv_ref)))
+    g_rest, Hv_rest, g_sys, Hv_sys = rest
+    assert float(jnp.max(jnp.abs(g_sys - g_rest))) <= 1e-10 * float(jnp.max(jnp.abs(g_rest)))
+    assert float(jnp.max(jnp.abs(Hv_sys - Hv_rest))) <= 1e-10 * float(jnp.max(jnp.abs(Hv_rest)))
 
 
 @pytest.mark.parametrize("gaps", [(0.05, 0.3), (0.03, 0.021), (0.021, 0.0201), (0.03, 0.0), (0.0, 0.0)])
