@@ -89,11 +89,16 @@ def trial_energy(prob, it: tg.Iterate, nb):
     """(J_h, +∞ unless clear of obstacles and of the listed pairs along every segment;
     why not: 0 clear, 1 infeasible at a node, 2 an obstacle between nodes, 3 a pair between
     nodes)."""
-    obstacles = obstacles_clear(prob, it.path)
-    pairs = jnp.asarray(True) if nb is None else listed_segments_clear(prob, it.path, nb)
     J = energy(prob, it, nb)
-    why = jnp.where(~jnp.isfinite(J), 1, jnp.where(~obstacles, 2, jnp.where(~pairs, 3, 0)))
-    return jnp.where(obstacles & pairs, J, jnp.inf), why
+    finite = jnp.isfinite(J)
+
+    def segments():  # only for a trial feasible at its nodes
+        pairs = jnp.asarray(True) if nb is None else listed_segments_clear(prob, it.path, nb)
+        return obstacles_clear(prob, it.path), pairs
+
+    obstacles, pairs = jax.lax.cond(finite, segments, lambda: (jnp.asarray(True), jnp.asarray(True)))
+    why = jnp.where(~finite, 1, jnp.where(~obstacles, 2, jnp.where(~pairs, 3, 0)))
+    return jnp.where(finite & obstacles & pairs, J, jnp.inf), why
 
 
 # -- the per-agent preconditioner ---------------------------------------------------------
