@@ -46,6 +46,12 @@ def c2_cutoff(f, rho, rho0):
     return jnp.where(inside, f(safe) - f0 - f1 * d - 0.5 * f2 * d**2, 0.0)
 
 
+def _with_derivatives(f, s):
+    """f(s), f'(s), f''(s) of a scalar barrier profile."""
+    f1 = jax.grad(f)
+    return f(s), f1(s), jax.grad(f1)(s)
+
+
 def _cut_barrier(f, b, b0):
     """f(b) (+∞ for b ≤ 0); with an influence level ``b0`` its C² cut-off, exactly 0 for b ≥ b0."""
     if b0 is None:
@@ -82,8 +88,7 @@ class _Obstacle:
 
     def barrier_derivatives(self, b):
         """V and its first two derivatives as functions of the clearance, at b."""
-        G1 = jax.grad(self.of_clearance)
-        return self.of_clearance(b), G1(b), jax.grad(G1)(b)
+        return _with_derivatives(self.of_clearance, b)
 
     def cutoff_level(self):
         return self.cutoff
@@ -276,8 +281,7 @@ class Collision:
 
     def barrier_derivatives(self, s):
         """V and its first two derivatives as functions of the gap, at s."""
-        G1 = jax.grad(self.of_gap)
-        return self.of_gap(s), G1(s), jax.grad(G1)(s)
+        return _with_derivatives(self.of_gap, s)
 
 
 def obstacle_groups(obstacles):

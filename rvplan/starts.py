@@ -32,13 +32,12 @@ from .clearance import (
     listed_segments_clear,
     obstacle_clearance,
     obstacles_clear,
-    segments_clear,
 )
 from .energy import agent_kinetic, energy_of_path, trapezoid_weights
 from .manifolds import SE2, Euclidean
 from .potentials import obstacles_value
 from .problem import check_path
-from .solvers.tangent import Iterate
+from .solvers.tangent import Iterate, trial_energy
 
 #: detour amplitudes (× the bump scale: 1 on curved spaces, the start–end distance on flat ones)
 AMPLITUDES = (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.4)
@@ -205,11 +204,7 @@ def agent_detours(prob, it: Iterate):
 def _score(prob, path, v_end):
     """Traceable: J_h of a candidate path, +∞ unless it is finite at the nodes and the path
     is clear along every segment (all pairs)."""
-    J = energy_of_path(prob, path, v_end)
-    # the segment test only where the nodes are feasible (a node inside a barrier settles it;
-    # a refuted segment test runs all its refinement rounds)
-    clear = jax.lax.cond(jnp.isfinite(J), lambda: segments_clear(prob, path), lambda: jnp.asarray(False))
-    return jnp.where(clear, J, jnp.inf)
+    return trial_energy(prob, Iterate(path, v_end))
 
 
 def _clear(prob, path, v_end):

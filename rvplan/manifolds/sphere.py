@@ -58,16 +58,7 @@ class Sphere(Manifold):
 
     def log(self, x, y):
         # P_x(y) written with y − x: no cancellation when y is close to x.
-        dxy = y - x
-        w = dxy - _dot(x, dxy) * x
-        s2 = _dot(w, w)  # sin²θ
-        c = _dot(x, y)  # cos θ
-        dtype = s2.dtype
-        near = (s2 < nx.series_threshold(dtype)) & (c > 0)
-        antipodal = (s2 < nx.tiny_threshold(dtype)) & (c <= 0)
-        safe = jnp.where(near | antipodal, jnp.ones_like(s2), s2)
-        s = jnp.sqrt(safe)
-        theta_over_s = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(s, c) / s)
+        w, s2, c, near, antipodal, safe, theta_over_s = self._angle_parts(x, y)
         v = theta_over_s * w
         # log is not differentiable at the antipode; the fallback direction is a constant
         # (stop_gradient spares autodiff from differentiating it everywhere else).
@@ -76,20 +67,28 @@ class Sphere(Manifold):
     def sqdist(self, x, y):
         # ‖log_x y‖² = (θ / sin θ)² sin²θ, without forming the tangent vector or the
         # antipode's fallback direction (a collision term evaluates it for every listed pair)
-        s2, c, near, antipodal, r = self._angle_parts(x, y)
+        _, s2, c, _, antipodal, _, r = self._angle_parts(x, y)
         return jnp.where(antipodal, jnp.asarray(jnp.pi**2, s2.dtype), r * r * s2)
 
     def _angle_parts(self, x, y):
-        """sin²θ (accurate for y near x), cos θ, the series and antipode masks, θ / sin θ."""
+        """P_x y (written with y − x: accurate for y near x), sin²θ = |P_x y|², cos θ, and
+        ``_ratio``'s masks, safe sin²θ and θ / sin θ."""
         dxy = y - x
         w = dxy - _dot(x, dxy) * x
         s2 = _dot(w, w)
         c = _dot(x, y)
+        return (w, s2, c, *self._ratio(s2, c))
+
+    @staticmethod
+    def _ratio(s2, c):
+        """θ / sin θ from sin²θ and cos θ, guarded: the series near θ = 0, finite at the
+        antipode (where the caller chooses). Returns the series mask, the antipode mask, sin²θ
+        with 1 where either holds (safe to divide by) and the ratio."""
         near = (s2 < nx.series_threshold(s2.dtype)) & (c > 0)
         antipodal = (s2 < nx.tiny_threshold(s2.dtype)) & (c <= 0)
         safe = jnp.where(near | antipodal, jnp.ones_like(s2), s2)
         r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) / jnp.sqrt(safe))
-        return s2, c, near, antipodal, r
+        return near, antipodal, safe, r
 
     def retraction_derivatives(self, x, basis):
         # (x + v)/|x + v| = x + v − ½|v|² x + O(|v|³), the basis orthonormal
@@ -170,14 +169,12 @@ class Sphere(Manifold):
         hess = fc * _dot(T, x0) + fg * _dot(T, v0) + fcc * dc[:, None] * dc[None] + cross + cross.T
         return grad, hess
 
-    @staticmethod
-    def _theta_over_sin(s2, c):
-        """r = θ / sin θ and its first two derivatives in c = cos θ, from sin²θ and cos θ:
-        r' = −(1 − c r) / sin²θ, r'' = (r + 3 c r') / sin²θ (series in sin²θ near θ = 0;
-        finite at the antipode)."""
-        near = (s2 < nx.series_threshold(s2.dtype)) & (c > 0)
-        safe = jnp.where(near | (s2 < nx.tiny_threshold(s2.dtype)), jnp.ones_like(s2), s2)
-        r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) / jnp.sqrt(safe))
+    @classmethod
+    def _theta_over_sin(cls, s2, c):
+        """r = θ / sin θ (``_ratio``) and its first two derivatives in c = cos θ, from sin²θ
+        and cos θ: r' = −(1 − c r) / sin²θ, r'' = (r + 3 c r') / sin²θ (series in sin²θ near
+        θ = 0; finite at the antipode)."""
+        near, _, safe, r = cls._ratio(s2, c)
         d = jnp.where(near, -0.5 * nx.poly(s2, _PHI2), -(1.0 - c * r) / safe)
         dd = jnp.where(near, nx.poly(s2, _R2), (r + 3.0 * c * d) / safe)
         return r, d, dd
@@ -186,8 +183,7 @@ class Sphere(Manifold):
         # θ² = φ(c), c = ⟨a, b⟩ of the retracted points a = x + bxᵀ z₀ − ½|z₀|² x + O(3), b alike:
         # ∇c = (bx y, by x), ∇²c = [[−c I, bx byᵀ], [by bxᵀ, −c I]], φ' = −2 θ/sin θ and
         # φ'' = 2 (1 − c θ/sin θ) / sin²θ, both smooth in sin²θ (series near θ = 0).
-        s2, c, near, antipodal, r = self._angle_parts(x, y)  # at the antipode: finite values
-        safe = jnp.where(near | antipodal, jnp.ones_like(s2), s2)
+        _, s2, c, near, _, safe, r = self._angle_parts(x, y)  # at the antipode: finite values
         dtype = s2.dtype
         p1 = -2.0 * r
         p2 = jnp.where(near, nx.poly(s2, _PHI2), 2.0 * (1.0 - c * r) / safe)

@@ -24,7 +24,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..clearance import segments_clear
 from . import driver
 from . import tangent as tg
 from .linalg import banded_matvec, banded_solve
@@ -115,8 +114,7 @@ def _candidate(prob, s: State, lam, scale, max_step):
     pred = -(jnp.sum(s.grad * p) + 0.5 * jnp.sum(p * banded_matvec(diag, sub1, sub2, p)))
     trial = tg.retract(prob, s.it, s.frame, p.reshape(N + 1, n, m))
     J_nodes = tg.energy_at(prob, trial)
-    # the segment test only for a trial feasible at its nodes
-    clear = jax.lax.cond(jnp.isfinite(J_nodes), lambda: segments_clear(prob, trial.path), lambda: jnp.asarray(False))
+    clear = tg.clear_where_feasible(prob, trial.path, J_nodes)
     J_t = jnp.where(clear, J_nodes, jnp.inf)
     between = ok & jnp.isfinite(J_nodes) & ~clear
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)

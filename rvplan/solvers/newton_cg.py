@@ -259,13 +259,12 @@ def _node_pairs(prob, X, P, nbr, valid, w, derivatives):
     """One node's ``PairTerms`` rows. ``derivatives(x, px, y, py)``: the gap's gradient (2, m)
     and Hessian (2, m, 2, m) in the pair's coordinates, px, py the agents' frame data (a
     pytree per agent; ``P`` stacked over agents)."""
-    G1 = jax.grad(prob.collision.of_gap)
-    G2 = jax.grad(G1)
 
     def pair(x, px, y, py, ok):
         gs, Hs = derivatives(x, px, y, py)
         s = jnp.where(ok, prob.collision.gap(prob.manifold, x, y), 1.0)  # an unused slot holds the agent itself
-        g1, g2 = w * G1(s), w * G2(s)
+        _, G1, G2 = prob.collision.barrier_derivatives(s)
+        g1, g2 = w * G1, w * G2
         gn = g2 * gs[:, :, None, None] * gs[None, None]  # (2, m, 2, m)
         H = gn + g1 * Hs
         keep = lambda a: jnp.where(ok, a, 0.0)  # noqa: E731

@@ -221,8 +221,7 @@ def _potential_derivatives(prob, X, B):
 
         per = jax.vmap(lambda ob: jax.vmap(lambda *a: one(ob, *a))(X, B, D, T))(group)
         g, diag = g + jnp.sum(per[0], axis=0), diag + jnp.sum(per[1], axis=0)
-    eye = jnp.eye(n, dtype=X.dtype)
-    H = diag[:, :, None, :] * eye[:, None, :, None]
+    H = _per_agent(diag)
     col = prob.collision
     if col is not None and n > 1:
         i, j = np.triu_indices(n, 1)
@@ -233,35 +232,41 @@ def _potential_derivatives(prob, X, B):
             return G1 * gs, G2 * gs[:, :, None, None] * gs[None, None] + G1 * Hs
 
         gp, Hp = jax.vmap(pair)(X[i], B[i], X[j], B[j])  # (P, 2, m), (P, 2, m, 2, m)
+        eye = jnp.eye(n, dtype=X.dtype)
         E = jnp.stack([eye[i], eye[j]], axis=1)  # (P, 2, n): the pair's agents, one-hot
         g = g + jnp.sum(E[:, :, :, None] * gp[:, :, None, :], axis=(0, 1))
         H = H + jnp.einsum("pai,paxby,pbj->ixjy", E, Hp, E)
     return h * g, h * H
 
 
-def _start_closed_form(prob, x1, B1):
-    """The start terms' gradient (n, m) and Hessian (n, m, n, m) in the coordinates of node 1
-    (block-diagonal over agents) from ``Manifold.start_derivatives``."""
+def _per_agent(H):
+    """Per-agent blocks (n, m, m) as the block-diagonal (n, m, n, m) of all agents."""
+    return H[:, :, None, :] * jnp.eye(H.shape[0], dtype=H.dtype)[:, None, :, None]
+
+
+def _one_node_terms(prob, x0, v0, x1, B1, kappa=0.0):
+    """Every agent's ‖log_{x₀} x₁ − h v₀‖² / h³ + κ/(2h) d(x₀, x₁)² in the coordinates of x₁
+    (``Manifold.start_derivatives``): gradient (n, m), block-diagonal Hessian (n, m, n, m)."""
     M = prob.manifold
     D, T = jax.vmap(M.retraction_derivatives)(x1, B1)
-    g, H = jax.vmap(lambda *a: M.start_derivatives(prob.h, *a))(prob.start, prob.start_velocity, x1, D, T)
-    n = g.shape[0]
-    return g, H[:, :, None, :] * jnp.eye(n, dtype=H.dtype)[:, None, :, None]
+    g, H = jax.vmap(lambda *a: M.start_derivatives(prob.h, *a, kappa=kappa))(x0, v0, x1, D, T)
+    return g, _per_agent(H)
+
+
+def _start_closed_form(prob, x1, B1):
+    """The start terms' gradient (n, m) and Hessian (n, m, n, m) in the coordinates of node 1."""
+    return _one_node_terms(prob, prob.start, prob.start_velocity, x1, B1)
 
 
 def _fixed_end_closed_form(prob, x, B):
     """Window N with the end node and velocity fixed (case 2): gradient (3, n, m) and Hessian
     (3, n, m, 3, n, m) over its blocks (node N − 1, end node, end velocity), only node N − 1's
-    nonzero: ``Manifold.start_derivatives`` of (x_N, −v_N, x_{N−1}) with the κ term (V at
-    the fixed end node has no derivative)."""
-    M = prob.manifold
-    n, m = B.shape[0], M.dim
-    D, T = jax.vmap(M.retraction_derivatives)(x, B)
-    end = lambda *a: M.start_derivatives(prob.h, *a, kappa=prob.kappa)  # noqa: E731
-    g, H = jax.vmap(end)(prob.end, -prob.end_velocity, x, D, T)
+    nonzero: the start term's form of (x_N, −v_N, x_{N−1}) with the κ term (V at the fixed
+    end node has no derivative)."""
+    g, H = _one_node_terms(prob, prob.end, -prob.end_velocity, x, B, prob.kappa)
+    n, m = g.shape
     G = jnp.zeros((3, n, m), g.dtype).at[0].set(g)
-    blocks = H[:, :, None, :] * jnp.eye(n, dtype=H.dtype)[:, None, :, None]  # (n, m, n, m)
-    return G, jnp.zeros((3, n, m, 3, n, m), H.dtype).at[0, :, :, 0].set(blocks)
+    return G, jnp.zeros((3, n, m, 3, n, m), H.dtype).at[0, :, :, 0].set(H)
 
 
 def grad_and_hessian(f, z, *args):
@@ -378,11 +383,19 @@ def energy_at(prob, it: Iterate):
     return energy_of_path(prob, it.path, it.v_end)
 
 
+def clear_where_feasible(prob, path, J):
+    """``clearance.segments_clear`` of a path whose J_h at the nodes is J, run only where J is
+    finite (a node inside a barrier already settles it, and a refuted segment test runs all
+    its refinement rounds); False otherwise."""
+    return jax.lax.cond(jnp.isfinite(J), lambda: segments_clear(prob, path), lambda: jnp.asarray(False))
+
+
 def trial_energy(prob, it: Iterate):
     """J_h of a trial iterate, +∞ unless its path is clear of obstacles and of the other
     agents at dense points of every segment (``clearance.segments_clear``, the certificate's
     test): the solvers accept no step that tunnels between nodes."""
-    return jnp.where(segments_clear(prob, it.path), energy_at(prob, it), jnp.inf)
+    J = energy_at(prob, it)
+    return jnp.where(clear_where_feasible(prob, it.path, J), J, jnp.inf)
 
 
 def node_gradient_norm(prob, grad):
