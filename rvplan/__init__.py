@@ -43,6 +43,7 @@ from .manifolds import Product as Product
 from .manifolds import Sphere as Sphere
 from .plot import animate as animate
 from .plot import plot as plot
+from .potentials import Ball as Ball
 from .potentials import Cap as Cap
 from .potentials import Collision as Collision
 from .potentials import Disk as Disk

@@ -21,6 +21,10 @@ path the bounds settle passes the sampled test too. Callers:
 * ``rv.clearance`` (``clearance``) reports the minima at the same dense points: the
   certificate a converged solution must pass.
 
+Moving obstacles are taken where they stand at each point's time: a path is read as
+moving along its segments at constant speed, node k at t_k = k h, so the point at fraction s
+of segment k is at time t_k + s h (``dense_times``); their bounds add the centre's motion.
+
 Shapes: ``path`` (n, N + 1, *ps); dense points (n, N, samples, *ps).
 """
 
@@ -39,13 +43,14 @@ from ._programs import program
 from .manifolds import SE2, Euclidean, Sphere
 from .manifolds._numerics import safe_norm
 from .potentials import (
+    any_moving,
     group_segment_bounds,
     obstacle_groups,
     obstacles_clearance,
     obstacles_segment_bound,
     position,
 )
-from .problem import check_path
+from .problem import check_path, node_times
 
 #: dense points per segment in the solvers' step acceptance, the starts and ``rv.clearance``
 #: (one number, so that a path the solver accepts is one the certificate passes)
@@ -62,6 +67,14 @@ def segment_points(M, x, y, samples: int):
 def dense_points(M, path, samples: int):
     """Points along every geodesic segment of every agent: (n, N, samples, *ps)."""
     return jax.vmap(jax.vmap(lambda x, y: segment_points(M, x, y, samples)))(path[:, :-1], path[:, 1:])
+
+
+def dense_times(times, samples: int):
+    """The times of ``dense_points`` (N, samples) from the nodes' times (N + 1,) (None: none)."""
+    if times is None:
+        return None
+    s = jnp.linspace(0.0, 1.0, samples, dtype=times.dtype)
+    return times[:-1, None] + s * (times[1:] - times[:-1])[:, None]
 
 
 def bound_margin(path):
@@ -91,34 +104,52 @@ def _pieces_proven(gaps, lengths, margin):
 # -- obstacles ----------------------------------------------------------------------------
 
 
-def obstacle_clearance(prob, points):
-    """Smallest obstacle clearance at every dense point (n, N, samples) (+∞ without obstacles)."""
+def obstacle_clearance(prob, points, times=None):
+    """Smallest obstacle clearance at every dense point (n, N, samples) (+∞ without
+    obstacles); moving obstacles where they stand at the points' ``times`` (N, samples)
+    (default: the problem's, ``dense_times``)."""
     M = prob.manifold
     if not prob.obstacles:
         return jnp.full(points.shape[:3], jnp.inf, points.dtype)
     flat = points.reshape((-1,) + tuple(M.point_shape))
-    return jax.vmap(lambda x: obstacles_clearance(M, prob.obstacles, x))(flat).reshape(points.shape[:3])
+    if not any_moving(prob.obstacles):
+        return jax.vmap(lambda x: obstacles_clearance(M, prob.obstacles, x))(flat).reshape(points.shape[:3])
+    if times is None:
+        times = dense_times(node_times(prob, points.dtype), points.shape[2])
+    t = jnp.broadcast_to(times, points.shape[:3]).reshape(-1)
+    return jax.vmap(lambda x, s: obstacles_clearance(M, prob.obstacles, x, s))(flat, t).reshape(points.shape[:3])
 
 
-def obstacles_settled(prob, path):
+def obstacles_settled(prob, path, times=None):
     """Traceable: every segment proven clear of every obstacle by the Lipschitz bound, or
-    None where an obstacle has none (a general ``Obstacle``)."""
-    lb = obstacles_segment_bound(prob.manifold, prob.obstacles, path)
+    None where an obstacle has none (a general ``Obstacle``). ``times``: the nodes' (N + 1,),
+    default the problem's."""
+    times = node_times(prob, path.dtype) if times is None else times
+    lb = obstacles_segment_bound(prob.manifold, prob.obstacles, path, times)
     return None if lb is None else jnp.all(lb > bound_margin(path))
 
 
-def _obstacles_sampled(prob, path, samples):
+def _obstacles_sampled(prob, path, samples, times=None):
     """Every obstacle clear at the samples, and proven clear between them where it has a
-    1-Lipschitz gap (the smallest gap of a group of one kind is 1-Lipschitz too)."""
+    1-Lipschitz gap (the smallest gap of a group of one kind is 1-Lipschitz too; a moving
+    group's constant adds its fastest centre's motion). ``times``: the nodes' (N + 1,)."""
     M = prob.manifold
+    times = node_times(prob, path.dtype) if times is None else times
     pts = dense_points(M, path, samples)
-    ok = jnp.all(obstacle_clearance(prob, pts) > 0)  # False on NaN
+    at_s = dense_times(times, samples)
+    ok = jnp.all(obstacle_clearance(prob, pts, at_s) > 0)  # False on NaN
     margin = bound_margin(path)
     for group in obstacle_groups(prob.obstacles):
         if not group.has_bound():
             continue
-        gap = jax.vmap(lambda ob: jax.vmap(jax.vmap(jax.vmap(lambda x: ob.lipschitz_gap(M, x))))(pts))(group)
         length = jax.vmap(jax.vmap(lambda x, y: type(group).segment_length(M, x, y)))(path[:, :-1], path[:, 1:])
+        if group.moving:
+            gap_at = lambda ob, x, t: ob.at(M, t).lipschitz_gap(M, x)  # noqa: E731
+            per = jax.vmap(jax.vmap(jax.vmap(gap_at, (None, 0, 0)), (None, 0, 0)), (None, 0, None))
+            gap = jax.vmap(lambda ob: per(ob, pts, at_s))(group)
+            length = length + jnp.max(jax.vmap(lambda ob: ob.motion(jnp.diff(times)))(group), axis=0)
+        else:
+            gap = jax.vmap(lambda ob: jax.vmap(jax.vmap(jax.vmap(lambda x: ob.lipschitz_gap(M, x))))(pts))(group)
         ok = ok & _pieces_proven(jnp.min(gap, axis=0), length, margin)
     return ok
 
@@ -225,10 +256,10 @@ def segments_settled(prob, path):
     return settled
 
 
-def _all_sampled(prob, path, samples):
+def _all_sampled(prob, path, samples, times=None):
     """Obstacles as ``_obstacles_sampled``; every pair clear at the samples and proven clear
     between them (``pair_gap`` with ``pair_rate``)."""
-    ok = _obstacles_sampled(prob, path, samples) if prob.obstacles else jnp.all(jnp.isfinite(path))
+    ok = _obstacles_sampled(prob, path, samples, times) if prob.obstacles else jnp.all(jnp.isfinite(path))
     if prob.collision is not None and prob.n_agents > 1:
         M, col = prob.manifold, prob.collision
         i, j = np.triu_indices(prob.n_agents, 1)
@@ -376,7 +407,7 @@ def _unless_settled(sampled, settled, samples, prob, path, *rest):
     M = prob.manifold
 
     def round_ok(r):
-        return sampled(prob, _chunk(M, path, r), *rest, samples)
+        return sampled(prob, _chunk(M, path, r), *rest, samples, _chunk_times(prob, path, r))
 
     def more(c):
         r, done, _, _ = c
@@ -392,6 +423,16 @@ def _unless_settled(sampled, settled, samples, prob, path, *rest):
     init = (jnp.asarray(0), settled, settled, jnp.asarray(True))
     _, _, ok, fine = jax.lax.while_loop(more, body, init)
     return jnp.all(jnp.isfinite(path)) & (ok | fine)
+
+
+def _chunk_times(prob, path, r):
+    """The nodes' times of ``_chunk``'s round r (None where nothing depends on time)."""
+    times = node_times(prob, path.dtype)
+    if times is None:
+        return None
+    N = path.shape[1] - 1
+    f = jnp.maximum(r - 1, 0) * N + jnp.arange(N + 1)
+    return jnp.where(r == 0, times, f.astype(path.dtype) * (prob.horizon / (PIECES * N)))
 
 
 def _chunk(M, path, r):
@@ -461,16 +502,18 @@ def _refine_obstacles(prob, path, group, agent, seg, index, lo, hi):
     item's fraction [lo, hi] of segment ``seg`` of ``agent`` against obstacle ``index``, the
     1-Lipschitz gap g, the clearance (the certificate's units) and the lower bound of g on
     each of the PIECES pieces."""
-    M = prob.manifold
+    M, h = prob.manifold, prob.h
     length = type(group).segment_length
 
     def one(a, k, o, s0, s1):
         ob = jax.tree.map(lambda leaf: leaf[o], group)
         x, y = path[a, k], path[a, k + 1]
         pts = _along(M, x, y, s0, s1)
-        g = jax.vmap(lambda p: ob.lipschitz_gap(M, p))(pts)
-        value = jax.vmap(lambda p: ob.clearance(M, p))(pts)
-        return g, value, pair_segment_bound(g[:-1], g[1:], length(M, x, y) * (s1 - s0) / PIECES, 0.0)
+        t = (k + s0 + (s1 - s0) * jnp.linspace(0.0, 1.0, PIECES + 1, dtype=x.dtype)) * h  # the points' times
+        g = jax.vmap(lambda p, s: ob.at(M, s).lipschitz_gap(M, p))(pts, t)
+        value = jax.vmap(lambda p, s: ob.at(M, s).clearance(M, p))(pts, t)
+        rate = length(M, x, y) + ob.motion(h)  # per unit fraction of the segment
+        return g, value, pair_segment_bound(g[:-1], g[1:], rate * (s1 - s0) / PIECES, 0.0)
 
     return jax.vmap(one)(agent, seg, index, lo, hi)
 
@@ -542,7 +585,10 @@ def _certificate_arrays(prob, path, samples, pairs):
     pair (None where ``pairs`` is False or there is no collision term)."""
     M, col = prob.manifold, prob.collision
     profile = clearance_profile(prob, path, samples, pairs)
-    groups = tuple(group_segment_bounds(M, g, path) if g.has_bound() else None for g in obstacle_groups(prob.obstacles))
+    times = node_times(prob, path.dtype)
+    groups = tuple(
+        group_segment_bounds(M, g, path, times) if g.has_bound() else None for g in obstacle_groups(prob.obstacles)
+    )
     with_pairs = pairs and col is not None and prob.n_agents > 1
     return profile, groups, all_pair_bounds(prob, path) if with_pairs else None
 

@@ -28,20 +28,22 @@ import jax.numpy as jnp
 
 from .neighbors import pair_potential
 from .potentials import obstacles_value
-from .problem import check_path
+from .problem import check_path, node_times
 
 
-def node_potential(prob, X, pairs=None, collisions=True):
-    """V(x_{1,k}, …, x_{n,k}) at one time: obstacles + collision pairs (once each) + user V.
+def node_potential(prob, X, pairs=None, collisions=True, t=None):
+    """V(x_{1,k}, …, x_{n,k}, t_k) at one time t: obstacles (where they stand at t) +
+    collision pairs (once each) + user V (``V(X)`` or ``V(X, t)``).
 
     ``pairs``: None (every pair) or this node's neighbour list ``(nbr, valid)``
     (``rvplan.neighbors``), which must hold every pair closer than the collision's cutoff.
     ``collisions=False`` leaves the pair terms out (Newton–CG differentiates them itself).
+    ``t`` may be None only where nothing depends on time (``prob.time_dependent``).
     """
     M = prob.manifold
     total = jnp.zeros((), dtype=X.dtype)
     if prob.obstacles:
-        total = total + jnp.sum(jax.vmap(lambda x: obstacles_value(M, prob.obstacles, x))(X))
+        total = total + jnp.sum(jax.vmap(lambda x: obstacles_value(M, prob.obstacles, x, t))(X))
     with_pairs = collisions and prob.collision is not None and X.shape[0] > 1
     if with_pairs and pairs is not None:
         total = total + pair_potential(M, prob.collision, X, *pairs)
@@ -50,8 +52,17 @@ def node_potential(prob, X, pairs=None, collisions=True):
         i, j = jnp.triu_indices(n, 1)
         total = total + jnp.sum(jax.vmap(lambda a, b: prob.collision.value(M, a, b))(X[i], X[j]))
     if prob.potential is not None:
-        total = total + prob.potential(X)
+        total = total + user_potential(prob, X, t)
     return total
+
+
+def user_potential(prob, X, t):
+    """The user's V at the agents' points X and time t (``V(X)`` or ``V(X, t)``)."""
+    if not prob.potential_takes_time:
+        return prob.potential(X)
+    if t is None:
+        raise ValueError("potential: V(X, t) is evaluated without a time")
+    return prob.potential(X, jnp.asarray(t, X.dtype))
 
 
 def _half_squares(M, x, terms):
@@ -98,10 +109,10 @@ def agent_end(M, h, kappa, xp, x, v, with_acc: bool):
 
 
 def end_window(prob, Xp, X, V, pairs=None):
-    """Window N: the agents' shares + w_N V(X_N)."""
+    """Window N: the agents' shares + w_N V(X_N, T)."""
     M, h = prob.manifold, prob.h
     kin = jax.vmap(lambda a, b, v: agent_end(M, h, prob.kappa, a, b, v, prob.case != 4))(Xp, X, V)
-    return jnp.sum(kin) + 0.5 * h * node_potential(prob, X, pairs)
+    return jnp.sum(kin) + 0.5 * h * node_potential(prob, X, pairs, t=prob.horizon)
 
 
 def has_potential(prob) -> bool:
@@ -145,10 +156,11 @@ def energy_of_path(prob, path, v_end, nb=None, collisions=True):
         return J
     nodes = jnp.concatenate([prob.start[None], jnp.moveaxis(path, 1, 0)[1:]])  # (N + 1, n, *ps)
     w = trapezoid_weights(prob, path.dtype)
+    times = node_times(prob, path.dtype)
     if nb is None:
-        V = jax.vmap(lambda X: node_potential(prob, X, collisions=collisions))(nodes)
+        V = jax.vmap(lambda X, t: node_potential(prob, X, collisions=collisions, t=t))(nodes, times)
     else:
-        V = jax.vmap(lambda X, q, v: node_potential(prob, X, (q, v), collisions))(nodes, nb.nbr, nb.valid)
+        V = jax.vmap(lambda X, q, v, t: node_potential(prob, X, (q, v), collisions, t))(nodes, nb.nbr, nb.valid, times)
     return J + jnp.sum(w * V)
 
 

@@ -5,6 +5,10 @@ the obstacles, the end circle, the paths and the bodies' headings), on S² (a 3-
 the caps and the paths), on any other space (per-agent speed and clearance against time), or a
 ``ConvergenceStudy`` (log-log residuals against h). ``rv.animate(sol)`` moves the agents
 along their paths (matplotlib animation; ``save="x.gif"`` writes it with Pillow).
+
+A moving obstacle is drawn where it stands at ``GHOSTS`` times from 0 to T (fainter to
+darker, its centre's track dashed), and the agents are marked where they are at those times;
+an animation moves it with the agents.
 """
 
 from __future__ import annotations
@@ -20,6 +24,33 @@ from .study import ConvergenceStudy
 from .verify import residual
 
 _COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2")
+
+
+#: times (0 … T) at which a still figure draws a moving obstacle and marks the agents
+GHOSTS = 5
+
+
+def _ghosts(prob):
+    """Node indices and times of the ghost frames, and their opacities (faint to dark)."""
+    ks = np.linspace(0, prob.steps, GHOSTS).round().astype(int)
+    return ks, np.asarray(prob.times)[ks], np.linspace(0.2, 0.75, GHOSTS)
+
+
+def _centre(ob, t):
+    """The centre of obstacle ``ob`` at times t (…,) in numpy: c + t·w (flat), exp_c(t·w) (sphere)."""
+    c, t = np.asarray(ob.center, float), np.asarray(t, float)[..., None]
+    if not ob.moving:
+        return np.broadcast_to(c, t.shape[:-1] + c.shape)
+    w = np.asarray(ob.velocity, float)
+    if not isinstance(ob, Cap):
+        return c + t * w
+    speed = np.linalg.norm(w)
+    u = w / speed if speed > 0 else w
+    return np.cos(t * speed) * c + np.sin(t * speed) * u
+
+
+def _moving(prob):
+    return any(ob.moving for ob in prob.obstacles)
 
 
 def _plt():
@@ -61,8 +92,23 @@ def _plane_scene(ax, prob):
     """Obstacles (solid: the disk; dashed: inflated by the agent radius) and end circles."""
     from matplotlib.patches import Circle as CirclePatch
 
+    ks, ts, alphas = _ghosts(prob)
     for ob in prob.obstacles:
-        if isinstance(ob, Disk):
+        if isinstance(ob, Disk) and ob.moving:
+            r, d = float(ob.radius), float(ob.agent_radius)
+            track = _centre(ob, np.linspace(0.0, float(prob.horizon), 50))
+            ax.plot(track[:, 0], track[:, 1], color="0.35", lw=0.9, ls="--", zorder=2)
+            ax.annotate("", track[-1], track[-2], arrowprops={"arrowstyle": "-|>", "color": "0.35", "lw": 0.9})
+            for t, a in zip(ts, alphas):
+                c = _centre(ob, t)
+                ax.add_patch(CirclePatch(c, r, fc="0.45", ec="0.2", lw=0.8, alpha=a, zorder=2, gid="ghost"))
+                if d > 0:
+                    ax.add_patch(
+                        CirclePatch(c, r + d, fc="none", ec="0.4", lw=0.6, ls="--", alpha=a, zorder=2, gid="ghost")
+                    )
+                ink = "w" if a > 0.45 else "0.15"
+                ax.annotate(f"t={t:.2g}", c, fontsize=7, ha="center", va="center", color=ink, zorder=3, gid="ghost")
+        elif isinstance(ob, Disk):
             c, r, d = np.asarray(ob.center), float(ob.radius), float(ob.agent_radius)
             ax.add_patch(CirclePatch(c, r, fc="0.55", ec="0.25", lw=1.0, alpha=0.85, zorder=2))
             if d > 0:
@@ -120,11 +166,18 @@ def plot_plane(sol, ax=None, arrows=8, bodies=True, title=None):
             if bodies and radius > 0:
                 for k in ks:
                     ax.add_patch(CirclePatch(q[k], radius, fc=col, ec=col, alpha=0.18, lw=0.8, zorder=3))
+    if _moving(prob):  # where the agents are when the moving obstacles are drawn
+        ks, _, alphas = _ghosts(prob)
+        for i in range(prob.n_agents):
+            for k, a in zip(ks, alphas):
+                ax.plot(*path[i, k, :2], "o", color=_colour(i), ms=9, mec="k", mew=0.8, alpha=a, zorder=5, gid="ghost")
     handles, labels = ax.get_legend_handles_labels()
     handles += [
         Line2D([], [], marker="o", ls="", color="0.3", mec="k", label="start"),
         Line2D([], [], marker="s", ls="", color="0.3", mec="k", label="end"),
     ]
+    if _moving(prob):
+        handles.append(Line2D([], [], marker="o", ls="", color="0.6", mec="k", ms=9, label="obstacles, agents at t"))
     if prob.case != 2:
         handles.append(Line2D([], [], color="k", ls=(0, (5, 3)), label="end set S"))
     ax.legend(handles=handles, fontsize=8, loc="best", framealpha=0.9)
@@ -178,12 +231,23 @@ def _geodesic_polyline(path, sub=8):
 
 
 def _sphere_scene(ax, prob, view):
+    # draw in the zorders given (the sphere first, then caps and paths): mplot3d's own depth
+    # sort puts the translucent sphere over paths below the view's latitude
+    ax.computed_zorder = False
     u, v = np.mgrid[0 : 2 * np.pi : 60j, 0 : np.pi : 30j]
     xs, ys, zs = np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)
     ax.plot_surface(xs, ys, zs, color="#dfe8f2", alpha=0.35, lw=0, rstride=1, cstride=1, shade=False, zorder=0)
     ax.plot_wireframe(xs, ys, zs, color="0.6", lw=0.25, alpha=0.35, rstride=5, cstride=5)
+    ks, ts, alphas = _ghosts(prob)
     for ob in prob.obstacles:
-        if isinstance(ob, Cap):
+        if isinstance(ob, Cap) and ob.moving:  # its edge at the ghost times, the centre's track
+            r = float(ob.radius)
+            track = _centre(ob, np.linspace(0.0, float(prob.horizon), 60)) * 1.004
+            ax.plot(*np.where(_front(track, view)[:, None], track, np.nan).T, color="0.3", lw=0.9, ls="--")
+            for t, a in zip(ts, alphas):  # the near side of each edge (the far side hidden)
+                b = _cap_boundary(_centre(ob, t), r) * 1.004
+                ax.plot(*np.where(_front(b, view)[:, None], b, np.nan).T, color="0.15", lw=1.4, alpha=a, gid="ghost")
+        elif isinstance(ob, Cap):
             c, r = np.asarray(ob.center, float), float(ob.radius)
             # the cap as a shaded patch: points with d(x, c) ≤ r
             e1, e2 = _cap_frame(c)
@@ -232,6 +296,12 @@ def _sphere_paths(ax, prob, path, view, legend=True):
         for k, marker in ((0, "o"), (-1, "s")):
             alpha = 1.0 if _front(nodes[k][None], view)[0] else 0.35
             ax.scatter(*nodes[k], color=col, s=60, marker=marker, edgecolors="k", alpha=alpha, depthshade=False)
+        ks, _, alphas = _ghosts(prob)
+        near = _front(nodes[ks], view)
+        if _moving(prob) and near.any():  # where the agent is (near side) when the moving caps are drawn
+            ax.scatter(
+                *nodes[ks][near].T, color=col, s=40, edgecolors="k", alpha=alphas[near], depthshade=False, zorder=6
+            )
     if legend:
         from matplotlib.lines import Line2D
 
@@ -375,6 +445,17 @@ def animate(sol, save=None, fps=20, frames=None, trail=True):
         discs = [
             ax.add_patch(CirclePatch(path[i, 0, :2], size, fc=_colour(i), ec="k", zorder=7)) for i in range(len(path))
         ]
+        for artist in [*ax.patches, *ax.texts]:  # the still figure's ghosts give way to obstacles that move
+            if artist.get_gid() == "ghost":
+                artist.set_alpha(0.07 if artist in ax.patches else 0.0)
+        for line in ax.lines:  # and so do the agents' markers at the ghost times
+            if line.get_gid() == "ghost":
+                line.set_visible(False)
+        movers = [ob for ob in prob.obstacles if isinstance(ob, Disk) and ob.moving]
+        mover_patches = [
+            ax.add_patch(CirclePatch(_centre(ob, 0.0), float(ob.radius), fc="0.35", ec="k", alpha=0.85, zorder=6))
+            for ob in movers
+        ]
         trails = [ax.plot([], [], color=_colour(i), lw=2.4, zorder=6)[0] for i in range(len(path))]
         heads = []
         if se2:
@@ -391,8 +472,10 @@ def animate(sol, save=None, fps=20, frames=None, trail=True):
                 if se2:
                     q, th = path[i, k, :2], path[i, k, 2]
                     heads[i].set_data([q[0], q[0] + L * np.cos(th)], [q[1], q[1] + L * np.sin(th)])
+            for ob, patch in zip(movers, mover_patches):
+                patch.center = _centre(ob, times[k])
             label.set_text(f"t = {times[k]:.2f}")
-            return [*discs, *trails, *heads, label]
+            return [*discs, *trails, *heads, *mover_patches, label]
 
     else:
         fig = plt.figure(figsize=(6.4, 6.0), constrained_layout=True)
@@ -403,6 +486,11 @@ def animate(sol, save=None, fps=20, frames=None, trail=True):
         trails = [ax.plot([], [], [], color=_colour(i), lw=2.2, zorder=7)[0] for i in range(len(path))]
         label = ax.text2D(0.02, 0.96, "", transform=ax.transAxes, fontsize=10, va="top")
         dense = [_geodesic_polyline(path[i], sub=4) * 1.01 for i in range(len(path))]
+        movers = [ob for ob in prob.obstacles if isinstance(ob, Cap) and ob.moving]
+        edges = [ax.plot([], [], [], color="k", lw=2.0, zorder=6)[0] for _ in movers]
+        for line in ax.lines:  # the still figure's ghosts give way to the caps that move
+            if line.get_gid() == "ghost":
+                line.set_alpha(0.12)
 
         def update(f):
             k = idx[f]
@@ -414,8 +502,12 @@ def animate(sol, save=None, fps=20, frames=None, trail=True):
                     d = dense[i][: 4 * k + 1]
                     trails[i].set_data(d[:, 0], d[:, 1])
                     trails[i].set_3d_properties(d[:, 2])
+            for ob, edge in zip(movers, edges):
+                b = _cap_boundary(_centre(ob, times[k]), float(ob.radius)) * 1.006
+                edge.set_data(b[:, 0], b[:, 1])
+                edge.set_3d_properties(b[:, 2])
             label.set_text(f"t = {times[k]:.2f}")
-            return [*dots, *trails, label]
+            return [*dots, *trails, *edges, label]
 
     anim = animation.FuncAnimation(fig, update, frames=frames, interval=1000.0 / fps, blit=False)
     if save is not None:

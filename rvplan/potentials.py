@@ -7,6 +7,12 @@ built with a double ``where`` so that gradients stay finite wherever the value i
 
 Obstacles and collision terms act on the *position* of an agent: the first two coordinates
 on SE(2) (as in the paper), the point itself elsewhere.
+
+Moving obstacles (``velocity=`` on ``Disk``, ``Ball``, ``Cap``): the centre at time t is
+c + t·w on flat spaces and exp_c(t·w) on spheres (w tangent at c). Every evaluation on a path
+takes the time of its point (``at``): the nodes' times in J_h, the dense points' times in the
+segment test and the certificate, whose Lipschitz bounds add the distance the centre moves
+(``motion``: the gaps are 1-Lipschitz in the centre too).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from . import _pytree
 from ._pytree import pytree_dataclass, stack, static_field
 from .manifolds import SE2, Euclidean, Manifold, Sphere
 from .manifolds._numerics import safe_norm as _safe_norm
@@ -101,6 +108,32 @@ class _Obstacle:
     def check_manifold(self, M):
         pass
 
+    # -- motion -----------------------------------------------------------------------------
+    @property
+    def moving(self) -> bool:
+        """Whether the obstacle moves (a ``velocity`` is given)."""
+        return getattr(self, "velocity", None) is not None
+
+    def center_at(self, M, t):
+        """The centre at time t: c + t·w (flat; ``Cap`` overrides: exp_c(t·w))."""
+        return self.center + t * self.velocity
+
+    def at(self, M, t):
+        """The obstacle as it stands at time t (itself where it does not move). A moving
+        obstacle needs the time: every caller on a path passes its point's time."""
+        if not self.moving:
+            return self
+        if t is None:
+            raise ValueError(f"{type(self).__name__}: a moving obstacle is evaluated without a time")
+        return _pytree.replace(self, center=self.center_at(M, jnp.asarray(t, self.center.dtype)), velocity=None)
+
+    def motion(self, dt):
+        """How far the centre moves in a time dt (0 for a standing obstacle): the gaps are
+        1-Lipschitz in the centre, so a segment's bound subtracts it."""
+        if not self.moving:
+            return jnp.zeros_like(jnp.asarray(dt))
+        return _safe_norm(jnp.sum(self.velocity**2)) * dt
+
 
 @pytree_dataclass
 class Obstacle(_Obstacle):
@@ -138,7 +171,8 @@ class Disk(_Obstacle):
     """Disk of radius r at c in the plane; agents of radius d: B = ‖q − c‖² − (d + r)².
 
     ``cutoff`` ρ0 is an influence distance from the inflated edge: the potential is the C²
-    cut-off of τ / B, exactly zero where ‖q − c‖ ≥ d + r + ρ0.
+    cut-off of τ / B, exactly zero where ‖q − c‖ ≥ d + r + ρ0. ``velocity`` w: the centre
+    at time t is c + t·w.
     """
 
     center: jax.Array
@@ -146,6 +180,7 @@ class Disk(_Obstacle):
     tau: jax.Array
     agent_radius: jax.Array = 0.0
     cutoff: object = static_field(default=None)
+    velocity: jax.Array | None = None
 
     def cutoff_level(self):
         if self.cutoff is None:
@@ -183,18 +218,34 @@ class Disk(_Obstacle):
 
 
 @pytree_dataclass
+class Ball(Disk):
+    """Ball of radius r at c in ℝ³ (agents of radius d): the ``Disk`` of three dimensions,
+    B = ‖q − c‖² − (d + r)², moving with ``velocity`` w as c + t·w."""
+
+    def check_manifold(self, M):
+        if not (isinstance(M, Euclidean) and M.dim == 3 and jnp.size(self.center) == 3):
+            raise ValueError(f"obstacles: Ball needs Euclidean(3) and a centre of shape (3,), got {M!r}")
+
+
+@pytree_dataclass
 class Cap(_Obstacle):
     """Geodesic cap {θ ≤ r}, θ = d(x, centre), on a sphere: paper's V = τ / (θ − r)².
 
     The paper's formula is finite inside the cap; rvplan makes it +∞ for θ ≤ r. ``cutoff`` ρ0
     is an influence distance from the cap's edge: the potential is the C² cut-off of
-    τ / (θ − r)² in the gap θ − r, exactly zero for θ ≥ r + ρ0.
+    τ / (θ − r)² in the gap θ − r, exactly zero for θ ≥ r + ρ0. ``velocity`` w (tangent at
+    the centre): the centre at time t is exp_c(t·w).
     """
 
     center: jax.Array
     radius: jax.Array
     tau: jax.Array
     cutoff: object = static_field(default=None)
+    velocity: jax.Array | None = None
+
+    def center_at(self, M, t):
+        """exp_c(t·w): the centre moves along a great circle at speed ‖w‖."""
+        return M.exp(self.center, t * self.velocity)
 
     def clearance(self, M, x):
         return M.dist(self.center, x) - self.radius
@@ -294,44 +345,61 @@ def obstacle_groups(obstacles):
     return [stack(g) for g in groups.values()]
 
 
-def obstacles_value(M, obstacles, x):
-    """Σ over obstacles of their potential at x (+∞ inside any)."""
+def obstacles_value(M, obstacles, x, t=None):
+    """Σ over obstacles of their potential at x at time t (+∞ inside any; t: only moving
+    obstacles need it)."""
     total = jnp.zeros((), x.dtype)
     for g in obstacle_groups(obstacles):
-        total = total + jnp.sum(jax.vmap(lambda ob: ob.value(M, x))(g))
+        total = total + jnp.sum(jax.vmap(lambda ob: ob.at(M, t).value(M, x))(g))
     return total
 
 
-def group_segment_bounds(M, group, path):
+def group_segment_bounds(M, group, path, times=None):
     """Lower bounds of one obstacle group's 1-Lipschitz gaps along every segment: (o, n, N).
 
     For a gap g that is 1-Lipschitz in the distance a constant-speed segment of length δ
     covers, g ≥ (g(x_k) + g(x_{k+1}) − δ) / 2 along the whole segment (triangle
     inequality from both ends); a positive bound proves the segment clear of that obstacle.
+    A moving obstacle's gaps are taken where it stands at the nodes' ``times`` (N + 1,), and
+    δ adds the distance its centre moves over the segment (the gap is 1-Lipschitz in it).
     """
-    gaps = jax.vmap(lambda ob: jax.vmap(jax.vmap(lambda x: ob.lipschitz_gap(M, x)))(path))(group)  # (o, n, N + 1)
+    moving = group.moving
+    at = (lambda ob, k: ob.at(M, times[k])) if moving else (lambda ob, k: ob)  # noqa: E731
+    nodes = jnp.arange(path.shape[1])
+
+    def gaps_of(ob):
+        return jax.vmap(lambda p: jax.vmap(lambda x, k: at(ob, k).lipschitz_gap(M, x))(p, nodes))(path)
+
+    gaps = jax.vmap(gaps_of)(group)  # (o, n, N + 1)
     length = type(group).segment_length  # one per kind: it depends on the space only
-    lengths = jax.vmap(jax.vmap(lambda x, y: length(M, x, y)))(path[:, :-1], path[:, 1:])
-    return 0.5 * (gaps[:, :, :-1] + gaps[:, :, 1:] - lengths[None])
+    lengths = jax.vmap(jax.vmap(lambda x, y: length(M, x, y)))(path[:, :-1], path[:, 1:])[None]
+    if moving:
+        lengths = lengths + jax.vmap(lambda ob: ob.motion(jnp.diff(times)))(group)[:, None, :]
+    return 0.5 * (gaps[:, :, :-1] + gaps[:, :, 1:] - lengths)
 
 
-def obstacles_segment_bound(M, obstacles, path):
+def obstacles_segment_bound(M, obstacles, path, times=None):
     """The smallest ``group_segment_bounds`` over every obstacle: (n, N), or None where some
     obstacle has no 1-Lipschitz gap (an ``Obstacle`` without ``lipschitz``)."""
     if not all(ob.has_bound() for ob in obstacles):
         return None
     best = jnp.full(path.shape[:1] + (path.shape[1] - 1,), jnp.inf, path.dtype)
     for group in obstacle_groups(obstacles):
-        best = jnp.minimum(best, jnp.min(group_segment_bounds(M, group, path), axis=0))
+        best = jnp.minimum(best, jnp.min(group_segment_bounds(M, group, path, times), axis=0))
     return best
 
 
-def obstacles_clearance(M, obstacles, x):
-    """The smallest clearance of x over the obstacles (+∞ without any)."""
+def obstacles_clearance(M, obstacles, x, t=None):
+    """The smallest clearance of x at time t over the obstacles (+∞ without any)."""
     best = jnp.asarray(jnp.inf, x.dtype)
     for g in obstacle_groups(obstacles):
-        best = jnp.minimum(best, jnp.min(jax.vmap(lambda ob: ob.clearance(M, x))(g)))
+        best = jnp.minimum(best, jnp.min(jax.vmap(lambda ob: ob.at(M, t).clearance(M, x))(g)))
     return best
+
+
+def any_moving(obstacles) -> bool:
+    """Whether some obstacle moves (its evaluations need times)."""
+    return any(ob.moving for ob in obstacles)
 
 
 __all__ = [
@@ -339,6 +407,7 @@ __all__ = [
     "obstacles_clearance",
     "Obstacle",
     "Disk",
+    "Ball",
     "Cap",
     "Collision",
     "barrier_potential",

@@ -19,6 +19,7 @@ so that the planner vectorises over agents.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +30,7 @@ from ._programs import program
 from ._pytree import is_concrete, pytree_dataclass, static_field
 from .manifolds import Manifold, Product
 from .neighbors import closest_pair
-from .potentials import Cap, Collision, Disk, Obstacle
+from .potentials import Cap, Collision, Disk, Obstacle, any_moving
 from .sets import EndSet, Point
 
 
@@ -82,9 +83,11 @@ class Problem:
       horizon: final time T > 0.
       steps: number of time steps N ≥ 4 (N + 1 nodes).
       kappa: weight κ ≥ 0 of the velocity term.
-      obstacles: list of ``Obstacle``, ``Disk``, ``Cap``.
+      obstacles: list of ``Obstacle``, ``Disk``, ``Ball``, ``Cap`` (standing, or moving with
+        a ``velocity``).
       collision: ``Collision`` or None.
-      potential: optional user potential ``V(X)``, X of shape (n_agents, *point_shape).
+      potential: optional user potential ``V(X)`` or ``V(X, t)`` (a second positional
+        parameter without a default gets the time), X of shape (n_agents, *point_shape).
 
     Agent data are stacked on construction: ``start``, ``start_velocity``, ``end``,
     ``end_velocity`` have shape (n_agents, *point_shape) (zeros where a case leaves them
@@ -219,6 +222,17 @@ class Problem:
         return jax.device_put(np.linspace(0.0, 1.0, self.steps + 1).astype(dtype) * np.asarray(self.horizon))
 
     @property
+    def potential_takes_time(self) -> bool:
+        """Whether the user potential is ``V(X, t)``."""
+        return self.potential is not None and _takes_time(self.potential)
+
+    @property
+    def time_dependent(self) -> bool:
+        """Whether V depends on time (a moving obstacle or ``V(X, t)``): its evaluations then
+        carry the nodes' times."""
+        return self.potential_takes_time or any_moving(self.obstacles)
+
+    @property
     def path_shape(self) -> tuple:
         """Shape of a path: (n_agents, steps + 1, *point_shape)."""
         return (self.n_agents, self.steps + 1, *self.manifold.point_shape)
@@ -243,7 +257,7 @@ class Problem:
             if np.ndim(getattr(self, name)) != 0:
                 raise ValueError(f"{name}: must be a scalar, got shape {np.shape(getattr(self, name))}")
         if self.potential is not None and not callable(self.potential):
-            raise ValueError(f"potential: must be a callable V(X), got {type(self.potential).__name__}")
+            raise ValueError(f"potential: must be a callable V(X) or V(X, t), got {type(self.potential).__name__}")
         if not np.isfinite(float(self.horizon)) or not float(self.horizon) > 0:
             raise ValueError(f"horizon: must be a finite number > 0, got {float(self.horizon)}")
         if not np.isfinite(float(self.kappa)) or float(self.kappa) < 0:
@@ -264,7 +278,8 @@ class Problem:
                     raise ValueError(f"agents[{i}].{e}") from None
         for j, ob in enumerate(self.obstacles):
             if not isinstance(ob, Obstacle | Disk | Cap):
-                raise ValueError(f"obstacles[{j}]: expected rv.Obstacle, rv.Disk or rv.Cap, got {type(ob).__name__}")
+                kinds = "rv.Obstacle, rv.Disk, rv.Ball or rv.Cap"
+                raise ValueError(f"obstacles[{j}]: expected {kinds}, got {type(ob).__name__}")
             ob.check_manifold(M)
             if not all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(ob)):
                 raise ValueError(f"obstacles[{j}]: contains NaN or inf")
@@ -274,6 +289,11 @@ class Problem:
                 raise ValueError(f"obstacles[{j}].lipschitz: must be > 0, got {float(ob.lipschitz)}")
             if isinstance(ob, Disk | Cap) and not float(ob.radius) >= 0:
                 raise ValueError(f"obstacles[{j}].radius: must be >= 0, got {float(ob.radius)}")
+            if isinstance(ob, Disk | Cap) and ob.moving and np.shape(ob.velocity) != np.shape(ob.center):
+                raise ValueError(
+                    f"obstacles[{j}].velocity: expected the centre's shape {np.shape(ob.center)}, "
+                    f"got {np.shape(ob.velocity)}"
+                )
         col = self.collision
         if col is not None:
             if not isinstance(col, Collision):
@@ -311,6 +331,8 @@ class Problem:
         for j, ob in enumerate(self.obstacles):
             if isinstance(ob, Cap) and not bool(g["centers_on"][j]):
                 raise ValueError(f"obstacles[{j}].center: not a point of {M!r}")
+            if isinstance(ob, Cap) and not bool(g["velocities_tangent"][j]):
+                raise ValueError(f"obstacles[{j}].velocity: not tangent to {M!r} at the centre")
             for name in fixed:
                 if (i := first_bad(g[f"{name}_clearance"][j] > 0)) is not None:
                     raise ValueError(f"agents[{i}].{name}: inside obstacles[{j}]")
@@ -373,18 +395,45 @@ def _geometry(prob):
         out["meet_on"] = on(y)
     fixed = ["start"] + (["end"] if prob.case in (1, 2) else [])
     if prob.obstacles:
+        cap = [isinstance(ob, Cap) for ob in prob.obstacles]
+        true = jnp.asarray(True)
         out["centers_on"] = jnp.stack(
-            [M.belongs(ob.center, atol=1e-6) if isinstance(ob, Cap) else jnp.asarray(True) for ob in prob.obstacles]
+            [M.belongs(ob.center, atol=1e-6) if c else true for ob, c in zip(prob.obstacles, cap)]
         )
+        out["velocities_tangent"] = jnp.stack(
+            [M.is_tangent(ob.center, ob.velocity, atol=1e-6) if c and ob.moving else true
+             for ob, c in zip(prob.obstacles, cap)]
+        )  # fmt: skip
+        when = {"start": 0.0, "end": prob.horizon}  # where a moving obstacle stands then
         for name in fixed:
             points = getattr(prob, name)
             out[f"{name}_clearance"] = jnp.stack(
-                [jax.vmap(lambda x, ob=ob: ob.clearance(M, x))(points) for ob in prob.obstacles]
+                [jax.vmap(lambda x, ob=ob: ob.at(M, when[name]).clearance(M, x))(points) for ob in prob.obstacles]
             )
     if prob.collision is not None and prob.n_agents > 1:
         for name in fixed:
             out[f"{name}_pair"], out[f"{name}_gap"] = closest_pair(M, prob.collision, getattr(prob, name))
     return out
+
+
+def _takes_time(potential) -> bool:
+    """Whether a user potential is V(X, t): a second positional parameter without a default
+    (or ``*args``)."""
+    try:
+        params = list(inspect.signature(potential).parameters.values())
+    except (TypeError, ValueError):  # no signature to read (some builtins): V(X)
+        return False
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    required = [p for p in positional if p.default is p.empty]
+    return len(required) >= 2 or (len(positional) < 2 and any(p.kind == p.VAR_POSITIONAL for p in params))
+
+
+def node_times(prob, dtype):
+    """t_k = k h of the nodes k = 0 … N (N + 1,), or None where nothing depends on time
+    (the programs of problems without moving obstacles or V(X, t) do not carry them)."""
+    if not prob.time_dependent:
+        return None
+    return (jnp.arange(prob.steps + 1) / prob.steps).astype(dtype) * prob.horizon
 
 
 def check_path(prob, path, name="path", batch=()):
@@ -397,4 +446,4 @@ def check_path(prob, path, name="path", batch=()):
     return path
 
 
-__all__ = ["Agent", "Problem", "check_path"]
+__all__ = ["Agent", "Problem", "check_path", "node_times"]

@@ -36,7 +36,7 @@ from .clearance import (
 from .energy import agent_kinetic, energy_of_path, trapezoid_weights
 from .manifolds import SE2, Euclidean
 from .potentials import obstacles_value
-from .problem import check_path
+from .problem import check_path, node_times
 from .solvers.tangent import Iterate, trial_energy
 
 #: detour amplitudes (× the bump scale: 1 on curved spaces, the start–end distance on flat ones)
@@ -181,10 +181,13 @@ def agent_detours(prob, it: Iterate):
     amps = jnp.asarray((0.0,) + AMPLITUDES, it.path.dtype)
     w = jnp.concatenate([amps, -amps[1:]]) * scale  # (C,)
 
+    times = node_times(prob, it.path.dtype)
+
     def score(x0, v0, path, v_end):
         kin = agent_kinetic(prob, x0, v0, path, v_end)
         wk = trapezoid_weights(prob, path.dtype)
-        pot = jnp.sum(wk * jax.vmap(lambda x: obstacles_value(M, prob.obstacles, x))(path)) if prob.obstacles else 0.0
+        value = lambda x, t: obstacles_value(M, prob.obstacles, x, t)  # noqa: E731
+        pot = jnp.sum(wk * jax.vmap(value)(path, times)) if prob.obstacles else 0.0
         clear = jnp.all(obstacle_clearance(prob, dense_points(M, path[None], SEGMENT_SAMPLES)) > 0)
         return jnp.where(clear, kin + pot, jnp.inf)
 

@@ -52,6 +52,7 @@ from .. import neighbors as nbm
 from ..clearance import listed_segments_clear, obstacles_clear
 from ..energy import agent_end_terms, agent_start_terms, agent_window_terms, energy_of_path
 from ..potentials import obstacle_groups
+from ..problem import node_times
 from . import driver
 from . import tangent as tg
 from .linalg import banded_factor, banded_factor_solve, banded_matvec
@@ -181,11 +182,12 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, pair_diag=None):
     pot = jnp.zeros((N - 1, n, m, m), dtype)
     if prob.obstacles:
 
-        def obs(x, B):
+        def obs(x, B, t):
             H = jnp.zeros((m, m), dtype)
             for group in obstacle_groups(prob.obstacles):
 
                 def one(ob):
+                    ob = ob.at(M, t)
                     c = lambda z: ob.clearance(M, M.retraction(x, jnp.tensordot(z, B, axes=1)))  # noqa: E731
                     G2, g = barrier_gauss_newton(ob.of_clearance, c, jnp.zeros(m, dtype))
                     return G2 * jnp.outer(g, g)
@@ -193,7 +195,10 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, pair_diag=None):
                 H = H + h * jnp.sum(jax.vmap(one)(group), axis=0)
             return H
 
-        pot = pot + jax.vmap(jax.vmap(obs))(nodes[1:N], fr.nodes[1:N])
+        times = node_times(prob, dtype)
+        times = None if times is None else times[1:N]
+        at_node = lambda X, B, t: jax.vmap(lambda x, b: obs(x, b, t))(X, B)  # noqa: E731
+        pot = pot + jax.vmap(at_node)(nodes[1:N], fr.nodes[1:N], times)
     H_w[1, 1] = H_w[1, 1] + jnp.moveaxis(pot, 0, 1)
 
     # the start term a_0 (node 1 only)

@@ -26,6 +26,7 @@ import numpy as np
 from ..clearance import segments_clear
 from ..energy import agent_start, agent_window, end_window, energy_of_path, has_potential, node_potential
 from ..potentials import obstacle_groups
+from ..problem import node_times
 
 
 class Iterate(NamedTuple):
@@ -148,9 +149,9 @@ def _start_z(prob, z, x1, B1):
     return jnp.sum(jax.vmap(lambda x0, v0, x: agent_start(M, prob.h, x0, v0, x))(prob.start, prob.start_velocity, X1))
 
 
-def _node_potential_z(prob, z, x, B):
-    """h V at an interior node in the tangent coordinates z (n, m) of all agents."""
-    return prob.h * node_potential(prob, _free(prob.manifold, x, B, z, second_order=True))
+def _node_potential_z(prob, z, x, B, t=None):
+    """h V at an interior node (time t) in the tangent coordinates z (n, m) of all agents."""
+    return prob.h * node_potential(prob, _free(prob.manifold, x, B, z, second_order=True), t=t)
 
 
 def _end_window_z(prob, it, fr, Zw):
@@ -201,8 +202,8 @@ def _windows_closed_form(prob, xs, bs, free, on_set, fr):
     return jax.vmap(windows, in_axes=(2, 2, 2))(xs, D, T)
 
 
-def _potential_derivatives(prob, X, B):
-    """h V at one node: gradient (n, m) and Hessian (n, m, n, m) in the agents' tangent
+def _potential_derivatives(prob, X, B, t=None):
+    """h V at one node (time t): gradient (n, m) and Hessian (n, m, n, m) in the agents' tangent
     coordinates, V = Σ obstacles G(s(x_i)) + Σ_{i<j} G(s(x_i, x_j)) composed by the chain rule
     from the clearances' and gaps' derivatives (``clearance_derivatives``, the collision's
     ``gap_derivatives``; written out for the built-in shapes and spaces) and the barriers'
@@ -214,12 +215,12 @@ def _potential_derivatives(prob, X, B):
     diag = jnp.zeros((n, m, m), X.dtype)
     for group in obstacle_groups(prob.obstacles):
 
-        def one(ob, x, b, d, t):
-            s, gs, Hs = ob.clearance_derivatives(M, x, b, d, t)
+        def one(ob, x, b, d, t2):
+            s, gs, Hs = ob.clearance_derivatives(M, x, b, d, t2)
             _, G1, G2 = ob.barrier_derivatives(s)
             return G1 * gs, G2 * gs[:, None] * gs[None] + G1 * Hs
 
-        per = jax.vmap(lambda ob: jax.vmap(lambda *a: one(ob, *a))(X, B, D, T))(group)
+        per = jax.vmap(lambda ob: jax.vmap(lambda *a: one(ob.at(M, t), *a))(X, B, D, T))(group)
         g, diag = g + jnp.sum(per[0], axis=0), diag + jnp.sum(per[1], axis=0)
     H = _per_agent(diag)
     col = prob.collision
@@ -320,14 +321,16 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     g_w = jnp.moveaxis(g_a, 0, 2).reshape(N - 1, 3, b)
     H_w = {(i, j): blockdiag(i, j) for (i, j) in ((0, 0), (1, 1), (2, 2), (1, 0), (2, 1), (2, 0))}
     nodes = jnp.moveaxis(it.path, 1, 0)
+    times = node_times(prob, dtype)
+    times = None if times is None else times[1:N]
     if has_potential(prob) and closed_form and prob.potential is None:
-        g_p, H_p = jax.vmap(lambda x, B: _potential_derivatives(prob, x, B))(nodes[1:N], fr.nodes[1:N])
+        g_p, H_p = jax.vmap(lambda x, B, t: _potential_derivatives(prob, x, B, t))(nodes[1:N], fr.nodes[1:N], times)
         g_w = g_w.at[:, 1].add(g_p.reshape(N - 1, b))
         H_w[1, 1] = H_w[1, 1] + H_p.reshape(N - 1, b, b)
     elif has_potential(prob):
         g_p, H_p = jax.vmap(
-            lambda x, B: grad_and_hessian(lambda z: _node_potential_z(prob, z, x, B), jnp.zeros((n, m), dtype))
-        )(nodes[1:N], fr.nodes[1:N])
+            lambda x, B, t: grad_and_hessian(lambda z: _node_potential_z(prob, z, x, B, t), jnp.zeros((n, m), dtype))
+        )(nodes[1:N], fr.nodes[1:N], times)
         g_w = g_w.at[:, 1].add(g_p.reshape(N - 1, b))
         H_w[1, 1] = H_w[1, 1] + H_p.reshape(N - 1, b, b)
 
