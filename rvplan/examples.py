@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .manifolds import SE2, Sphere
+from .manifolds import SE2, Euclidean, Sphere
 from .potentials import Cap, Collision, Disk
 from .problem import Agent, Problem
 from .sets import Circle
@@ -75,6 +75,23 @@ def passing_example(
         obstacles=[Cap(np.array([0.0, 0.0, 1.0]), cap_radius, tau)],
         collision=Collision(sigma=sigma),
     )
+
+
+def moving_disk_example(steps=64, horizon=1.0, tau=0.1, kappa=0.1, speed=1.0):
+    """Two agents in the plane passing each other 0.35 apart at unit speed (case 2), and a
+    disk of radius 0.1 that moves across both lanes at ``speed`` from (0.5, −0.6): standing
+    still there it would barely touch them; moving, it reaches the lower lane at t ≈ 0.6,
+    where agent 1 is then, and the upper one at t ≈ 0.95, after agent 2 has passed (issue 21's
+    moving obstacle)."""
+    agents = [
+        Agent(start=np.array([0.0, 0.0]), start_velocity=np.array([1.0, 0.0]),
+              end=np.array([1.0, 0.0]), end_velocity=np.array([1.0, 0.0])),
+        Agent(start=np.array([1.0, 0.35]), start_velocity=np.array([-1.0, 0.0]),
+              end=np.array([0.0, 0.35]), end_velocity=np.array([-1.0, 0.0])),
+    ]  # fmt: skip
+    disk = Disk(np.array([0.5, -0.6]), 0.1, tau, velocity=np.array([0.0, speed]))
+    return Problem(Euclidean(2), agents, horizon=horizon, steps=steps, kappa=kappa, obstacles=[disk],
+                   collision=Collision(sigma=0.01, radius=0.03))  # fmt: skip
 
 
 def latitude_start(prob) -> np.ndarray:
