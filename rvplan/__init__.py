@@ -46,6 +46,7 @@ from .plot import plot as plot
 from .potentials import Ball as Ball
 from .potentials import Cap as Cap
 from .potentials import Collision as Collision
+from .potentials import Cone as Cone
 from .potentials import Disk as Disk
 from .potentials import Obstacle as Obstacle
 from .problem import Agent as Agent

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from . import _pytree
 from ._pytree import pytree_dataclass, stack, static_field
-from .manifolds import SE2, Euclidean, Manifold, Sphere
+from .manifolds import SE2, SO3, Euclidean, Manifold, Sphere
 from .manifolds._numerics import safe_norm as _safe_norm
 from .manifolds._numerics import tiny_threshold
 from .manifolds.euclidean import quadratic_pair_derivatives
@@ -276,14 +276,61 @@ class Cap(_Obstacle):
         return M.dist(x, y)
 
     def of_clearance(self, gap):
-        def paper(g):
-            return barrier_potential(self.tau, jnp.where(g > 0, g, 0.0) ** 2)
-
-        return _cut_barrier(paper, gap, self.cutoff)
+        return _angular_barrier(self.tau, gap, self.cutoff)
 
     def check_manifold(self, M):
         if not isinstance(M, Sphere):
             raise ValueError(f"obstacles: Cap needs a Sphere, got {M!r}")
+
+
+def _angular_barrier(tau, gap, cutoff):
+    """The paper's cap form τ / g² of an angular gap g (+∞ for g ≤ 0), with the C² cut-off
+    at the influence angle ``cutoff`` (None: none)."""
+
+    def paper(g):
+        return barrier_potential(tau, jnp.where(g > 0, g, 0.0) ** 2)
+
+    return _cut_barrier(paper, gap, cutoff)
+
+
+@pytree_dataclass
+class Cone(_Obstacle):
+    """Attitude keep-out cone on SO(3): the body-fixed boresight b, seen in the inertial
+    frame as R·b, must stay at an angle ≥ α (``half_angle``) from the inertial direction s
+    (the classic spacecraft reorientation with a sun keep-out zone). V = τ / (θ − α)² with
+    θ = ∠(R b, s), the cap's form (+∞ inside the cone); ``cutoff`` an influence angle beyond
+    the edge (the C² cut-off form, exactly 0 for θ ≥ α + cutoff).
+
+    The gap θ − α is 1-Lipschitz in SO(3)'s distance (the rotation angle: R b moves by at
+    most the angle R turns through), so segments are proven clear of the cone as of a cap.
+    ``boresight`` and ``direction`` are unit vectors (3,).
+    """
+
+    boresight: jax.Array
+    direction: jax.Array
+    half_angle: jax.Array
+    tau: jax.Array
+    cutoff: object = static_field(default=None)
+
+    def clearance(self, M, x):
+        u = x @ self.boresight
+        cross = jnp.cross(u, self.direction)
+        # θ by atan2 of |u × s| and u · s: accurate near 0 and π, a finite gradient at both
+        return jnp.arctan2(_safe_norm(jnp.sum(cross * cross)), jnp.dot(u, self.direction)) - self.half_angle
+
+    def lipschitz_gap(self, M, x):
+        return self.clearance(M, x)
+
+    @staticmethod
+    def segment_length(M, x, y):
+        return M.dist(x, y)
+
+    def of_clearance(self, gap):
+        return _angular_barrier(self.tau, gap, self.cutoff)
+
+    def check_manifold(self, M):
+        if not isinstance(M, SO3):
+            raise ValueError(f"obstacles: Cone needs SO3, got {M!r}")
 
 
 @pytree_dataclass
@@ -409,6 +456,7 @@ __all__ = [
     "Disk",
     "Ball",
     "Cap",
+    "Cone",
     "Collision",
     "barrier_potential",
     "position",

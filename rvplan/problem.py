@@ -30,7 +30,7 @@ from ._programs import program
 from ._pytree import is_concrete, pytree_dataclass, static_field
 from .manifolds import Manifold, Product
 from .neighbors import closest_pair
-from .potentials import Cap, Collision, Disk, Obstacle, any_moving
+from .potentials import Cap, Collision, Cone, Disk, Obstacle, any_moving
 from .sets import EndSet, Point
 
 
@@ -177,7 +177,7 @@ class Problem:
             end_set=end_set,
             horizon=_scalar(horizon, dtype),
             kappa=_scalar(kappa, dtype),
-            obstacles=_on_device(tuple(obstacles), Obstacle | Disk | Cap),
+            obstacles=_on_device(tuple(obstacles), Obstacle | Disk | Cap | Cone),
             collision=_on_device(collision, Collision),
             steps=int(steps),
             case=case,
@@ -193,7 +193,7 @@ class Problem:
             if k not in arrays:
                 raise ValueError(f"replace: {k!r} is not an array field of Problem")
         if "obstacles" in changes:  # as the constructor holds them (one program per structure)
-            changes["obstacles"] = _on_device(tuple(changes["obstacles"]), Obstacle | Disk | Cap)
+            changes["obstacles"] = _on_device(tuple(changes["obstacles"]), Obstacle | Disk | Cap | Cone)
         if "collision" in changes:
             changes["collision"] = _on_device(changes["collision"], Collision)
         return _pytree.replace(self, **changes)
@@ -277,8 +277,8 @@ class Problem:
                 except ValueError as e:
                     raise ValueError(f"agents[{i}].{e}") from None
         for j, ob in enumerate(self.obstacles):
-            if not isinstance(ob, Obstacle | Disk | Cap):
-                kinds = "rv.Obstacle, rv.Disk, rv.Ball or rv.Cap"
+            if not isinstance(ob, Obstacle | Disk | Cap | Cone):
+                kinds = "rv.Obstacle, rv.Disk, rv.Ball, rv.Cap or rv.Cone"
                 raise ValueError(f"obstacles[{j}]: expected {kinds}, got {type(ob).__name__}")
             ob.check_manifold(M)
             if not all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(ob)):
@@ -289,6 +289,13 @@ class Problem:
                 raise ValueError(f"obstacles[{j}].lipschitz: must be > 0, got {float(ob.lipschitz)}")
             if isinstance(ob, Disk | Cap) and not float(ob.radius) >= 0:
                 raise ValueError(f"obstacles[{j}].radius: must be >= 0, got {float(ob.radius)}")
+            if isinstance(ob, Cone):
+                for name in ("boresight", "direction"):
+                    v = np.asarray(getattr(ob, name), dtype=float)
+                    if v.shape != (3,) or abs(np.linalg.norm(v) - 1.0) > 1e-6:
+                        raise ValueError(f"obstacles[{j}].{name}: must be a unit vector of shape (3,), got {v}")
+                if np.ndim(ob.half_angle) != 0 or not 0.0 <= float(ob.half_angle) < np.pi:
+                    raise ValueError(f"obstacles[{j}].half_angle: must be a scalar in [0, π), got {ob.half_angle}")
             if isinstance(ob, Disk | Cap) and ob.moving and np.shape(ob.velocity) != np.shape(ob.center):
                 raise ValueError(
                     f"obstacles[{j}].velocity: expected the centre's shape {np.shape(ob.center)}, "

@@ -7,8 +7,9 @@ a start that is not feasible could never become so.
 
 * ``geodesic_start``: every agent on the geodesic from its start to its end (the end
   projected onto S where it is free);
-* ``detours``: the geodesic start bent by sine bumps along a normal of the path, at several
-  amplitudes and side patterns (all left, all right, alternating), scored by J_h;
+* ``detours``: the geodesic start bent by sine bumps along a normal of the path (two normals
+  where the normal space is wider than a line, ``normal_count``), at several amplitudes and
+  side patterns (all left, all right, alternating), scored by J_h;
 * ``agent_detours``: each agent's own best detour, scored by its own terms (linear in the
   number of agents: the many-agent start);
 * ``feasible_start``: the first feasible of these (the lowest-energy one of its kind);
@@ -86,9 +87,19 @@ def geodesic_start(prob) -> Iterate:
     return Iterate(path, end_velocity_guess(prob, path))
 
 
+def normal_count(M) -> int:
+    """How many normal directions the detours bend along: one where the normal space of a
+    path is a line (S², the plane, SE(2)'s positions), two where it is wider (ℝ³, SO(3),
+    higher spheres), so that a detour can leave the path's plane either way: on SO(3) a
+    rotation about the boresight itself cannot take it around a keep-out cone."""
+    return 1 if isinstance(M, SE2) or M.dim <= 2 else 2
+
+
 def _normals(prob, path):
-    """A unit tangent direction at every node, orthogonal to the path's direction."""
+    """``normal_count`` orthonormal tangent directions at every node, orthogonal to the
+    path's direction: (K, n, N + 1, *ps)."""
     M = prob.manifold
+    count = normal_count(M)
 
     def at(x, y):
         u = M.log(x, y)
@@ -98,12 +109,17 @@ def _normals(prob, path):
         cand = jax.vmap(lambda b: b - M.inner(x, b, u) * u)(basis)
         if isinstance(M, SE2):
             cand = cand[:2]  # push positions, not the angle
-        norms = jax.vmap(lambda c: M.norm(x, c))(cand)
-        best = jnp.argmax(norms)
-        return cand[best] / norms[best]
+        out = []
+        for _ in range(count):  # the largest remaining candidate, then the rest made orthogonal to it
+            norms = jax.vmap(lambda c: M.norm(x, c))(cand)
+            best = jnp.argmax(norms)
+            e = cand[best] / norms[best]
+            out.append(e)
+            cand = jax.vmap(lambda c, e=e: c - M.inner(x, c, e) * e)(cand)
+        return jnp.stack(out)
 
     target = jnp.concatenate([path[:, 1:], path[:, -2:-1]], axis=1)
-    return jax.vmap(jax.vmap(at))(path, target)
+    return jnp.moveaxis(jax.vmap(jax.vmap(at))(path, target), 2, 0)
 
 
 def _bump_scale(prob, it):
@@ -119,23 +135,28 @@ def _bump_scale(prob, it):
 
 def _detour_paths(prob, it: Iterate):
     """The sideways detours of the geodesic start ``it``: paths (C, n, N + 1, *ps) and end
-    velocities (C, n, *ps); C runs over amplitudes (slow) and side patterns (fast)."""
+    velocities (C, n, *ps); C runs over amplitudes (slowest), normals (``normal_count``) and
+    side patterns (fastest)."""
     M, n = prob.manifold, prob.n_agents
     dtype = it.path.dtype
-    normals = _normals(prob, it.path)
+    normals = _normals(prob, it.path)  # (K, n, N + 1, *ps)
     bump, scale = _bump_scale(prob, it)
     alt = (-1.0) ** np.arange(n)
     patterns = jnp.asarray(np.stack([np.ones(n), -np.ones(n), alt, -alt]), dtype)  # (P, n)
     amps = jnp.asarray(AMPLITUDES, dtype)
-    w = (amps[:, None, None, None] * patterns[None, :, :, None]).reshape(-1, n, 1) * scale * bump  # (C, n, N + 1)
+    w = (amps[:, None, None, None] * patterns[None, :, :, None]) * scale * bump  # (A, P, n, N + 1)
+    K = normals.shape[0]
+    w = jnp.broadcast_to(w[:, None], (w.shape[0], K) + w.shape[1:]).reshape((-1,) + w.shape[2:])  # (A·K·P, n, N + 1)
+    which = jnp.tile(jnp.repeat(jnp.arange(K), patterns.shape[0]), len(AMPLITUDES))  # each candidate's normal
 
-    def candidate(wc):
-        tangent = normals * wc.reshape(wc.shape + (1,) * (normals.ndim - 2))
+    def candidate(wc, j):
+        nrm = normals[j]
+        tangent = nrm * wc.reshape(wc.shape + (1,) * (nrm.ndim - 2))
         path = jax.vmap(jax.vmap(M.exp))(it.path, tangent)
         path = path.at[:, 0].set(it.path[:, 0]).at[:, -1].set(it.path[:, -1])
         return path, end_velocity_guess(prob, path)
 
-    return jax.vmap(candidate)(w)
+    return jax.vmap(candidate)(w, which)
 
 
 def _scores(prob, paths, v_ends, first_suffices):
@@ -191,17 +212,20 @@ def agent_detours(prob, it: Iterate):
         clear = jnp.all(obstacle_clearance(prob, dense_points(M, path[None], SEGMENT_SAMPLES)) > 0)
         return jnp.where(clear, kin + pot, jnp.inf)
 
-    def agent(x0, v0, path, nrm, v_end):
-        def cand(wc):
+    K = normals.shape[0]
+
+    def agent(x0, v0, path, nrms, v_end):  # nrms (K, N + 1, *ps)
+        def cand(wc, j):
+            nrm = nrms[j]
             tangent = nrm * (wc * bump).reshape((-1,) + (1,) * (nrm.ndim - 1))
             p = jax.vmap(M.exp)(path, tangent)
             p = p.at[0].set(path[0]).at[-1].set(path[-1])
             return p, score(x0, v0, p, v_end)
 
-        ps, J = jax.vmap(cand)(w)
+        ps, J = jax.vmap(cand)(jnp.repeat(w, K), jnp.tile(jnp.arange(K), w.shape[0]))
         return ps[jnp.argmin(jnp.where(jnp.isfinite(J), J, jnp.inf))]
 
-    return jax.vmap(agent)(prob.start, prob.start_velocity, it.path, normals, it.v_end)
+    return jax.vmap(agent, in_axes=(0, 0, 0, 1, 0))(prob.start, prob.start_velocity, it.path, normals, it.v_end)
 
 
 def _score(prob, path, v_end):
