@@ -35,6 +35,7 @@ from .clearance import Clearance as Clearance
 from .clearance import clearance as clearance
 from .energy import energy as energy
 from .manifolds import SE2 as SE2
+from .manifolds import SE3 as SE3
 from .manifolds import SO3 as SO3
 from .manifolds import Euclidean as Euclidean
 from .manifolds import Hyperbolic as Hyperbolic

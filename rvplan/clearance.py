@@ -40,7 +40,7 @@ import numpy as np
 
 from . import neighbors as nbm
 from ._programs import program
-from .manifolds import SE2, Euclidean, Sphere
+from .manifolds import Sphere
 from .manifolds._numerics import safe_norm
 from .potentials import (
     any_moving,
@@ -180,7 +180,7 @@ def segment_motion(M, col, x, y):
     segment's length. Computed once per agent and segment, then shared by all its pairs."""
     if isinstance(M, Sphere):
         return M.log(x, y), M.log(y, x)
-    if isinstance(M, SE2 | Euclidean):
+    if M.position_size is not None:
         return position(M, y) - position(M, x)
     return jnp.sqrt(jnp.maximum(nbm.pair_sqdist(M, col, x, y), 0.0))
 
@@ -200,7 +200,7 @@ def motion_rate(M, mi, mj):
         (vi, wi), (vj, wj) = mi, mj
         start, end = safe_norm(jnp.sum((vi - vj) ** 2, -1)), safe_norm(jnp.sum((wi - wj) ** 2, -1))
         return 0.5 * (start + end + jnp.sum(vi * vi, -1) + jnp.sum(vj * vj, -1))
-    if isinstance(M, SE2 | Euclidean):
+    if M.position_size is not None:
         return safe_norm(jnp.sum((mi - mj) ** 2, -1))
     return mi + mj
 

@@ -57,7 +57,9 @@ def node_potential(prob, X, pairs=None, collisions=True, t=None):
 
 
 def user_potential(prob, X, t):
-    """The user's V at the agents' points X and time t (``V(X)`` or ``V(X, t)``)."""
+    """The user's V at the agents' points X and time t (``V(X)`` or ``V(X, t)``); on a
+    product X is given as the tuple of the factors' stacked points."""
+    X = prob.unpacked(X)
     if not prob.potential_takes_time:
         return prob.potential(X)
     if t is None:

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .clearance import segments_clear
+from .problem import check_path
 from .solution import BatchSolution, Solution, converged, result_fields
 from .solvers import minimise
 from .solvers import tangent as tg
@@ -97,7 +98,7 @@ def solve_traced(prob, init, solver, tol, max_iter, max_step) -> Solution:
     """``rv.solve`` for a problem (or init) that is being traced (jit, grad, jvp, vmap)."""
     out, ok = _solve_jit((solver, float(tol), int(max_iter), max_step), prob, init)
     return Solution(
-        **result_fields(out), converged=ok, times=prob.times, status=TRACED, compile_time=0.0, solve_time=0.0,
+        **result_fields(out, prob), converged=ok, times=prob.times, status=TRACED, compile_time=0.0, solve_time=0.0,
         problem=prob, method=solver,
     )  # fmt: skip
 
@@ -109,8 +110,9 @@ def solve_batch_traced(probs, init, solver, tol, max_iter, max_step) -> BatchSol
     if init is None:
         out, ok = jax.vmap(lambda p: _solve_jit(config, p, None))(prob_b)
     else:
-        out, ok = jax.vmap(lambda p, i: _solve_jit(config, p, i))(prob_b, jnp.asarray(init))
+        init = check_path(probs[0], init, "init", batch=(len(probs),))
+        out, ok = jax.vmap(lambda p, i: _solve_jit(config, p, i))(prob_b, init)
     return BatchSolution(
-        **result_fields(out), converged=ok, times=jnp.stack([p.times for p in probs]), status=(TRACED,) * len(probs),
-        compile_time=0.0, solve_time=0.0, problems=tuple(probs), method=solver,
+        **result_fields(out, probs[0]), converged=ok, times=jnp.stack([p.times for p in probs]),
+        status=(TRACED,) * len(probs), compile_time=0.0, solve_time=0.0, problems=tuple(probs), method=solver,
     )  # fmt: skip

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._programs import program
-from .manifolds import SE2, Euclidean, Sphere
+from .manifolds import Sphere
 
 #: problems with more agents than this use neighbour lists (pairs within reach) in the
 #: many-agent solver, the feasibility tests and the certificate; up to it, all pairs
@@ -79,8 +79,9 @@ def pair_sqdist_matrix(M, col, A, B):
         chord = jnp.sqrt(jnp.clip(c2, 0.0, 4.0))
         theta = 2.0 * jnp.arcsin(jnp.minimum(0.5 * chord, 1.0))
         return theta**2
-    if isinstance(M, SE2 | Euclidean):
-        P, Q = (A[:, :2], B[:, :2]) if isinstance(M, SE2) else (A, B)
+    if M.position_size is not None:
+        k = M.position_size
+        P, Q = A[:, :k], B[:, :k]
         return jnp.maximum(jnp.sum(P * P, -1)[:, None] + jnp.sum(Q * Q, -1)[None, :] - 2.0 * P @ Q.T, 0.0)
     return jax.vmap(lambda a: jax.vmap(lambda b: pair_sqdist(M, col, a, b))(B))(A)
 

@@ -17,8 +17,9 @@ import jax
 import numpy as np
 
 from .clearance import SEGMENT_SAMPLES, clearance_profile
-from .manifolds import SE2, Euclidean, Sphere
-from .potentials import Cap, Disk
+from .manifolds import SE2, SO3, Euclidean, FlatProduct, Sphere
+from .potentials import Cap, Cone, Disk
+from .problem import check_path
 from .sets import Circle
 from .study import ConvergenceStudy
 from .verify import residual
@@ -68,6 +69,8 @@ def _kind(M):
         return "plane"
     if isinstance(M, Sphere) and M.n == 2:
         return "sphere"
+    if isinstance(M, FlatProduct) and M.position_size == 3 and isinstance(M.product.factors[1], SO3):
+        return "bodies"
     return "other"
 
 
@@ -82,6 +85,8 @@ def plot(obj, ax=None, **kwargs):
         return plot_plane(obj, ax=ax, **kwargs)
     if kind == "sphere":
         return plot_sphere(obj, ax=ax, **kwargs)
+    if kind == "bodies":
+        return plot_bodies(obj, ax=ax, **kwargs)
     return plot_timeseries(obj, **kwargs)
 
 
@@ -193,7 +198,7 @@ def plot_plane(sol, ax=None, arrows=8, bodies=True, title=None):
 
 def _title(sol):
     prob = sol.problem
-    name = type(prob.manifold).__name__
+    name = type(prob.space).__name__
     return f"{prob.n_agents} agents on {name}, N = {prob.steps}: J_h = {float(sol.energy):.6g} ({sol.status})"
 
 
@@ -339,6 +344,74 @@ def plot_sphere(sol, ax=None, views=None, title=None):
     return fig
 
 
+# -- rigid bodies in space (SE(3)) --------------------------------------------------------
+
+#: colours of the body axes x, y, z (apart from the agents' path colours)
+_AXES = ("#e377c2", "#bcbd22", "#17becf")
+
+
+def plot_bodies(sol, ax=None, frames=6, title=None):
+    """Rigid bodies on SE(3) (or ℝ³ × SO(3)): the paths of their positions in 3-D, each body's
+    axes (x pink, y olive, z cyan) at ``frames`` times, balls as translucent spheres (moving
+    ones at ``GHOSTS`` times), and for keep-out cones the boresight R·b at the same times
+    (orange) beside the inertial direction (dashed, from the scene's centre)."""
+    from matplotlib.lines import Line2D
+
+    plt = _plt()
+    prob = sol.problem
+    P, R = (np.asarray(a) for a in sol.path[:2])
+    if ax is None:
+        fig = plt.figure(figsize=(7.2, 6.4), constrained_layout=True)
+        ax = fig.add_subplot(projection="3d")
+    span = max(float(np.ptp(P.reshape(-1, 3), axis=0).max()), 1e-3)
+    L = 0.08 * span
+    ks = np.linspace(0, prob.steps, frames).round().astype(int)
+    for i in range(prob.n_agents):
+        col = _colour(i)
+        ax.plot(*P[i].T, color=col, lw=2.0, label=f"body {i + 1}")
+        ax.scatter(*P[i, 0], color=col, s=50, marker="o", edgecolors="k", depthshade=False)
+        ax.scatter(*P[i, -1], color=col, s=50, marker="s", edgecolors="k", depthshade=False)
+        for k in ks:
+            for a, axis_col in enumerate(_AXES):
+                ax.plot(*np.stack([P[i, k], P[i, k] + L * R[i, k][:, a]]).T, color=axis_col, lw=1.3)
+    ghosts, ts, alphas = _ghosts(prob)
+    centre = P.reshape(-1, 3).mean(axis=0)
+    u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
+    sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], -1)
+    cones = False
+    for ob in prob.obstacles:
+        if isinstance(ob, Disk):  # Ball: a disk of three coordinates
+            r = float(ob.radius) + float(ob.agent_radius)
+            for t, a in zip(ts, alphas) if ob.moving else ((0.0, 0.35),):
+                c = _centre(ob, t)
+                ax.plot_surface(*(c + r * sphere).transpose(2, 0, 1), color="0.45", alpha=a * 0.6, lw=0, shade=False)
+        elif isinstance(ob, Cone):
+            cones = True
+            s = np.asarray(ob.direction, float)
+            ax.plot(*np.stack([centre, centre + 0.5 * span * s]).T, color="#ff7f0e", lw=1.4, ls="--")
+            b = np.asarray(ob.boresight, float)
+            for i in range(prob.n_agents):
+                for k in ks:
+                    ax.plot(*np.stack([P[i, k], P[i, k] + 1.6 * L * (R[i, k] @ b)]).T, color="#ff7f0e", lw=1.8)
+    handles, _ = ax.get_legend_handles_labels()
+    handles += [Line2D([], [], color=c, label=f"body {a}") for c, a in zip(_AXES, "xyz")]
+    if cones:
+        handles += [Line2D([], [], color="#ff7f0e", label="boresight R·b"),
+                    Line2D([], [], color="#ff7f0e", ls="--", label="keep-out direction s")]  # fmt: skip
+    ax.legend(handles=handles, fontsize=8, loc="upper left")
+    lo, hi = P.reshape(-1, 3).min(axis=0) - L, P.reshape(-1, 3).max(axis=0) + L
+    mid, half = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo))
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_zlabel("z")
+    ax.set_title(title or _title(sol), fontsize=10)
+    return ax.figure
+
+
 # -- other spaces -------------------------------------------------------------------------
 
 
@@ -347,7 +420,7 @@ def plot_timeseries(sol, title=None):
     plt = _plt()
     prob = sol.problem
     M = prob.manifold
-    path = sol.path
+    path = check_path(prob, sol.path)  # packed on a product
     h = float(prob.h)
     t = np.asarray(prob.times)
     speed = np.asarray(jax.vmap(jax.vmap(M.dist))(path[:, :-1], path[:, 1:])) / h
@@ -578,4 +651,13 @@ def plot_convergence(study, ax=None, keys=None):
     return ax.figure
 
 
-__all__ = ["animate", "plot", "plot_convergence", "plot_diagnostics", "plot_plane", "plot_sphere", "plot_timeseries"]
+__all__ = [
+    "animate",
+    "plot",
+    "plot_bodies",
+    "plot_convergence",
+    "plot_diagnostics",
+    "plot_plane",
+    "plot_sphere",
+    "plot_timeseries",
+]

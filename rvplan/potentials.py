@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from . import _pytree
 from ._pytree import pytree_dataclass, stack, static_field
-from .manifolds import SE2, SO3, Euclidean, Manifold, Sphere
+from .manifolds import SO3, FlatProduct, Manifold, Sphere
 from .manifolds._numerics import safe_norm as _safe_norm
 from .manifolds._numerics import tiny_threshold
 from .manifolds.euclidean import quadratic_pair_derivatives
@@ -36,7 +36,13 @@ def barrier_potential(weight, b):
 
 def position(M: Manifold, x):
     """The part of a point that obstacles and collisions see."""
-    return x[:2] if isinstance(M, SE2) else x
+    k = M.position_size
+    return x if k is None or k == x.shape[-1] else x[..., :k]
+
+
+def _positions_only(M) -> bool:
+    """Whether collisions see only part of a point: the position of SE(2) or SE(3)."""
+    return M.position_size is not None and M.position_size < M.point_shape[0]
 
 
 def c2_cutoff(f, rho, rho0):
@@ -213,8 +219,11 @@ class Disk(_Obstacle):
         return _safe_norm(jnp.dot(q, q))
 
     def check_manifold(self, M):
-        if not (isinstance(M, SE2) or (isinstance(M, Euclidean) and M.dim == jnp.size(self.center))):
-            raise ValueError(f"obstacles: Disk needs SE2 or Euclidean({jnp.size(self.center)}), got {M!r}")
+        if M.position_size != jnp.size(self.center):
+            raise ValueError(
+                f"obstacles: Disk needs positions of {jnp.size(self.center)} coordinates (SE2, SE3, "
+                f"Euclidean({jnp.size(self.center)})) like its centre, got {M!r}"
+            )
 
 
 @pytree_dataclass
@@ -223,8 +232,8 @@ class Ball(Disk):
     B = ‖q − c‖² − (d + r)², moving with ``velocity`` w as c + t·w."""
 
     def check_manifold(self, M):
-        if not (isinstance(M, Euclidean) and M.dim == 3 and jnp.size(self.center) == 3):
-            raise ValueError(f"obstacles: Ball needs Euclidean(3) and a centre of shape (3,), got {M!r}")
+        if not (M.position_size == 3 and jnp.size(self.center) == 3):
+            raise ValueError(f"obstacles: Ball needs Euclidean(3) or SE3 and a centre of shape (3,), got {M!r}")
 
 
 @pytree_dataclass
@@ -313,7 +322,7 @@ class Cone(_Obstacle):
     cutoff: object = static_field(default=None)
 
     def clearance(self, M, x):
-        u = x @ self.boresight
+        u = _rotation(M, x) @ self.boresight
         cross = jnp.cross(u, self.direction)
         # θ by atan2 of |u × s| and u · s: accurate near 0 and π, a finite gradient at both
         return jnp.arctan2(_safe_norm(jnp.sum(cross * cross)), jnp.dot(u, self.direction)) - self.half_angle
@@ -323,14 +332,30 @@ class Cone(_Obstacle):
 
     @staticmethod
     def segment_length(M, x, y):
-        return M.dist(x, y)
+        """The angle the rotation turns through (on SE(3): its SO(3) factor's distance)."""
+        return SO3().dist(_rotation(M, x), _rotation(M, y))
 
     def of_clearance(self, gap):
         return _angular_barrier(self.tau, gap, self.cutoff)
 
     def check_manifold(self, M):
-        if not isinstance(M, SO3):
-            raise ValueError(f"obstacles: Cone needs SO3, got {M!r}")
+        if _rotation_factor(M) is None:
+            raise ValueError(f"obstacles: Cone needs SO3 or a product with an SO3 factor (SE3), got {M!r}")
+
+
+def _rotation_factor(M):
+    """Which factor of a packed product is SO(3) (None if none); -1 for SO(3) itself."""
+    if isinstance(M, SO3):
+        return -1
+    if isinstance(M, FlatProduct):
+        return next((i for i, f in enumerate(M.product.factors) if isinstance(f, SO3)), None)
+    return None
+
+
+def _rotation(M, x):
+    """The rotation matrix of a point of SO(3) or of a packed product with an SO(3) factor."""
+    i = _rotation_factor(M)
+    return x if i == -1 else M.factor_part(x, i)
 
 
 @pytree_dataclass
@@ -346,8 +371,8 @@ class Collision:
     cutoff: object = static_field(default=None)
 
     def sqdist(self, M, x, y):
-        if isinstance(M, SE2):
-            q = x[:2] - y[:2]
+        if _positions_only(M):
+            q = position(M, x) - position(M, y)
             return jnp.dot(q, q)
         return M.sqdist(x, y)
 
@@ -358,8 +383,9 @@ class Collision:
     def gap_derivatives(self, M, x, bx, y, by):
         """The gap's gradient (2, m) and Hessian (2, m, 2, m) in the pair's tangent coordinates
         (``Manifold.sqdist_derivatives``; on SE(2) those of the plane distance)."""
-        if isinstance(M, SE2):
-            w = jnp.asarray([1.0, 1.0, 0.0], dtype=jnp.result_type(x, bx))
+        if _positions_only(M):  # positions move linearly in the flat coordinates (SE(2), SE(3))
+            k, D = M.position_size, M.point_shape[0]
+            w = jnp.asarray([1.0] * k + [0.0] * (D - k), dtype=jnp.result_type(x, bx))
             return quadratic_pair_derivatives(x, bx, y, by, w)
         return M.sqdist_derivatives(x, bx, y, by)
 

@@ -28,7 +28,7 @@ import numpy as np
 from . import _pytree
 from ._programs import program
 from ._pytree import is_concrete, pytree_dataclass, static_field
-from .manifolds import Manifold, Product
+from .manifolds import FlatProduct, Manifold, Product
 from .neighbors import closest_pair
 from .potentials import Cap, Collision, Cone, Disk, Obstacle, any_moving
 from .sets import EndSet, Point
@@ -122,11 +122,12 @@ class Problem:
         M = manifold
         if not isinstance(M, Manifold):
             raise ValueError(f"manifold: expected an rvplan manifold, got {type(M).__name__}")
-        if isinstance(M, Product):
-            raise ValueError("manifold: the planner does not support Product manifolds yet")
         agents = list(agents)
         if not agents or not all(isinstance(a, Agent) for a in agents):
             raise ValueError("agents: expected a non-empty list of rv.Agent")
+        if isinstance(M, Product):  # the planner computes with packed points (FlatProduct)
+            agents = [_packed_agent(M, a, i) for i, a in enumerate(agents)]
+            M = M.flat()
         if int(steps) != steps or steps < 4:
             raise ValueError(f"steps: need an integer N >= 4, got {steps!r}")
         cases = {a.case for a in agents}
@@ -220,6 +221,17 @@ class Problem:
         # concrete: on the host (an op-by-op linspace would compile two small programs)
         dtype = self.horizon.dtype
         return jax.device_put(np.linspace(0.0, 1.0, self.steps + 1).astype(dtype) * np.asarray(self.horizon))
+
+    @property
+    def space(self) -> Manifold:
+        """The manifold as given: a ``Product`` where the planner computes with its packed
+        form ``manifold`` (``FlatProduct``), else ``manifold`` itself."""
+        return self.manifold.product if isinstance(self.manifold, FlatProduct) else self.manifold
+
+    def unpacked(self, x):
+        """Points, tangents or paths (…, D) of a product as the tuples of its factors (each
+        (…, *factor_shape)); anything else as it is."""
+        return self.manifold.product.unpack(x) if isinstance(self.manifold, FlatProduct) else x
 
     @property
     def potential_takes_time(self) -> bool:
@@ -423,6 +435,37 @@ def _geometry(prob):
     return out
 
 
+def _packed_agent(P, agent, i):
+    """An agent of a ``Product`` with its points and velocities packed into flat vectors
+    (numpy where concrete: no eager jnp op); a ValueError naming the field otherwise."""
+
+    def pack(name, x):
+        if x is None:
+            return None
+        if not isinstance(x, (tuple, list)) or len(x) != len(P.factors):
+            raise ValueError(
+                f"agents[{i}].{name}: expected a tuple of {len(P.factors)} arrays, one per factor of {P!r}"
+            )
+        shapes = tuple(np.shape(xi) for xi in x)
+        if shapes != tuple(tuple(s) for s in P.point_shape):
+            raise ValueError(f"agents[{i}].{name}: expected shapes {P.point_shape}, got {shapes}")
+        if is_concrete(x):
+            return np.concatenate([np.asarray(xi, dtype=jnp.result_type(xi, float)).reshape(-1) for xi in x])
+        return P.pack(x)
+
+    end_set = agent.end_set
+    if end_set is not None:
+        if not isinstance(end_set, Point):
+            raise ValueError(
+                f"agents[{i}].end_set: on {P!r} only a fixed end (rv.Point, or end= alone) is supported so far"
+            )
+        end_set = Point(pack("end_set", end_set.p))
+    return dataclasses.replace(
+        agent, start=pack("start", agent.start), start_velocity=pack("start_velocity", agent.start_velocity),
+        end=pack("end", agent.end), end_velocity=pack("end_velocity", agent.end_velocity), end_set=end_set,
+    )  # fmt: skip
+
+
 def _takes_time(potential) -> bool:
     """Whether a user potential is V(X, t): a second positional parameter without a default
     (or ``*args``)."""
@@ -445,7 +488,13 @@ def node_times(prob, dtype):
 
 def check_path(prob, path, name="path", batch=()):
     """``path`` as an array, or a ValueError naming ``name`` where its shape is not
-    (*batch, n_agents, steps + 1, *point_shape)."""
+    (*batch, n_agents, steps + 1, *point_shape). On a product a path may be the tuple of
+    its factors' paths (``sol.path``), packed here."""
+    if isinstance(prob.manifold, FlatProduct) and isinstance(path, (tuple, list)):
+        try:
+            path = prob.manifold.product.pack(path)
+        except ValueError as e:
+            raise ValueError(f"{name}: {e}") from None
     path = jnp.asarray(path)
     expected = (*batch, *prob.path_shape)
     if path.shape != expected:

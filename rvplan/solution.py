@@ -39,14 +39,15 @@ def outcome(prob, code, path, energy) -> tuple[bool, str]:
     return solved, LABELS[int(code)]
 
 
-def result_fields(out) -> dict:
-    """The fields of a ``Solution`` that a solver's ``Result`` gives."""
+def result_fields(out, prob) -> dict:
+    """The fields of a ``Solution`` that a solver's ``Result`` gives (on a product the path
+    and end velocities as tuples of the factors', ``Problem.unpacked``)."""
     return {
-        "path": out.it.path,
+        "path": prob.unpacked(out.it.path),
         "energy": out.energy,
         "iterations": out.iterations,
         "grad_norm": out.gnorm,
-        "end_velocity": out.it.v_end,
+        "end_velocity": prob.unpacked(out.it.v_end),
         "history": out.history,
     }
 
@@ -108,7 +109,7 @@ class Solution(_PerProblem):
     def __repr__(self):
         return (
             f"Solution(status={self.status!r}, energy={float(self.energy):.10g}, iterations={self.iterations}, "
-            f"grad_norm={float(self.grad_norm):.3g}, path.shape={tuple(self.path.shape)})"
+            f"grad_norm={float(self.grad_norm):.3g}, path.shape={jax.tree.map(jnp.shape, self.path)})"
         )
 
 

@@ -137,7 +137,7 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
         solve_time, extra = time.perf_counter() - t0, {}
     converged, label = outcome(prob, out.status, out.it.path, out.energy)
     k = int(out.iterations)
-    fields = result_fields(out) | {
+    fields = result_fields(out, prob) | {
         "iterations": k,
         "grad_norm": float(out.gnorm),
         # Newton–CG keeps its trust-region columns (newton_cg.HISTORY_COLUMNS)
@@ -262,7 +262,7 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
     out = jax.tree.map(lambda a: a[:B], out)
     codes = np.asarray(out.status)
     outcomes = [outcome(p, codes[i], out.it.path[i], out.energy[i]) for i, p in enumerate(probs)]
-    fields = result_fields(out) | {
+    fields = result_fields(out, probs[0]) | {
         "iterations": np.asarray(out.iterations),
         "grad_norm": np.asarray(out.gnorm),
         "history": np.asarray(out.history),
@@ -282,8 +282,9 @@ def _multistart(prob, method, tol, max_iter, max_step):
     order = sorted(range(len(sols)), key=lambda i: (not sols.converged[i], float(sols.energy[i])))
     distinct = []
     for i in order:
-        path = np.asarray(sols.path[i])
-        if any(np.max(np.abs(path - np.asarray(sols.path[j]))) < 1e-6 for j in distinct):
+        flat = lambda j: np.asarray(check_path(prob, sols[j].path))  # noqa: E731 (packed on a product)
+        path = flat(i)
+        if any(np.max(np.abs(path - flat(j))) < 1e-6 for j in distinct):
             continue
         distinct.append(i)
     best, *others = [sols[i] for i in distinct]

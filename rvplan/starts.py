@@ -35,7 +35,7 @@ from .clearance import (
     obstacles_clear,
 )
 from .energy import agent_kinetic, energy_of_path, trapezoid_weights
-from .manifolds import SE2, Euclidean
+from .manifolds import SE2, Euclidean, FlatProduct
 from .potentials import obstacles_value
 from .problem import check_path, node_times
 from .solvers.tangent import Iterate, trial_energy
@@ -95,30 +95,42 @@ def normal_count(M) -> int:
     return 1 if isinstance(M, SE2) or M.dim <= 2 else 2
 
 
+def _node_normals(M, x, y, count):
+    """``count`` orthonormal tangent directions at x orthogonal to the direction towards y:
+    (count, *ps). On a packed product each factor's own (``count`` of them, or its one
+    repeated), scaled to unit length together, so that a detour bends every factor at once
+    (on SE(3): the position sideways round a ball and the attitude out of its plane)."""
+    if isinstance(M, FlatProduct):
+        P = M.product
+        parts = []
+        for f, w, xf, yf in zip(P.factors, P.weights, P.unpack(x), P.unpack(y)):
+            e = _node_normals(f, xf, yf, normal_count(f))
+            parts.append(e[jnp.minimum(jnp.arange(count), e.shape[0] - 1)] / np.sqrt(w * len(P.factors)))
+        return P.pack(tuple(parts))
+    u = M.log(x, y)
+    nu = M.norm(x, u)
+    u = u / jnp.where(nu > 0, nu, 1.0)
+    basis = M.tangent_basis(x)
+    cand = jax.vmap(lambda b: b - M.inner(x, b, u) * u)(basis)
+    if isinstance(M, SE2):
+        cand = cand[:2]  # push positions, not the angle
+    out = []
+    for _ in range(count):  # the largest remaining candidate, then the rest made orthogonal to it
+        norms = jax.vmap(lambda c: M.norm(x, c))(cand)
+        best = jnp.argmax(norms)
+        e = cand[best] / norms[best]
+        out.append(e)
+        cand = jax.vmap(lambda c, e=e: c - M.inner(x, c, e) * e)(cand)
+    return jnp.stack(out)
+
+
 def _normals(prob, path):
-    """``normal_count`` orthonormal tangent directions at every node, orthogonal to the
-    path's direction: (K, n, N + 1, *ps)."""
+    """``normal_count`` unit tangent directions at every node, orthogonal to the path's
+    direction (``_node_normals``): (K, n, N + 1, *ps)."""
     M = prob.manifold
     count = normal_count(M)
-
-    def at(x, y):
-        u = M.log(x, y)
-        nu = M.norm(x, u)
-        u = u / jnp.where(nu > 0, nu, 1.0)
-        basis = M.tangent_basis(x)
-        cand = jax.vmap(lambda b: b - M.inner(x, b, u) * u)(basis)
-        if isinstance(M, SE2):
-            cand = cand[:2]  # push positions, not the angle
-        out = []
-        for _ in range(count):  # the largest remaining candidate, then the rest made orthogonal to it
-            norms = jax.vmap(lambda c: M.norm(x, c))(cand)
-            best = jnp.argmax(norms)
-            e = cand[best] / norms[best]
-            out.append(e)
-            cand = jax.vmap(lambda c, e=e: c - M.inner(x, c, e) * e)(cand)
-        return jnp.stack(out)
-
     target = jnp.concatenate([path[:, 1:], path[:, -2:-1]], axis=1)
+    at = lambda x, y: _node_normals(M, x, y, count)  # noqa: E731
     return jnp.moveaxis(jax.vmap(jax.vmap(at))(path, target), 2, 0)
 
 
@@ -331,7 +343,7 @@ def initial(prob, init) -> Iterate:
     set on the end data (projected onto S where free) and its end velocities guessed."""
     if init is None:
         return feasible_start(prob)
-    path = check_path(prob, jnp.asarray(init, dtype=prob.start.dtype), "init")
+    path = check_path(prob, init, "init").astype(prob.start.dtype)
     listed = nbm.pairs_listed(prob)
     finite, on, start_gap, it, feasible = _checked(prob, path, feasibility=not listed)
     if not bool(finite):
@@ -383,7 +395,11 @@ def traced_start(prob) -> Iterate:
 def traced_initial(prob, init) -> Iterate:
     """``initial`` in JAX (no checks), with no derivative: the solution does not depend on
     its start."""
-    it = traced_start(prob) if init is None else _completed(prob, jnp.asarray(init, prob.start.dtype))
+    it = (
+        traced_start(prob)
+        if init is None
+        else _completed(prob, check_path(prob, init, "init").astype(prob.start.dtype))
+    )
     return jax.lax.stop_gradient(it)
 
 

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .problem import check_path
 from .solve import solve
 from .verify import residual
 
@@ -122,7 +123,8 @@ def convergence_study(make_problem, steps, **solve_kwargs) -> ConvergenceStudy:
             finer = solutions[i + 1]
             M = sol.problem.manifold
             r = steps[i + 1] // N
-            d = jax.vmap(jax.vmap(M.dist))(sol.path, finer.path[:, ::r])
+            fine = check_path(finer.problem, finer.path)
+            d = jax.vmap(jax.vmap(M.dist))(check_path(sol.problem, sol.path), fine[:, ::r])
             row["path_change"] = float(jnp.max(d))
             row["energy_change"] = abs(float(finer.energy) - float(sol.energy))
         rows.append(row)

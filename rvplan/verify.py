@@ -42,7 +42,7 @@ from jax.experimental.jet import jet
 from ._programs import program
 from .clearance import SEGMENT_SAMPLES, Clearance, clearance
 from .energy import node_potential
-from .problem import node_times
+from .problem import check_path, node_times
 
 # -- finite-difference interpolants -------------------------------------------------------
 
@@ -247,7 +247,7 @@ def residual(sol, samples: int = SEGMENT_SAMPLES) -> Report:
       ≪ h²); on a discrete minimiser it falls as O(h²).
     """
     prob = sol.problem
-    path = jnp.asarray(sol.path)
+    path = check_path(sol.problem, sol.path)
     if prob.steps < _ONE_SIDED - 1:
         raise ValueError(
             f"steps: the residual's {_ONE_SIDED}-point end stencils need steps >= {_ONE_SIDED - 1}, got {prob.steps}"
@@ -258,7 +258,10 @@ def residual(sol, samples: int = SEGMENT_SAMPLES) -> Report:
             "so read these residuals only in float64",
             stacklevel=2,
         )
-    v_end = jnp.asarray(sol.end_velocity, path.dtype)
+    v_end = sol.end_velocity
+    if isinstance(v_end, (tuple, list)):  # a product's, as ``Solution`` holds it
+        v_end = prob.manifold.product.pack(v_end)
+    v_end = jnp.asarray(v_end, path.dtype)
     a = jax.tree.map(np.asarray, _residual_arrays(prob, path, v_end))
     scale = max([float(np.max(t)) for t in a["terms"].values()] + [float(np.max(a["natural"]))])
     scale = scale if scale > 0 else 1.0

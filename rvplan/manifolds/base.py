@@ -82,6 +82,10 @@ class Manifold(abc.ABC):
     #: whether ``window_derivatives`` is written out (else J_h's windows are differentiated
     #: by autodiff through ``retraction`` and ``log``)
     closed_form_windows: bool = False
+    #: the number of leading entries of a point that are a Euclidean position, moved on
+    #: straight lines at constant speed by the geodesics (ℝ^d: d, SE(2): 2, SE(3): 3), or
+    #: None: obstacles like ``Disk`` and collisions act on that position
+    position_size: int | None = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

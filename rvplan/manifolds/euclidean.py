@@ -111,6 +111,7 @@ class Euclidean(_Flat):
         if int(d) != d or d < 1:
             raise ValueError(f"Euclidean: dimension d must be a positive integer, got {d!r}")
         super().__init__((1.0,) * int(d))
+        self.position_size = self.dim
 
     def _params(self):
         return (self.dim,)
@@ -128,6 +129,7 @@ class SE2(_Flat):
         if not (mass > 0 and inertia > 0):
             raise ValueError(f"SE2: mass and inertia must be > 0, got mass={mass}, inertia={inertia}")
         super().__init__((mass, mass, inertia))
+        self.position_size = 2
         self.mass = float(mass)
         self.inertia = float(inertia)
 

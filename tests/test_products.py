@@ -1,0 +1,166 @@
+"""Product manifolds in the planner (issue 21): SE(3) rigid bodies converge at O(h²) to an
+exact product of Riemannian cubics; balls, collisions and keep-out cones act on the factors
+they concern; products under ``solve_batch`` and ``jax.grad``."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from exact import fitted_order
+from scipy.spatial.transform import Rotation
+
+import rvplan as rv
+from rvplan.manifolds.so3 import hat, rotation_exp
+
+T, A, B = 1.5, 0.8, 1.1
+C = [np.array(c) for c in ([0.1, -0.2, 0.3], [0.5, 0.2, -0.1], [-0.3, 0.4, 0.2], [0.2, -0.1, 0.15])]
+
+
+def rotation(t):
+    """exp(t a ê₁) exp(t b ê₃): a Riemannian cubic of SO(3)'s bi-invariant metric (its body
+    velocity V = a(cos bt, −sin bt, 0) + b e₃ solves V''' + V × V'' = 0), not a geodesic."""
+    return Rotation.from_rotvec([A * t, 0, 0]).as_matrix() @ Rotation.from_rotvec([0, 0, B * t]).as_matrix()
+
+
+def body_velocity(t):
+    return np.array([A * np.cos(B * t), -A * np.sin(B * t), B])
+
+
+def position(t):
+    return C[0] + C[1] * t + C[2] * t**2 + C[3] * t**3
+
+
+def cubic_problem(N):
+    """SE(3), κ = 0, no potential: the factors decouple, each a Riemannian cubic."""
+    M = rv.SE3(mass=2.0, inertia=0.5)
+
+    def point(t):
+        return (jnp.asarray(position(t)), jnp.asarray(rotation(t)))
+
+    def velocity(t):
+        dp = C[1] + 2 * C[2] * t + 3 * C[3] * t**2
+        return (jnp.asarray(dp), jnp.asarray(rotation(t) @ np.asarray(hat(jnp.asarray(body_velocity(t))))))
+
+    agent = rv.Agent(start=point(0.0), start_velocity=velocity(0.0), end=point(T), end_velocity=velocity(T))
+    return rv.Problem(M, [agent], horizon=T, steps=N, kappa=0.0)
+
+
+def test_se3_converges_at_second_order_to_a_product_of_riemannian_cubics():
+    steps, errors, residuals = [16, 32, 64], [], []
+    for N in steps:
+        prob = cubic_problem(N)
+        sol = rv.solve(prob)
+        assert sol.converged, sol.status
+        P, R = sol.path  # sol.path is the tuple of the factors' paths
+        assert P.shape == (1, N + 1, 3) and R.shape == (1, N + 1, 3, 3)
+        t = np.asarray(prob.times)
+        e_p = np.max(np.abs(np.asarray(P[0]) - position(t[:, None])))
+        e_R = max(np.linalg.norm(Rotation.from_matrix(np.asarray(R[0, k]).T @ rotation(t[k])).as_rotvec())
+                  for k in range(N + 1))  # fmt: skip
+        errors.append(max(e_p, e_R))
+        residuals.append(rv.residual(sol).el_max)
+        assert float(rv.energy(prob, sol.path)) == pytest.approx(float(sol.energy), rel=1e-12)
+    assert abs(fitted_order(steps, errors) - 2.0) < 0.15, errors
+    assert fitted_order(steps, residuals) > 1.8 and residuals[-1] < 1e-4, residuals
+
+
+def swap_problem(N):
+    """Two SE(3) bodies swapping places past a ball, each turning by 2 rad about z with a sun
+    keep-out cone on its boresight e_x (the free turn looks straight at the sun)."""
+    M = rv.SE3(mass=1.0, inertia=0.5)
+    turn = rotation_exp(jnp.array([0.0, 0.0, 2.0]))
+    zero = (jnp.zeros(3), jnp.zeros((3, 3)))
+    agents = [rv.Agent(start=(jnp.array([-1.0, 0.05, 0.0]), jnp.eye(3)), start_velocity=zero,
+                       end=(jnp.array([1.0, 0.05, 0.0]), turn), end_velocity=zero),
+              rv.Agent(start=(jnp.array([1.0, -0.05, 0.0]), jnp.eye(3)), start_velocity=zero,
+                       end=(jnp.array([-1.0, -0.05, 0.0]), turn), end_velocity=zero)]  # fmt: skip
+    sun = jnp.array([np.cos(1.0), np.sin(1.0), 0.0])
+    obstacles = [rv.Ball(jnp.array([0.0, 0.0, 0.0]), 0.2, 0.01), rv.Cone(jnp.array([1.0, 0.0, 0.0]), sun, 0.3, 1e-3)]
+    return rv.Problem(M, agents, horizon=2.0, steps=N, kappa=0.1, obstacles=obstacles,
+                      collision=rv.Collision(sigma=0.01, radius=0.1))  # fmt: skip
+
+
+def test_se3_bodies_avoid_a_ball_each_other_and_the_sun():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    prob = swap_problem(16)
+    sol = rv.solve(prob)
+    assert sol.converged, sol.status
+    assert rv.clearance(prob, sol.path).verdict == "proven clear"
+    P, R = (np.asarray(a) for a in sol.path)
+    assert np.allclose(np.einsum("nkij,nkil->nkjl", R, R), np.eye(3), atol=1e-12)  # rotations
+    # independent checks at 32 points per segment: positions on straight segments, rotations
+    # on SO(3)'s geodesics (scipy)
+    s = np.linspace(0.0, 1.0, 32)
+    q = P[:, :-1, None] + s[:, None] * (P[:, 1:] - P[:, :-1])[:, :, None]  # (n, N, S, 3)
+    assert np.min(np.linalg.norm(q, axis=-1)) > 0.2  # outside the ball
+    assert np.min(np.linalg.norm(q[0] - q[1], axis=-1)) > 0.2  # apart (2 × radius)
+    sun = np.array([np.cos(1.0), np.sin(1.0), 0.0])
+    for i in range(2):
+        for k in range(prob.steps):
+            rel = Rotation.from_matrix(R[i, k].T @ R[i, k + 1]).as_rotvec()
+            Rs = R[i, k] @ Rotation.from_rotvec(s[:, None] * rel).as_matrix()
+            assert np.min(np.arccos(np.clip(Rs[:, :, 0] @ sun, -1, 1))) > 0.3
+    fig = rv.plot(sol)
+    assert fig.axes[0].name == "3d"
+    matplotlib.pyplot.close(fig)
+
+
+def sphere_line_problem(lon_end, steps=12):
+    """A product S² × ℝ (weights 1, 0.5): an agent moving on the sphere and along a line."""
+    M = rv.Product([rv.Sphere(2), rv.Euclidean(1)], weights=(1.0, 0.5))
+
+    def point(lon, z):
+        return (jnp.stack([jnp.cos(lon), jnp.sin(lon), 0.0 * lon]), jnp.atleast_1d(z))
+
+    zero = (jnp.zeros(3), jnp.zeros(1))
+    agent = rv.Agent(start=point(0.0, 0.0), start_velocity=zero, end=point(lon_end, 1.0), end_velocity=zero)
+    return rv.Problem(M, [agent], horizon=1.0, steps=steps, kappa=0.3, potential=_line_potential)
+
+
+def _line_potential(X):
+    """A user V on a product gets the tuple of the factors' stacked points."""
+    return 0.2 * jnp.sum(X[0][:, 1] ** 2 * (1.0 + X[1][:, 0]))
+
+
+def test_products_under_solve_batch_and_grad():
+    def loss(lon):
+        sol = rv.solve(sphere_line_problem(lon), tol=1e-12)
+        return sol.energy + jnp.sum(sol.path[0][0, :, 1]) + jnp.sum(sol.path[1])
+
+    lon, eps = 1.2, 1e-5
+    g = float(jax.grad(loss)(jnp.asarray(lon)))
+    fd = (float(loss(lon + eps)) - float(loss(lon - eps))) / (2 * eps)
+    assert g == pytest.approx(fd, rel=1e-6)
+    probs = [sphere_line_problem(a) for a in (1.0, 1.4)]
+    sols = rv.solve_batch(probs, tol=1e-12)
+    assert bool(np.all(sols.converged)), sols.status
+    for i, p in enumerate(probs):
+        one = rv.solve(p, tol=1e-12)
+        np.testing.assert_allclose(sols.energy[i], one.energy, rtol=1e-10)
+        for f in range(2):
+            np.testing.assert_allclose(sols.path[f][i], one.path[f], atol=1e-9)
+    assert sols[1].path[0].shape == (1, 13, 3)
+
+
+def test_product_inputs_are_validated():
+    M = rv.SE3()
+    zero = (jnp.zeros(3), jnp.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"agents\[0\]\.start: expected a tuple of 2 arrays"):
+        rv.Problem(M, [rv.Agent(start=jnp.zeros(12), start_velocity=zero, end=(jnp.ones(3), jnp.eye(3)),
+                                end_velocity=zero)], 1.0, 8)  # fmt: skip
+    with pytest.raises(ValueError, match=r"agents\[0\]\.end: expected shapes"):
+        rv.Problem(M, [rv.Agent(start=(jnp.zeros(3), jnp.eye(3)), start_velocity=zero, end=(jnp.ones(2), jnp.eye(3)),
+                                end_velocity=zero)], 1.0, 8)  # fmt: skip
+    with pytest.raises(ValueError, match=r"agents\[0\]\.start: not a point"):
+        rv.Problem(M, [rv.Agent(start=(jnp.zeros(3), 2 * jnp.eye(3)), start_velocity=zero,
+                                end=(jnp.ones(3), jnp.eye(3)), end_velocity=zero)], 1.0, 8)  # fmt: skip
+    with pytest.raises(ValueError, match="only a fixed end"):
+        rv.Problem(M, [rv.Agent(start=(jnp.zeros(3), jnp.eye(3)), start_velocity=zero,
+                                end_set=rv.LevelSet(M, lambda x: x[0][:1]))], 1.0, 8)  # fmt: skip
+    with pytest.raises(ValueError, match="weight"):
+        rv.Product([rv.Sphere(2), rv.Euclidean(1)], weights=(1.0, -1.0))
+    prob = cubic_problem(8)
+    with pytest.raises(ValueError, match="path: "):
+        rv.energy(prob, (jnp.zeros((1, 9, 3)),))
