@@ -105,17 +105,27 @@ CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 #: programs, which iterate and are re-run warm, keep XLA's default level.
 ONCE_OPTIONS = CPU_OPTIONS | {"xla_backend_optimization_level": 0}
 
+#: three optional HLO loop passes, off for programs whose run they do not speed up
+#: (``loops=False``): Newton–CG's program, whose while-loops nest the CG loop, the trial's
+#: segment test and the list rebuild (128 dense rings: compile 6.2 -> 4.9 s, the solve
+#: unchanged, 2.16 vs 2.22 s); the banded Newton keeps them (the sphere demo's warm solve
+#: was 6.6 -> 7.6 ms without them)
+LOOP_PASSES = ("while-loop-invariant-code-motion", "simplify-while-loops", "post_scatter_expansion_simplification")
 
-def cpu_options(once: bool) -> dict:
-    """The XLA:CPU options of a program (``ONCE_OPTIONS`` for one that runs once per problem)."""
-    return ONCE_OPTIONS if once else CPU_OPTIONS
+
+def cpu_options(once: bool, loops: bool = True) -> dict:
+    """The XLA:CPU options of a program (``ONCE_OPTIONS`` for one that runs once per problem;
+    without ``LOOP_PASSES`` where ``loops`` is False)."""
+    options = ONCE_OPTIONS if once else CPU_OPTIONS
+    return options if loops else options | {"xla_disable_hlo_passes": ",".join(LOOP_PASSES)}
 
 
-def compile_lowered(lowered, once=False):
-    """``lowered.compile()``, with ``cpu_options(once)`` on the CPU backend where XLA accepts them."""
+def compile_lowered(lowered, once=False, loops=True):
+    """``lowered.compile()``, with ``cpu_options(once, loops)`` on the CPU backend where XLA
+    accepts them."""
     if jax.default_backend() == "cpu":
         try:
-            return lowered.compile(compiler_options=cpu_options(once))
+            return lowered.compile(compiler_options=cpu_options(once, loops))
         except Exception:  # an XLA that no longer knows an option: compile with its defaults
             pass
     return lowered.compile()
@@ -168,36 +178,37 @@ def sizes(lowered, compiled):
     return {"stablehlo_ops": stablehlo, "kernels": kernels}
 
 
-def build(fun, args, *, name, parts=(), disk=True, once=False):
+def build(fun, args, *, name, parts=(), disk=True, once=False, loops=True):
     """The compiled program of ``fun`` for the structure of ``args`` (a tuple of positional
     pytrees): loaded from the disk cache where it holds one for this function, ``parts``
     (hashable, printable data the program depends on besides its arguments) and the
     arguments' structure; otherwise traced, lowered and compiled, and stored. ``disk``: False
     for a function whose code the cache's fingerprint does not cover (not rvplan's).
-    ``once``: a program that runs once per problem (``ONCE_OPTIONS``)."""
+    ``once``: a program that runs once per problem (``ONCE_OPTIONS``); ``loops``: False
+    compiles it without ``LOOP_PASSES``."""
     leaves, treedef = jax.tree.flatten(args)
     avals = [_disk_leaf(x) for x in leaves]
     key = None
     usable = disk and None not in avals and _diskcache.keyable(treedef, parts)
     if usable and _diskcache.directory() is not None:
-        options = cpu_options(once) if jax.default_backend() == "cpu" else {}
+        options = cpu_options(once, loops) if jax.default_backend() == "cpu" else {}
         key = _diskcache.key_of((name, parts, str(treedef), tuple(avals), sorted(options.items())))
         t0 = time.perf_counter()
         loaded = _diskcache.load(key, name)
         if loaded is not None:
             _record({"name": name, "source": "disk", "load": time.perf_counter() - t0})
-            return _FromDisk(loaded, key, lambda: _compile(fun, args, name, None, once))
-    return _compile(fun, args, name, key, once)
+            return _FromDisk(loaded, key, lambda: _compile(fun, args, name, None, once, loops))
+    return _compile(fun, args, name, key, once, loops)
 
 
-def _compile(fun, args, name, key, once=False):
+def _compile(fun, args, name, key, once=False, loops=True):
     """Trace, lower and compile ``fun`` for ``args``; store it under ``key`` (unless None)."""
     t0 = time.perf_counter()
     traced = jax.jit(fun, keep_unused=True).trace(*args)
     t1 = time.perf_counter()
     lowered = traced.lower()
     t2 = time.perf_counter()
-    compiled, from_jax_cache = _compiled_and_where_from(lowered, once)
+    compiled, from_jax_cache = _compiled_and_where_from(lowered, once, loops)
     t3 = time.perf_counter()
     source = "jax cache" if from_jax_cache else "compiled"
     entry = {"name": name, "source": source, "trace": t1 - t0, "lower": t2 - t1, "compile": t3 - t2}
@@ -211,7 +222,7 @@ def _compile(fun, args, name, key, once=False):
     return compiled
 
 
-def _compiled_and_where_from(lowered, once=False):
+def _compiled_and_where_from(lowered, once=False, loops=True):
     """(compiled program, whether JAX's persistent compilation cache served it)."""
     hits = []
 
@@ -221,7 +232,7 @@ def _compiled_and_where_from(lowered, once=False):
 
     jax.monitoring.register_event_listener(listener)
     try:
-        compiled = compile_lowered(lowered, once)
+        compiled = compile_lowered(lowered, once, loops)
     finally:
         jax.monitoring.unregister_event_listener(listener)
     return compiled, bool(hits)

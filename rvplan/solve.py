@@ -84,7 +84,8 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
 
         if batch_devices is not None:
             run = jax.vmap(run, in_axes=(0, 0, None))
-        return _programs.build(run, args, name=f"rvplan.solvers.{solver}", parts=parts)
+        loops = solver != "newton-cg"  # (``_programs.LOOP_PASSES``)
+        return _programs.build(run, args, name=f"rvplan.solvers.{solver}", parts=parts, loops=loops)
 
     exe, built = _programs.lookup(key, build)
     return exe, (time.perf_counter() - t0) if built else 0.0
