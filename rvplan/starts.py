@@ -20,6 +20,8 @@ a start that is not feasible could never become so.
 
 from __future__ import annotations
 
+import itertools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -91,7 +93,10 @@ def normal_count(M) -> int:
     """How many normal directions the detours bend along: one where the normal space of a
     path is a line (S², the plane, SE(2)'s positions), two where it is wider (ℝ³, SO(3),
     higher spheres), so that a detour can leave the path's plane either way: on SO(3) a
-    rotation about the boresight itself cannot take it around a keep-out cone."""
+    rotation about the boresight itself cannot take it around a keep-out cone. On a product
+    every combination of its factors' normals (SE(3): 4)."""
+    if isinstance(M, FlatProduct):
+        return int(np.prod([normal_count(f) for f in M.product.factors]))
     return 1 if isinstance(M, SE2) or M.dim <= 2 else 2
 
 
@@ -102,11 +107,12 @@ def _node_normals(M, x, y, count):
     (on SE(3): the position sideways round a ball and the attitude out of its plane)."""
     if isinstance(M, FlatProduct):
         P = M.product
-        parts = []
-        for f, w, xf, yf in zip(P.factors, P.weights, P.unpack(x), P.unpack(y)):
-            e = _node_normals(f, xf, yf, normal_count(f))
-            parts.append(e[jnp.minimum(jnp.arange(count), e.shape[0] - 1)] / np.sqrt(w * len(P.factors)))
-        return P.pack(tuple(parts))
+        each = [_node_normals(f, xf, yf, normal_count(f)) for f, xf, yf in zip(P.factors, P.unpack(x), P.unpack(y))]
+        combos = np.array(list(itertools.product(*(range(e.shape[0]) for e in each))))[:count]  # (count, factors)
+        parts = tuple(e[combos[:, i]] / np.sqrt(w * len(P.factors)) for i, (e, w) in enumerate(zip(each, P.weights)))
+        return P.pack(parts)
+    if isinstance(M, Euclidean) and M.dim == 3:
+        return _left_and_up(x, y)[:count]
     u = M.log(x, y)
     nu = M.norm(x, u)
     u = u / jnp.where(nu > 0, nu, 1.0)
@@ -122,6 +128,19 @@ def _node_normals(M, x, y, count):
         out.append(e)
         cand = jax.vmap(lambda c, e=e: c - M.inner(x, c, e) * e)(cand)
     return jnp.stack(out)
+
+
+def _left_and_up(x, y):
+    """In ℝ³: the horizontal direction left of the motion x → y (e_z × u) and the one above
+    it (u × (e_z × u)), with e_y in place of e_z for a vertical motion: the same sense for
+    every agent, so that one side pattern bends a fleet into a roundabout."""
+    d = y - x
+    nd = jnp.sqrt(jnp.maximum(jnp.sum(d * d), 1e-300))
+    u = jnp.where(nd > 1e-12, d / nd, jnp.array([1.0, 0.0, 0.0], d.dtype))
+    up = jnp.where(jnp.abs(u[2]) > 0.9, jnp.array([0.0, 1.0, 0.0], d.dtype), jnp.array([0.0, 0.0, 1.0], d.dtype))
+    left = jnp.cross(up, u)
+    left = left / jnp.linalg.norm(left)
+    return jnp.stack([left, jnp.cross(u, left)])
 
 
 def _normals(prob, path):

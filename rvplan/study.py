@@ -79,12 +79,28 @@ def _fit(h, values, floor=1e-13):
     return float(np.polyfit(np.log(np.asarray(h)[ok]), np.log(v[ok]), 1)[0])
 
 
-def convergence_study(make_problem, steps, **solve_kwargs) -> ConvergenceStudy:
+def refined(prob, path, factor: int):
+    """A path (n, N + 1, *ps) (or a product's tuple) with every geodesic segment cut into
+    ``factor`` equal pieces: (n, factor·N + 1, *ps), packed. Its nodes lie on the segments
+    of ``path``, so it is clear wherever ``path`` is proven clear."""
+    M = prob.manifold
+    path = check_path(prob, path)
+    s = jnp.arange(factor, dtype=path.dtype) / factor
+    along = jax.vmap(jax.vmap(lambda x, y: jax.vmap(lambda t: M.exp(x, t * M.log(x, y)))(s)))
+    pieces = along(path[:, :-1], path[:, 1:])  # (n, N, factor, *ps)
+    fine = pieces.reshape((path.shape[0], -1) + path.shape[2:])
+    return jnp.concatenate([fine, path[:, -1:]], axis=1)
+
+
+def convergence_study(make_problem, steps, follow=False, **solve_kwargs) -> ConvergenceStudy:
     """Solve ``make_problem(N)`` for every N in ``steps`` and measure the convergence.
 
     Args:
       make_problem: N ↦ ``Problem`` with ``steps=N`` (same continuous problem for all N).
       steps: increasing N's, each dividing the next (so that paths compare at common nodes).
+      follow: start each finer N from the coarser solution ``refined`` (instead of the
+        feasible start), so that every N converges to the same local minimum where the
+        problem has several (barriers around which agents can pass on either side).
       **solve_kwargs: passed to ``rv.solve`` (default ``tol=1e-11``).
 
     Returns:
@@ -102,7 +118,12 @@ def convergence_study(make_problem, steps, **solve_kwargs) -> ConvergenceStudy:
         prob = make_problem(N)
         if prob.steps != N:
             raise ValueError(f"make_problem: make_problem({N}) returned a problem with steps={prob.steps}")
-        sol = solve(prob, **solve_kwargs)
+        if follow and solutions and solutions[-1].converged:
+            previous = solutions[-1]
+            init = refined(previous.problem, previous.path, N // previous.problem.steps)
+            sol = solve(prob, init=init, **solve_kwargs)
+        else:
+            sol = solve(prob, **solve_kwargs)
         solutions.append(sol)
         reports.append(residual(sol))
     rows = []

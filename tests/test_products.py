@@ -164,3 +164,37 @@ def test_product_inputs_are_validated():
     prob = cubic_problem(8)
     with pytest.raises(ValueError, match="path: "):
         rv.energy(prob, (jnp.zeros((1, 9, 3)),))
+
+
+def test_four_agents_meeting_in_the_middle_start_as_a_roundabout():
+    # ℝ³ detours bend every agent to the left of its motion (e_z × u) with one sign, so one
+    # side pattern is a roundabout; before, the first normal of a horizontal motion was e_z
+    # for some agents and sideways for others, and no detour cleared the centre
+    corners = [np.array([np.cos(a), np.sin(a), 0.0]) for a in np.pi / 4 + np.arange(4) * np.pi / 2]
+    zero = jnp.zeros(3)
+    agents = [
+        rv.Agent(start=jnp.asarray(p), start_velocity=zero, end=jnp.asarray(-p), end_velocity=zero) for p in corners
+    ]
+    prob = rv.Problem(rv.Euclidean(3), agents, horizon=2.0, steps=16, kappa=0.1,
+                      collision=rv.Collision(sigma=0.01, radius=0.15))  # fmt: skip
+    sol = rv.solve(prob)
+    assert sol.converged and rv.clearance(prob, sol.path).verdict == "proven clear", sol.status
+    P = np.asarray(sol.path)
+    v = np.diff(P, axis=1)
+    spin = np.sum(P[:, :-1, 0] * v[..., 1] - P[:, :-1, 1] * v[..., 0], axis=1)  # each agent's z angular momentum
+    assert np.all(spin > 1e-3) or np.all(spin < -1e-3), spin  # all turn the same way round the centre
+
+
+def test_refined_paths_lie_on_the_segments():
+    from rvplan.study import refined
+
+    prob = swap_problem(8)
+    M = prob.manifold
+    key = jax.random.PRNGKey(0)
+    path = jax.vmap(jax.vmap(M.random_point))(jax.random.split(key, 2 * 9).reshape(2, 9, 2))
+    fine = refined(prob, prob.unpacked(path), 4)  # a product's tuple path, packed
+    assert fine.shape == (2, 33, 12)
+    np.testing.assert_allclose(fine[:, ::4], path, atol=1e-12)
+    d = jax.vmap(jax.vmap(M.dist))(path[:, :-1], path[:, 1:])  # (2, 8)
+    pieces = jax.vmap(jax.vmap(M.dist))(fine[:, :-1], fine[:, 1:]).reshape(2, 8, 4)
+    np.testing.assert_allclose(pieces, np.repeat(np.asarray(d)[..., None] / 4, 4, axis=-1), atol=1e-9)

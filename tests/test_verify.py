@@ -252,3 +252,14 @@ def test_solve_never_tunnels_between_nodes(method):
     if method == "newton":  # refining the grid, as the status says, gives a certified path
         fine = rv.solve(rv.Problem(rv.Sphere(2), [agent], horizon=1.0, steps=24, obstacles=[cap]))
         assert fine.converged and min(reference.dense_clearance(fine.problem, fine.path)) > 0
+
+
+def test_a_study_can_follow_one_minimum_from_n_to_the_next():
+    # follow=True starts N = 32 from the N = 16 solution cut in halves (``study.refined``):
+    # the same minimum as from the feasible start, in fewer iterations
+    plain = rv.convergence_study(lambda N: circle_problem(3, N), [16, 32])
+    followed = rv.convergence_study(lambda N: circle_problem(3, N), [16, 32], follow=True)
+    a, b = plain.solutions[1], followed.solutions[1]
+    assert a.converged and b.converged
+    np.testing.assert_allclose(np.asarray(b.path), np.asarray(a.path), atol=1e-8)
+    assert b.iterations < a.iterations, (b.iterations, a.iterations)
