@@ -37,7 +37,7 @@ def sun_angles(path, samples=64):
 
 
 def test_a_reorientation_keeps_the_boresight_out_of_the_sun_cone():
-    prob, free_prob = reorientation(16), reorientation(16, obstacles=False)
+    prob, free_prob = reorientation(24), reorientation(24, obstacles=False)  # N = 24: the SO(3) tests compile it
     free = rv.solve(free_prob)
     assert free.converged and np.min(sun_angles(free.path)) < 1e-6  # straight through the sun
     assert rv.clearance(prob, free.path).verdict == "crossing"
