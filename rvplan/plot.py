@@ -499,8 +499,8 @@ def animate(sol, save=None, fps=20, frames=None, trail=True):
     plt = _plt()
     prob = sol.problem
     kind = _kind(prob.manifold)
-    if kind == "other":
-        raise ValueError(f"animate: needs a solution on SE(2), ℝ² or S², got {prob.manifold!r}")
+    if kind not in ("plane", "sphere"):
+        raise ValueError(f"animate: needs a solution on SE(2), ℝ² or S², got {prob.space!r}")
     path = np.asarray(sol.path)
     K = path.shape[1]
     frames = min(K, 120) if frames is None else int(frames)

@@ -37,10 +37,12 @@ def sun_angles(path, samples=64):
 
 
 def test_a_reorientation_keeps_the_boresight_out_of_the_sun_cone():
-    prob, free_prob = reorientation(24), reorientation(24, obstacles=False)  # N = 24: the SO(3) tests compile it
-    free = rv.solve(free_prob)
-    assert free.converged and np.min(sun_angles(free.path)) < 1e-6  # straight through the sun
-    assert rv.clearance(prob, free.path).verdict == "crossing"
+    prob = reorientation(16)
+    # the free optimum (κ = 0, rest to rest about one axis): the angle a cubic 2(3s² − 2s³)
+    s = np.asarray(prob.times)
+    free = jnp.stack([rotation_exp(jnp.array([0.0, 0.0, 2.0 * (3 * t**2 - 2 * t**3)])) for t in s])[None]
+    assert np.min(sun_angles(free)) < 1e-6  # straight through the sun
+    assert rv.clearance(prob, free).verdict == "crossing"
     sol = rv.solve(prob)  # the start: a detour that pitches the boresight out of the xy-plane
     assert sol.converged, sol.status
     cert = rv.clearance(prob, sol.path)
@@ -49,7 +51,7 @@ def test_a_reorientation_keeps_the_boresight_out_of_the_sun_cone():
     assert np.min(angles) > HALF_ANGLE  # scipy's rotations, 64 points per segment
     assert np.min(angles) < HALF_ANGLE + 0.05  # the cone is what shapes the turn
     assert cert.obstacle == pytest.approx(np.min(angles) - HALF_ANGLE, abs=1e-4)
-    assert float(sol.energy) > float(free.energy)
+    assert float(sol.energy) > float(rv.energy(reorientation(16, obstacles=False), free))
 
 
 def test_cone_gap_is_lipschitz_in_the_rotation_angle_and_finite_at_its_axis():

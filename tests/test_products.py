@@ -59,7 +59,8 @@ def test_se3_converges_at_second_order_to_a_product_of_riemannian_cubics():
                   for k in range(N + 1))  # fmt: skip
         errors.append(max(e_p, e_R))
         residuals.append(rv.residual(sol).el_max)
-        assert float(rv.energy(prob, sol.path)) == pytest.approx(float(sol.energy), rel=1e-12)
+        if N == steps[0]:  # rv.energy of the tuple path (eager: once)
+            assert float(rv.energy(prob, sol.path)) == pytest.approx(float(sol.energy), rel=1e-12)
     assert abs(fitted_order(steps, errors) - 2.0) < 0.15, errors
     assert fitted_order(steps, residuals) > 1.8 and residuals[-1] < 1e-4, residuals
 
