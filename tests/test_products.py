@@ -1,6 +1,7 @@
 """Product manifolds in the planner (issue 21): SE(3) rigid bodies converge at O(h²) to an
-exact product of Riemannian cubics; balls, collisions and keep-out cones act on the factors
-they concern; products under ``solve_batch`` and ``jax.grad``."""
+exact product of Riemannian cubics; products under ``solve_batch`` and ``jax.grad``; the starts'
+normals; validation. (Balls, collisions and keep-out cones on SE(3), solved and checked against
+scipy's rotations: notebooks/07_spacecraft_formation.ipynb, which the suite runs.)"""
 
 import jax
 import jax.numpy as jnp
@@ -67,7 +68,9 @@ def test_se3_converges_at_second_order_to_a_product_of_riemannian_cubics():
 
 def swap_problem(N):
     """Two SE(3) bodies swapping places past a ball, each turning by 2 rad about z with a sun
-    keep-out cone on its boresight e_x (the free turn looks straight at the sun)."""
+    keep-out cone on its boresight e_x (the free turn looks straight at the sun). Solving such a
+    problem (four craft, a ball, cones, collisions) and checking it independently is notebook 07's
+    (the suite runs it: one SE(3) program fewer to compile here)."""
     M = rv.SE3(mass=1.0, inertia=0.5)
     turn = rotation_exp(jnp.array([0.0, 0.0, 2.0]))
     zero = (jnp.zeros(3), jnp.zeros((3, 3)))
@@ -79,33 +82,6 @@ def swap_problem(N):
     obstacles = [rv.Ball(jnp.array([0.0, 0.0, 0.0]), 0.2, 0.01), rv.Cone(jnp.array([1.0, 0.0, 0.0]), sun, 0.3, 1e-3)]
     return rv.Problem(M, agents, horizon=2.0, steps=N, kappa=0.1, obstacles=obstacles,
                       collision=rv.Collision(sigma=0.01, radius=0.1))  # fmt: skip
-
-
-def test_se3_bodies_avoid_a_ball_each_other_and_the_sun():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    prob = swap_problem(16)
-    sol = rv.solve(prob)
-    assert sol.converged, sol.status
-    assert rv.clearance(prob, sol.path).verdict == "proven clear"
-    P, R = (np.asarray(a) for a in sol.path)
-    assert np.allclose(np.einsum("nkij,nkil->nkjl", R, R), np.eye(3), atol=1e-12)  # rotations
-    # independent checks at 32 points per segment: positions on straight segments, rotations
-    # on SO(3)'s geodesics (scipy)
-    s = np.linspace(0.0, 1.0, 32)
-    q = P[:, :-1, None] + s[:, None] * (P[:, 1:] - P[:, :-1])[:, :, None]  # (n, N, S, 3)
-    assert np.min(np.linalg.norm(q, axis=-1)) > 0.2  # outside the ball
-    assert np.min(np.linalg.norm(q[0] - q[1], axis=-1)) > 0.2  # apart (2 × radius)
-    sun = np.array([np.cos(1.0), np.sin(1.0), 0.0])
-    for i in range(2):
-        for k in range(prob.steps):
-            rel = Rotation.from_matrix(R[i, k].T @ R[i, k + 1]).as_rotvec()
-            Rs = R[i, k] @ Rotation.from_rotvec(s[:, None] * rel).as_matrix()
-            assert np.min(np.arccos(np.clip(Rs[:, :, 0] @ sun, -1, 1))) > 0.3
-    fig = rv.plot(sol)
-    assert fig.axes[0].name == "3d"
-    matplotlib.pyplot.close(fig)
 
 
 def sphere_line_problem(lon_end, steps=12):
