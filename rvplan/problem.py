@@ -31,7 +31,7 @@ from ._pytree import is_concrete, pytree_dataclass, static_field
 from .manifolds import FlatProduct, Manifold, Product
 from .neighbors import closest_pair
 from .potentials import Cap, Collision, Cone, Disk, Obstacle, any_moving
-from .sets import EndSet, Point
+from .sets import EndSet, LevelSet, Point
 
 
 @dataclasses.dataclass
@@ -454,16 +454,35 @@ def _packed_agent(P, agent, i):
         return P.pack(x)
 
     end_set = agent.end_set
-    if end_set is not None:
-        if not isinstance(end_set, Point):
-            raise ValueError(
-                f"agents[{i}].end_set: on {P!r} only a fixed end (rv.Point, or end= alone) is supported so far"
-            )
+    if isinstance(end_set, Point):
         end_set = Point(pack("end_set", end_set.p))
+    elif isinstance(end_set, LevelSet):
+        if end_set.manifold != P:
+            raise ValueError(
+                f"agents[{i}].end_set: LevelSet was built on {end_set.manifold!r}, the problem is on {P!r}"
+            )
+        end_set = LevelSet(P.flat(), _OnFactors(P, end_set.fn))
+    elif end_set is not None:
+        raise ValueError(
+            f"agents[{i}].end_set: on {P!r} an end set is an rv.Point or an rv.LevelSet of the product, "
+            f"got {type(end_set).__name__}"
+        )
     return dataclasses.replace(
         agent, start=pack("start", agent.start), start_velocity=pack("start_velocity", agent.start_velocity),
         end=pack("end", agent.end), end_velocity=pack("end_velocity", agent.end_velocity), end_set=end_set,
     )  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class _OnFactors:
+    """A level-set function of a product's tuples, called on packed points (hashable by the
+    product and the function, so that equal sets share programs)."""
+
+    product: Product
+    fn: object
+
+    def __call__(self, x):
+        return self.fn(self.product.unpack(x))
 
 
 def _takes_time(potential) -> bool:

@@ -133,9 +133,12 @@ def test_product_inputs_are_validated():
     with pytest.raises(ValueError, match=r"agents\[0\]\.start: not a point"):
         rv.Problem(M, [rv.Agent(start=(jnp.zeros(3), 2 * jnp.eye(3)), start_velocity=zero,
                                 end=(jnp.ones(3), jnp.eye(3)), end_velocity=zero)], 1.0, 8)  # fmt: skip
-    with pytest.raises(ValueError, match="only a fixed end"):
+    with pytest.raises(ValueError, match="LevelSet was built on"):
         rv.Problem(M, [rv.Agent(start=(jnp.zeros(3), jnp.eye(3)), start_velocity=zero,
-                                end_set=rv.LevelSet(M, lambda x: x[0][:1]))], 1.0, 8)  # fmt: skip
+                                end_set=rv.LevelSet(rv.SE3(mass=2.0), lambda x: x[0][:1]))], 1.0, 8)  # fmt: skip
+    with pytest.raises(ValueError, match="an rv.Point or an rv.LevelSet"):
+        rv.Problem(M, [rv.Agent(start=(jnp.zeros(3), jnp.eye(3)), start_velocity=zero,
+                                end_set=rv.Latitude(1.0))], 1.0, 8)  # fmt: skip
     with pytest.raises(ValueError, match="weight"):
         rv.Product([rv.Sphere(2), rv.Euclidean(1)], weights=(1.0, -1.0))
     prob = cubic_problem(8)
@@ -175,3 +178,32 @@ def test_refined_paths_lie_on_the_segments():
     d = jax.vmap(jax.vmap(M.dist))(path[:, :-1], path[:, 1:])  # (2, 8)
     pieces = jax.vmap(jax.vmap(M.dist))(fine[:, :-1], fine[:, 1:]).reshape(2, 8, 4)
     np.testing.assert_allclose(pieces, np.repeat(np.asarray(d)[..., None] / 4, 4, axis=-1), atol=1e-9)
+
+
+def test_a_product_agent_ending_anywhere_on_a_level_set_converges_to_the_exact_solution():
+    """ℝ² × ℝ (weights 1, 0.5), κ = 0, case 3 on S = {p_y = 0} (a LevelSet of the product's
+    tuples): the free coordinates keep their start velocity (natural conditions D_tẋ = D_t²ẋ = 0
+    along S), p_y is the cubic Hermite to y(T) = ẏ(T) = 0."""
+    M = rv.Product([rv.Euclidean(2), rv.Euclidean(1)], weights=(1.0, 0.5))
+    S = rv.LevelSet(M, lambda x: x[0][1:2])
+    T, p0, v0, u0, w0 = 1.5, np.array([0.2, 0.7]), np.array([0.5, -0.4]), np.array([0.1]), np.array([0.3])
+
+    def exact(t):
+        a2 = (-3 * p0[1] - 2 * v0[1] * T) / T**2
+        a3 = (2 * p0[1] + v0[1] * T) / T**3
+        y = p0[1] + v0[1] * t + a2 * t**2 + a3 * t**3
+        return np.stack([p0[0] + v0[0] * t, y, u0[0] + w0[0] * t], -1)
+
+    steps, errors = [16, 32, 64], []
+    for N in steps:
+        agent = rv.Agent(start=(jnp.asarray(p0), jnp.asarray(u0)), start_velocity=(jnp.asarray(v0), jnp.asarray(w0)),
+                         end_set=S)  # fmt: skip
+        prob = rv.Problem(M, [agent], horizon=T, steps=N, kappa=0.0)
+        assert prob.case == 3
+        sol = rv.solve(prob)
+        assert sol.converged, sol.status
+        P, U = (np.asarray(a)[0] for a in sol.path)
+        errors.append(np.max(np.abs(np.concatenate([P, U], -1) - exact(np.asarray(prob.times)))))
+        b = rv.residual(sol).boundary
+        assert b["end_on_set"] < 1e-12 and b["tangential_acceleration"] < 1e-8 and b["tangential_jerk"] < 1e-6, b
+    assert abs(fitted_order(steps, errors) - 2.0) < 0.1, errors
