@@ -5,8 +5,9 @@ agents overlapping), finite and smooth in the free space. Their gradients come f
 only (the paper's hand gradients drop a power; DESIGN.md erratum 3). The infinite branch is
 built with a double ``where`` so that gradients stay finite wherever the value is finite.
 
-Obstacles and collision terms act on the *position* of an agent: the first two coordinates
-on SE(2) (as in the paper), the point itself elsewhere.
+Obstacles and collision terms act on the *position* of an agent: the leading
+``Manifold.position_size`` coordinates (two on SE(2), as in the paper; three on SE(3)), the
+point itself elsewhere. ``Cone`` acts on the attitude (SO(3), or SE(3)'s SO(3) factor).
 
 Moving obstacles (``velocity=`` on ``Disk``, ``Ball``, ``Cap``): the centre at time t is
 c + t·w on flat spaces and exp_c(t·w) on spheres (w tangent at c). Every evaluation on a path
