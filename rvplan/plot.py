@@ -301,12 +301,13 @@ def _sphere_paths(ax, prob, path, view, legend=True):
         for k, marker in ((0, "o"), (-1, "s")):
             alpha = 1.0 if _front(nodes[k][None], view)[0] else 0.35
             ax.scatter(*nodes[k], color=col, s=60, marker=marker, edgecolors="k", alpha=alpha, depthshade=False)
-        ks, _, alphas = _ghosts(prob)
-        near = _front(nodes[ks], view)
-        if _moving(prob) and near.any():  # where the agent is (near side) when the moving caps are drawn
-            ax.scatter(
-                *nodes[ks][near].T, color=col, s=40, edgecolors="k", alpha=alphas[near], depthshade=False, zorder=6
-            )
+        if _moving(prob):  # where the agent is (near side) when the moving caps are drawn
+            ks, _, alphas = _ghosts(prob)
+            near = _front(nodes[ks], view)
+            if near.any():
+                ax.scatter(
+                    *nodes[ks][near].T, color=col, s=40, edgecolors="k", alpha=alphas[near], depthshade=False, zorder=6
+                )
     if legend:
         from matplotlib.lines import Line2D
 

@@ -505,6 +505,12 @@ def node_times(prob, dtype):
     return (jnp.arange(prob.steps + 1) / prob.steps).astype(dtype) * prob.horizon
 
 
+def interior_times(prob, dtype):
+    """``node_times`` of the interior nodes 1 … N − 1 (N − 1,), or None."""
+    times = node_times(prob, dtype)
+    return None if times is None else times[1 : prob.steps]
+
+
 def check_path(prob, path, name="path", batch=()):
     """``path`` as an array, or a ValueError naming ``name`` where its shape is not
     (*batch, n_agents, steps + 1, *point_shape). On a product a path may be the tuple of
@@ -521,4 +527,4 @@ def check_path(prob, path, name="path", batch=()):
     return path
 
 
-__all__ = ["Agent", "Problem", "check_path", "node_times"]
+__all__ = ["Agent", "Problem", "check_path", "interior_times", "node_times"]

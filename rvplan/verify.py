@@ -42,7 +42,7 @@ from jax.experimental.jet import jet
 from ._programs import program
 from .clearance import SEGMENT_SAMPLES, Clearance, clearance
 from .energy import node_potential
-from .problem import check_path, node_times
+from .problem import check_path, interior_times
 
 # -- finite-difference interpolants -------------------------------------------------------
 
@@ -184,8 +184,7 @@ def _residual_arrays(prob, path, v_end):
     curv = jax.vmap(jax.vmap(lambda x, a, v: M.curvature(x, a, v, v)))(nodes, acc, vel)
     kap = prob.kappa * acc
     # grad_i V at each time: autodiff of the potential, then the metric
-    times = node_times(prob, path.dtype)
-    times = None if times is None else times[1:N]
+    times = interior_times(prob, path.dtype)
     egrad = jax.vmap(jax.grad(lambda X, t: node_potential(prob, X, t=t)), in_axes=(1, 0), out_axes=1)(nodes, times)
     gradv = jax.vmap(jax.vmap(M.egrad_to_rgrad))(nodes, egrad)
     res = snap + curv - kap + gradv

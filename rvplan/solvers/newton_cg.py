@@ -52,7 +52,7 @@ from .. import neighbors as nbm
 from ..clearance import listed_segments_clear, obstacles_clear
 from ..energy import agent_end_terms, agent_start_terms, agent_window_terms, energy_of_path
 from ..potentials import obstacle_groups
-from ..problem import node_times
+from ..problem import interior_times
 from . import driver
 from . import tangent as tg
 from .linalg import banded_factor, banded_factor_solve, banded_matvec
@@ -195,8 +195,7 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, pair_diag=None):
                 H = H + h * jnp.sum(jax.vmap(one)(group), axis=0)
             return H
 
-        times = node_times(prob, dtype)
-        times = None if times is None else times[1:N]
+        times = interior_times(prob, dtype)
         at_node = lambda X, B, t: jax.vmap(lambda x, b: obs(x, b, t))(X, B)  # noqa: E731
         pot = pot + jax.vmap(at_node)(nodes[1:N], fr.nodes[1:N], times)
     H_w[1, 1] = H_w[1, 1] + jnp.moveaxis(pot, 0, 1)

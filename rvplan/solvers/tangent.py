@@ -26,7 +26,7 @@ import numpy as np
 from ..clearance import segments_clear
 from ..energy import agent_start, agent_window, end_window, energy_of_path, has_potential, node_potential
 from ..potentials import obstacle_groups
-from ..problem import node_times
+from ..problem import interior_times
 
 
 class Iterate(NamedTuple):
@@ -321,8 +321,7 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     g_w = jnp.moveaxis(g_a, 0, 2).reshape(N - 1, 3, b)
     H_w = {(i, j): blockdiag(i, j) for (i, j) in ((0, 0), (1, 1), (2, 2), (1, 0), (2, 1), (2, 0))}
     nodes = jnp.moveaxis(it.path, 1, 0)
-    times = node_times(prob, dtype)
-    times = None if times is None else times[1:N]
+    times = interior_times(prob, dtype)
     if has_potential(prob) and closed_form and prob.potential is None:
         g_p, H_p = jax.vmap(lambda x, B, t: _potential_derivatives(prob, x, B, t))(nodes[1:N], fr.nodes[1:N], times)
         g_w = g_w.at[:, 1].add(g_p.reshape(N - 1, b))
