@@ -96,7 +96,12 @@ def lookup(key, build):
 #: compile these programs about 20-35 % faster at the same run time (the README's numbers:
 #: one rv.solve of the sphere example at N = 64 8.8 -> 6.7 s, Newton–CG for 128 flights
 #: 19.3 -> 14.8 s)
-CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+#: and no YNNPACK library fusions (``xla_cpu_experimental_ynn_fusion_type`` set to no type):
+#: jaxlib 0.10's XLA:CPU hands reductions of small broadcast products (the windows' Hessian
+#: contractions, the segment test's) to YNNPACK, whose per-call cost is large on these shapes:
+#: the sphere example's gradient + Hessian at N = 128 0.72 -> 0.41 ms, its segment test
+#: 0.32 -> 0.21 ms; Newton–CG for 128 dense rings 0.27 -> 0.10 s per iteration (issue 19).
+CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_experimental_ynn_fusion_type": ""}
 
 #: and for the programs that run once per problem (validation, starts, certificates,
 #: residuals, neighbour lists: everything but the solvers' iterations), LLVM's optimisation
