@@ -24,7 +24,10 @@ import pathlib
 import platform
 import time
 
-import jax
+from rvplan._programs import request_small_loops
+
+request_small_loops()  # XLA:CPU's small loops as kernels (rvplan._programs; RVPLAN_SMALL_LOOPS=0: not)
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402

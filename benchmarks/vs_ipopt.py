@@ -1,21 +1,34 @@
-"""rvplan against CasADi + IPOPT and scipy L-BFGS on the same J_h from the same feasible start.
+"""rvplan against CasADi + IPOPT and scipy L-BFGS on the same J_h from the same start.
 
-The problem is the paper's S² example (2 agents, polar cap τ/(θ − π/4)², collision ½/d², κ = 0,
-case 2), at several N. All three solvers start from rvplan's feasible start (the lowest-energy
-sideways detour of the geodesics) and minimise the same discrete energy J_h (DESIGN.md §2):
+Two problems on S², at several N (``--problems``):
+
+* ``sphere``: the paper's example (2 agents, polar cap τ/(θ − π/4)², collision ½/d², κ = 0,
+  case 2) from rvplan's feasible start (the lowest-energy sideways detour of the geodesics):
+  the case that flatters rvplan;
+* ``passing``: two agents passing each other beside a polar cap (``passing_example``: κ = 0.1,
+  σ = 0.5, τ = 1e-3) from their latitude circles (``latitude_start``), where the barriers act
+  from the first iteration on: the hard start (issue 19's second problem). IPOPT gets the
+  barriers one-sided (``one_sided``: nodes outside the cap, agents apart), since the paper's
+  τ/(θ − r)² is finite inside a cap and IPOPT otherwise ends there.
+
+Solvers, each minimising the same discrete energy J_h (DESIGN.md §2) from the same start:
 
 * rvplan: banded Riemannian Newton (``rv.solve(prob, init=start)``);
 * CasADi + IPOPT: J_h transcribed by hand in CasADi's symbolic language, nodes in ℝ³ with the
   equality constraints ‖x‖² = 1, exact Hessian of the Lagrangian (sparse, MUMPS), tol 1e-10 —
-  what a user would write instead of rvplan;
-* scipy L-BFGS-B: J_h and its gradient from rvplan's jitted energy, nodes parametrised as
-  y/‖y‖ (the first-order baseline).
+  what a user would write instead of rvplan; built once, re-solved warm;
+* scipy L-BFGS-B (``sphere`` only): J_h and its gradient from rvplan's jitted energy, nodes
+  parametrised as y/‖y‖ (the first-order baseline).
 
-Times are medians over ``--repeats`` runs after a warm-up (compile/setup time reported apart).
-Final J_h of every solver is evaluated by ``rv.energy`` on its path (IPOPT's nodes projected onto
-the sphere). Writes benchmarks/results/vs_ipopt.json and .png and prints a table.
+Times are medians over ``--repeats`` warm runs after a first one (compile/setup time reported
+apart). Final J_h of every solver is evaluated by ``rv.energy`` on its path (IPOPT's nodes
+projected onto the sphere), and the table prints IPOPT's |ΔJ|/J against rvplan's. FATROP is not
+run here (it needs the staged transcription issue 19 describes). Writes
+benchmarks/results/vs_ipopt.json and .png and prints a table.
 
-    python benchmarks/vs_ipopt.py [--steps 32 64 128 256] [--repeats 3]   # needs the [bench] extra
+    python benchmarks/vs_ipopt.py [--steps 32 64 128 256] [--problems sphere passing] [--repeats 3]
+
+(needs the [bench] extra)
 """
 
 from __future__ import annotations
@@ -26,7 +39,10 @@ import pathlib
 import platform
 import time
 
-import jax
+from rvplan._programs import request_small_loops
+
+request_small_loops()  # XLA:CPU's small loops as kernels (rvplan._programs; RVPLAN_SMALL_LOOPS=0: not)
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import casadi as ca  # noqa: E402
@@ -35,7 +51,7 @@ import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
 import rvplan as rv  # noqa: E402
-from rvplan.examples import sphere_example  # noqa: E402
+from rvplan.examples import latitude_start, passing_example, sphere_example  # noqa: E402
 from rvplan.starts import feasible_start  # noqa: E402
 
 
@@ -142,9 +158,74 @@ def one_sided(prob, Z, g):
     return ca.vertcat(g, *gaps), lbg, ubg
 
 
+def _ipopt(prob, init, repeats, constrained):
+    """CasADi + IPOPT on the problem's J_h from ``init`` (built once, then re-solved warm):
+    the row's dict. ``constrained``: the barriers one-sided (``one_sided``), for a hard start
+    beside a barrier whose inside IPOPT would otherwise enter."""
+    N = prob.steps
+    t0 = time.perf_counter()
+    Z, J, g = casadi_problem(prob)
+    lbg, ubg = 0, 0
+    if constrained:
+        g, lbg, ubg = one_sided(prob, Z, g)
+    opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-10, "ipopt.max_iter": 3000}
+    solver = ca.nlpsol("ipopt", "ipopt", {"x": Z, "f": J, "g": g}, opts)
+    setup = time.perf_counter() - t0
+    z0 = init[:, 1:-1].reshape(-1)
+    ip_times, res = [], None
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        res = solver(x0=z0, lbg=lbg, ubg=ubg)
+        ip_times.append(time.perf_counter() - t0)
+    stats = solver.stats()
+    zs = np.asarray(res["x"]).reshape(prob.n_agents, N - 1, 3)
+    zs = zs / np.linalg.norm(zs, axis=-1, keepdims=True)
+    path = init.copy()
+    path[:, 1:-1] = zs
+    return dict(
+        status=stats["return_status"],
+        iterations=int(stats["iter_count"]),
+        energy=float(rv.energy(prob, path)),
+        setup_s=setup,
+        solve_s=float(np.median(ip_times[1:])),
+    )
+
+
+def _lbfgs(prob, init, max_iter):
+    """scipy L-BFGS-B on y ↦ J_h(y / ‖y‖) from ``init``: the row's dict."""
+    N = prob.steps
+    shape = (prob.n_agents, N - 1, 3)
+    full = jnp.asarray(init)
+    z0 = init[:, 1:-1].reshape(-1)
+
+    def J_of_y(y):
+        p = full.at[:, 1:-1].set(y / jnp.linalg.norm(y, axis=-1, keepdims=True))
+        return rv.energy(prob, p)
+
+    value_and_grad = jax.jit(jax.value_and_grad(J_of_y))
+
+    def fun(yflat):
+        v, gr = value_and_grad(jnp.asarray(yflat).reshape(shape))
+        return float(v), np.asarray(gr).ravel()
+
+    fun(z0)  # compile
+    t0 = time.perf_counter()
+    options = dict(maxiter=max_iter, maxfun=4 * max_iter, gtol=1e-9, ftol=1e-15)
+    lb = scipy.optimize.minimize(fun, z0, jac=True, method="L-BFGS-B", options=options)
+    return dict(status=str(lb.message), iterations=int(lb.nit), energy=float(lb.fun), solve_s=time.perf_counter() - t0)
+
+
+#: the problems: (example, its start, IPOPT with one-sided barriers, L-BFGS run); see the docstring
+PROBLEMS = {
+    "sphere": (sphere_example, lambda prob: np.asarray(feasible_start(prob).path), False, True),
+    "passing": (passing_example, lambda prob: np.asarray(latitude_start(prob)), True, False),
+}
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--steps", type=int, nargs="+", default=[32, 64, 128, 256, 512])
+    parser.add_argument("--problems", nargs="+", choices=list(PROBLEMS), default=list(PROBLEMS))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--lbfgs-max-iter", type=int, default=20000)
     parser.add_argument("--replot", action="store_true", help="redraw the PNG from the JSON only")
@@ -154,76 +235,38 @@ def main():
         plot(json.loads((out / "vs_ipopt.json").read_text())["rows"], out)
         return
     rows = []
-    for N in args.steps:
-        prob = sphere_example(steps=N)
-        start = feasible_start(prob)
-        init = np.asarray(start.path)
-        row = dict(steps=N, start_energy=float(rv.energy(prob, init)))
-
-        # rvplan
-        sol = rv.solve(prob, init=init)
-        times = [rv.solve(prob, init=init).solve_time for _ in range(args.repeats)]
-        row["rvplan"] = dict(
-            status=sol.status,
-            iterations=sol.iterations,
-            energy=float(sol.energy),
-            compile_s=sol.compile_time,
-            solve_s=float(np.median(times)),
-        )
-
-        # CasADi + IPOPT
-        t0 = time.perf_counter()
-        Z, J, g = casadi_problem(prob)
-        opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-10, "ipopt.max_iter": 3000}
-        solver = ca.nlpsol("ipopt", "ipopt", {"x": Z, "f": J, "g": g}, opts)
-        setup = time.perf_counter() - t0
-        z0 = init[:, 1:-1].reshape(-1)
-        ip_times, res = [], None
-        for _ in range(args.repeats + 1):
-            t0 = time.perf_counter()
-            res = solver(x0=z0, lbg=0, ubg=0)
-            ip_times.append(time.perf_counter() - t0)
-        stats = solver.stats()
-        zs = np.asarray(res["x"]).reshape(prob.n_agents, N - 1, 3)
-        zs = zs / np.linalg.norm(zs, axis=-1, keepdims=True)
-        path = init.copy()
-        path[:, 1:-1] = zs
-        row["ipopt"] = dict(
-            status=stats["return_status"],
-            iterations=int(stats["iter_count"]),
-            energy=float(rv.energy(prob, path)),
-            setup_s=setup,
-            solve_s=float(np.median(ip_times[1:])),
-        )
-
-        # scipy L-BFGS-B on y ↦ J_h(y / ‖y‖)
-        shape = (prob.n_agents, N - 1, 3)
-        full = jnp.asarray(init)
-
-        def J_of_y(y):
-            p = full.at[:, 1:-1].set(y / jnp.linalg.norm(y, axis=-1, keepdims=True))
-            return rv.energy(prob, p)
-
-        value_and_grad = jax.jit(jax.value_and_grad(J_of_y))
-
-        def fun(yflat):
-            v, gr = value_and_grad(jnp.asarray(yflat).reshape(shape))
-            return float(v), np.asarray(gr).ravel()
-
-        fun(z0)  # compile
-        t0 = time.perf_counter()
-        options = dict(maxiter=args.lbfgs_max_iter, maxfun=4 * args.lbfgs_max_iter, gtol=1e-9, ftol=1e-15)
-        lb = scipy.optimize.minimize(fun, z0, jac=True, method="L-BFGS-B", options=options)
-        lb_time = time.perf_counter() - t0
-        row["lbfgs"] = dict(status=str(lb.message), iterations=int(lb.nit), energy=float(lb.fun), solve_s=lb_time)
-        rows.append(row)
-        rp, ip, lbr = row["rvplan"], row["ipopt"], row["lbfgs"]
-        print(
-            f"N={N:4d} | rvplan {rp['iterations']:3d} it {rp['solve_s'] * 1e3:8.1f} ms J={rp['energy']:.10f} "
-            f"(compile {rp['compile_s']:.1f} s) | IPOPT {ip['iterations']:4d} it {ip['solve_s'] * 1e3:8.1f} ms "
-            f"J={ip['energy']:.10f} | L-BFGS {lbr['iterations']:6d} it {lbr['solve_s']:7.2f} s J={lbr['energy']:.10f} "
-            f"| speed-up vs IPOPT {ip['solve_s'] / rp['solve_s']:.0f}x"
-        )
+    for name in args.problems:
+        example, start_of, constrained, with_lbfgs = PROBLEMS[name]
+        for N in args.steps:
+            prob = example(steps=N)
+            init = start_of(prob)
+            row = dict(problem=name, steps=N, start_energy=float(rv.energy(prob, init)))
+            sol = rv.solve(prob, init=init)
+            times = [rv.solve(prob, init=init).solve_time for _ in range(args.repeats)]
+            row["rvplan"] = dict(
+                status=sol.status,
+                iterations=sol.iterations,
+                energy=float(sol.energy),
+                compile_s=sol.compile_time,
+                solve_s=float(np.median(times)),
+                ms_per_iteration=1e3 * float(np.median(times)) / max(sol.iterations, 1),
+            )
+            row["ipopt"] = _ipopt(prob, init, args.repeats, constrained)
+            if with_lbfgs:
+                row["lbfgs"] = _lbfgs(prob, init, args.lbfgs_max_iter)
+            rows.append(row)
+            rp, ip = row["rvplan"], row["ipopt"]
+            rel = abs(ip["energy"] - rp["energy"]) / abs(rp["energy"])
+            line = (
+                f"{name:8s} N={N:4d} | rvplan {rp['iterations']:3d} it {rp['solve_s'] * 1e3:8.1f} ms "
+                f"({rp['ms_per_iteration']:.2f} ms/it) J={rp['energy']:.10f} (compile {rp['compile_s']:.1f} s) | "
+                f"IPOPT {ip['iterations']:4d} it {ip['solve_s'] * 1e3:8.1f} ms J={ip['energy']:.10f} "
+                f"(|dJ|/J {rel:.0e}, {ip['status']})"
+            )
+            if with_lbfgs:
+                lbr = row["lbfgs"]
+                line += f" | L-BFGS {lbr['iterations']:6d} it {lbr['solve_s']:7.2f} s J={lbr['energy']:.10f}"
+            print(line + f" | speed-up vs IPOPT {ip['solve_s'] / rp['solve_s']:.1f}x", flush=True)
     out.mkdir(exist_ok=True)
     meta = dict(
         machine=platform.processor() or platform.machine(),
@@ -243,26 +286,36 @@ def plot(rows, out):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-    Ns = [r["steps"] for r in rows]
+    problems = list(dict.fromkeys(r.get("problem", "sphere") for r in rows))
+    titles = {
+        "sphere": "paper's S² example, rvplan's feasible start",
+        "passing": "passing a cap, latitude start (hard)",
+    }
+    fig, axes = plt.subplots(1, len(problems), figsize=(5.5 * len(problems), 4), constrained_layout=True, squeeze=False)
     series = (
         ("rvplan", "rvplan (banded Newton)", "o"),
         ("ipopt", "CasADi + IPOPT", "s"),
         ("lbfgs", "scipy L-BFGS-B", "^"),
     )
-    for key, label, m in series:
-        axes[0].loglog(Ns, [r[key]["solve_s"] for r in rows], marker=m, label=label)
-        axes[1].semilogx(Ns, [r[key]["iterations"] for r in rows], marker=m, label=label)
-    axes[0].set_xlabel("N")
-    axes[0].set_ylabel("solve time (s, median)")
-    axes[1].set_xlabel("N")
-    axes[1].set_ylabel("iterations")
-    axes[1].set_yscale("log")
-    for ax in axes:
+    for ax, name in zip(axes[0], problems):
+        sub = [r for r in rows if r.get("problem", "sphere") == name]
+        Ns = [r["steps"] for r in sub]
+        for key, label, m in series:
+            if all(key in r for r in sub):
+                ax.loglog(Ns, [r[key]["solve_s"] for r in sub], marker=m, label=label)
+        other = [
+            r for r in sub if abs(r["ipopt"]["energy"] - r["rvplan"]["energy"]) > 1e-8 * abs(r["rvplan"]["energy"])
+        ]
+        if other:  # not the same minimiser: not a like-for-like time
+            ax.loglog([r["steps"] for r in other], [r["ipopt"]["solve_s"] for r in other], "o", ms=14,
+                      mfc="none", mec="red", label="IPOPT at another minimum (J_h differs)")  # fmt: skip
+        ax.set_xlabel("N")
+        ax.set_ylabel("warm solve time (s, median)")
+        ax.set_title(titles.get(name, name), fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
         label_ticks(ax, Ns)
-    fig.suptitle("Paper's S² example, same J_h, same feasible start")
+    fig.suptitle("Same J_h, same start, each solver built once")
     fig.savefig(out / "vs_ipopt.png", dpi=110)
     print(f"wrote {out / 'vs_ipopt.json'} and vs_ipopt.png")
 

@@ -13,6 +13,17 @@ of tracing, lowering and compiling it again.
 
 ``RVPLAN_PROGRAM_LOG=1`` prints one line per program built (where from, trace, lower, compile
 or load seconds, StableHLO ops and XLA:CPU kernels); ``build_log()`` returns them.
+
+Small loops (``small_loop_bytes``): XLA:CPU runs a while-loop without library calls as one
+kernel when its body reads and writes fewer bytes than ``xla_cpu_small_while_loop_byte_threshold``
+(1,024 by default, too few for a banded factorisation's body: otherwise every op of the body is a
+separate call per turn). That threshold is a backend option XLA reads only from the ``XLA_FLAGS``
+environment variable, once, when JAX starts its CPU backend, so rvplan does not set it (it would
+change every JAX program of the process: with it, Newton–CG's expanded scatter loops become
+kernels too, 128 dense rings' first call 28 -> 30.5 s); it reads it, and where it is at least
+``SMALL_LOOP_BYTES`` the banded Newton factorises small super-blocks by written-out arithmetic
+(``solvers/linalg.py``). The command line and the benchmarks set it:
+``XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=32768``.
 """
 
 from __future__ import annotations
@@ -21,12 +32,44 @@ import collections
 import functools
 import inspect
 import os
+import re
 import sys
 import time
 
 import jax
 
 from . import _diskcache
+
+#: the small-loop threshold under which the banded factorisation's loops of super-blocks up to 8
+#: rows are one kernel each (their bodies access 10-30 KB)
+SMALL_LOOP_BYTES = 32_768
+SMALL_LOOP_FLAG = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
+
+
+def request_small_loops(environ=os.environ) -> bool:
+    """Add ``SMALL_LOOP_FLAG`` to ``XLA_FLAGS`` for this process, if JAX has not started its
+    backend yet and ``XLA_FLAGS`` sets no backend options of its own (the command line and the
+    benchmarks call it first; a library import does not; ``RVPLAN_SMALL_LOOPS=0`` declines).
+    Returns whether it did."""
+    flags = environ.get("XLA_FLAGS", "")
+    if "--xla_backend_extra_options" in flags or environ.get("RVPLAN_SMALL_LOOPS") == "0":
+        return False
+    try:
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:  # a JAX without it: leave XLA's defaults
+        return False
+    if backends_are_initialized():
+        return False
+    environ["XLA_FLAGS"] = f"{flags} {SMALL_LOOP_FLAG}".strip()
+    return True
+
+
+def small_loop_bytes(environ=os.environ) -> int:
+    """XLA:CPU's small-loop threshold as ``XLA_FLAGS`` sets it (1,024, XLA's default, where it
+    does not); see the module docstring."""
+    match = re.search(r"xla_cpu_small_while_loop_byte_threshold=(\d+)", environ.get("XLA_FLAGS", ""))
+    return int(match.group(1)) if match else 1024
+
 
 _CACHE: collections.OrderedDict = collections.OrderedDict()
 _MAX = [24]
@@ -111,10 +154,7 @@ CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_experimental_ynn_f
 ONCE_OPTIONS = CPU_OPTIONS | {"xla_backend_optimization_level": 0}
 
 #: three optional HLO loop passes, off for programs whose run they do not speed up
-#: (``loops=False``): Newton–CG's program, whose while-loops nest the CG loop, the trial's
-#: segment test and the list rebuild (128 dense rings: compile 6.2 -> 4.9 s, the solve
-#: unchanged, 2.16 vs 2.22 s); the banded Newton keeps them (the sphere demo's warm solve
-#: was 6.6 -> 7.6 ms without them)
+#: (``loops=False``; which solvers: ``solve._loop_passes``)
 LOOP_PASSES = ("while-loop-invariant-code-motion", "simplify-while-loops", "post_scatter_expansion_simplification")
 
 
@@ -197,7 +237,7 @@ def build(fun, args, *, name, parts=(), disk=True, once=False, loops=True):
     usable = disk and None not in avals and _diskcache.keyable(treedef, parts)
     if usable and _diskcache.directory() is not None:
         options = cpu_options(once, loops) if jax.default_backend() == "cpu" else {}
-        key = _diskcache.key_of((name, parts, str(treedef), tuple(avals), sorted(options.items())))
+        key = _diskcache.key_of((name, parts, str(treedef), tuple(avals), sorted(options.items()), small_loop_bytes()))
         t0 = time.perf_counter()
         loaded = _diskcache.load(key, name)
         if loaded is not None:

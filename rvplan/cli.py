@@ -15,6 +15,9 @@ _DESCRIPTIONS = {
 
 
 def _demo(args) -> int:
+    from rvplan._programs import request_small_loops
+
+    request_small_loops()  # before JAX starts: the banded factorisation's loops as kernels
     import jax
 
     jax.config.update("jax_enable_x64", True)

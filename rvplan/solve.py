@@ -25,6 +25,7 @@ from .manifolds import SE2, Euclidean
 from .problem import Problem, check_path
 from .solution import BatchSolution, Solution, outcome, result_fields
 from .solvers import minimise, newton_cg
+from .solvers.linalg import WRITTEN_OUT, written_out_default
 from .solvers.status import OVERFLOW
 from .starts import MULTISTARTS, initial, multistart_inits
 
@@ -67,6 +68,20 @@ def _max_step(prob, max_step):
     return None if isinstance(prob.manifold, (SE2, Euclidean)) else 0.5 * np.pi
 
 
+def _loop_passes(solver, prob) -> bool:
+    """Whether a solver's program keeps XLA's optional loop passes (``_programs.LOOP_PASSES``):
+    not Newton–CG's (nested loops; 128 dense rings' compile 6.2 -> 4.9 s, the solve
+    unchanged), nor the banded Newton's whose super-blocks are factorised by written-out
+    arithmetic (``linalg.written_out_default``, ``WRITTEN_OUT``: the sphere example at
+    N = 128, compile 10.0 -> 6.8 s,
+    the warm solve 7.6 vs 7.5 ms); the banded Newton with LAPACK's factors keeps them (the
+    sphere demo's warm solve was 6.6 -> 7.6 ms without them, with LAPACK's)."""
+    if solver == "newton-cg":
+        return False
+    small = 2 * prob.n_agents * prob.manifold.dim <= WRITTEN_OUT
+    return not (solver == "newton" and small and written_out_default())
+
+
 def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None):
     """The compiled program of ``solver`` for these arguments' structure (built and timed
     once): ``args`` is ``(prob, it0, tol)``, plus a ``newton_cg.Resume`` for Newton–CG;
@@ -74,7 +89,8 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
     many devices) and the program is vmapped over it. Returns (program, build seconds)."""
     leaves, treedef = jax.tree.flatten(args)
     parts = (solver, max_iter, max_step, batch_devices, capacity)
-    key = ("solver", treedef, tuple(_programs.leaf_key(a) for a in leaves), *parts)
+    small = _programs.small_loop_bytes()  # (the factorisation's kind, ``linalg.written_out_default``)
+    key = ("solver", treedef, tuple(_programs.leaf_key(a) for a in leaves), small, *parts)
     t0 = time.perf_counter()
 
     def build():
@@ -84,7 +100,7 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
 
         if batch_devices is not None:
             run = jax.vmap(run, in_axes=(0, 0, None))
-        loops = solver != "newton-cg"  # (``_programs.LOOP_PASSES``)
+        loops = _loop_passes(solver, args[0])
         return _programs.build(run, args, name=f"rvplan.solvers.{solver}", parts=parts, loops=loops)
 
     exe, built = _programs.lookup(key, build)

@@ -1,10 +1,20 @@
-"""The block-banded Cholesky solves against numpy's dense solve."""
+"""The block-banded Cholesky solves against numpy's dense solve: super-blocks (2b rows) up to
+``WRITTEN_OUT`` are factorised by written-out arithmetic, larger ones by LAPACK; both paths."""
+
+import os
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rvplan.solvers.linalg import banded_factor, banded_factor_solve, banded_matvec, banded_solve, banded_to_dense
+from rvplan.solvers.linalg import (
+    WRITTEN_OUT,
+    banded_factor,
+    banded_factor_solve,
+    banded_matvec,
+    banded_solve,
+    banded_to_dense,
+)
 
 
 def random_banded(K, b, seed):
@@ -17,25 +27,90 @@ def random_banded(K, b, seed):
     return jnp.asarray(diag), jnp.asarray(sub1), jnp.asarray(sub2)
 
 
-@pytest.mark.parametrize("K, b", [(7, 2), (8, 3), (2, 4), (1, 2)])
-def test_banded_solves_match_the_dense_solve(K, b):
+@pytest.mark.parametrize("written_out", [True, False, None])
+@pytest.mark.parametrize("K, b", [(7, 2), (8, 3), (2, 4), (1, 2), (6, 5)])
+def test_banded_solves_match_the_dense_solve(K, b, written_out):
     H = random_banded(K, b, seed=K * 10 + b)
     dense = np.asarray(banded_to_dense(*H))
     assert np.allclose(dense, dense.T)
     rhs = np.random.default_rng(0).normal(size=(K, b))
     exact = np.linalg.solve(dense, rhs.ravel()).reshape(K, b)
-    x, ok = banded_solve(*H, jnp.asarray(rhs))
+    x, ok = banded_solve(*H, jnp.asarray(rhs), written_out=written_out)
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(x), exact, rtol=1e-12, atol=1e-12)
-    L, C, ok_f = banded_factor(*H)
+    F, C, ok_f = banded_factor(*H, written_out=written_out)
     assert bool(ok_f)
-    np.testing.assert_allclose(np.asarray(banded_factor_solve(L, C, jnp.asarray(rhs))), exact, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(banded_factor_solve(F, C, jnp.asarray(rhs), written_out=written_out)), exact, rtol=1e-12, atol=1e-12
+    )
     np.testing.assert_allclose(np.asarray(banded_matvec(*H, x)), rhs, rtol=1e-11, atol=1e-11)
 
 
-def test_an_indefinite_matrix_is_reported_not_solved():
-    diag, sub1, sub2 = random_banded(6, 2, seed=3)
+@pytest.mark.parametrize("written_out", [True, False])
+@pytest.mark.parametrize("b", [2, 5])
+def test_an_indefinite_matrix_is_reported_not_solved(b, written_out):
+    diag, sub1, sub2 = random_banded(6, b, seed=3)
     diag = diag.at[4].set(-diag[4])  # a negative diagonal block: not positive definite
-    _, ok = banded_solve(diag, sub1, sub2, jnp.ones((6, 2)))
+    _, ok = banded_solve(diag, sub1, sub2, jnp.ones((6, b)), written_out=written_out)
     assert not bool(ok)
-    assert not bool(banded_factor(diag, sub1, sub2)[2])
+    assert not bool(banded_factor(diag, sub1, sub2, written_out=written_out)[2])
+
+
+def biharmonic(K, b, delta):
+    """D2ᵀD2 ⊗ S + δ I (D2 the second difference, S SPD b × b): pentadiagonal, with the
+    kinetic Hessian's near-null space (linear paths), condition number ~ 1/δ."""
+    D = np.zeros((K - 2, K))
+    for i in range(K - 2):
+        D[i, i : i + 3] = (1.0, -2.0, 1.0)
+    Q = np.linalg.qr(np.random.default_rng(b).normal(size=(b, b)))[0]
+    M = np.kron(D.T @ D, Q @ np.diag(np.linspace(1.0, 3.0, b)) @ Q.T) + delta * np.eye(K * b)
+    blocks, k = M.reshape(K, b, K, b), np.arange(K)
+    diag = blocks[k, :, k, :]
+    sub1, sub2 = np.zeros_like(diag), np.zeros_like(diag)
+    sub1[1:], sub2[2:] = blocks[k[1:], :, k[:-1], :], blocks[k[2:], :, k[:-2], :]
+    return M, (jnp.asarray(diag), jnp.asarray(sub1), jnp.asarray(sub2))
+
+
+@pytest.mark.parametrize("written_out", [True, False])
+@pytest.mark.parametrize("b", [2, 4, 5])
+@pytest.mark.parametrize("delta", [1e-4, 1e-8])
+def test_ill_conditioned_solves_are_backward_stable(b, delta, written_out):
+    # The written-out factors (2b <= WRITTEN_OUT: b = 2, 4) multiply by L⁻¹ where LAPACK
+    # substitutes; both must be backward stable and within a small multiple of cond·eps of
+    # the exact solution (measured: backward 3e-17-6e-17, forward 0.01-0.05 cond·eps, alike).
+    assert (2 * 4 <= WRITTEN_OUT) and (2 * 5 > WRITTEN_OUT)
+    K = 96
+    M, H = biharmonic(K, b, delta)
+    rhs = np.random.default_rng(1).normal(size=(K, b))
+    exact = np.linalg.solve(M, rhs.ravel())
+    cond = np.linalg.cond(M)
+    x, ok = banded_solve(*H, jnp.asarray(rhs), written_out=written_out)
+    F, C, ok_f = banded_factor(*H, written_out=written_out)
+    again = banded_factor_solve(F, C, jnp.asarray(rhs), written_out=written_out)
+    for sol in (np.asarray(x).ravel(), np.asarray(again).ravel()):
+        backward = np.linalg.norm(M @ sol - rhs.ravel()) / (np.linalg.norm(M, 2) * np.linalg.norm(sol))
+        assert backward < 1e-15
+        assert np.linalg.norm(sol - exact) / np.linalg.norm(exact) < 0.5 * cond * np.finfo(float).eps
+    assert bool(ok) and bool(ok_f)
+
+
+def test_newton_with_written_out_factors_solves_as_with_lapacks(monkeypatch):
+    # Where XLA_FLAGS asks for small loops as kernels (the command line and the benchmarks
+    # do), the banded Newton of 2 agents on S² (super-blocks of 8 rows) factorises by written-
+    # out arithmetic: the same minimiser, and its own program (cache keys carry the setting).
+    import rvplan as rv
+    from rvplan._programs import SMALL_LOOP_FLAG
+    from rvplan.examples import sphere_example
+    from rvplan.solvers.linalg import written_out_default
+
+    prob = sphere_example(steps=16)
+    assert not written_out_default()
+    lapack = rv.solve(prob)
+    monkeypatch.setenv("XLA_FLAGS", f"{os.environ.get('XLA_FLAGS', '')} {SMALL_LOOP_FLAG}")
+    assert written_out_default()
+    written = rv.solve(prob)
+    assert lapack.converged and written.converged
+    assert written.compile_time > 0  # not the LAPACK program again
+    assert abs(written.iterations - lapack.iterations) <= 1
+    np.testing.assert_allclose(float(written.energy), float(lapack.energy), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(written.path), np.asarray(lapack.path), atol=1e-9)

@@ -10,6 +10,14 @@ size b (b = n_agents · dim M), stored as
 Pairs of consecutive blocks form super-blocks of size 2b, and the matrix becomes
 block-*tridiagonal*; its Cholesky factorisation is one ``lax.scan`` of dense 2b × 2b
 Cholesky factors. Cost O(K b³), memory O(K b²); nothing of size (K b)² is ever formed.
+
+Where XLA:CPU emits small loops as one kernel (``rvplan._programs.small_loop_bytes``; the
+command line and benchmarks set it), super-blocks of at most ``WRITTEN_OUT`` rows are
+factorised by written-out arithmetic into the inverse W = L⁻¹ of their Cholesky factor, and
+the substitutions become products with W: a loop without library calls is then one kernel,
+while each LAPACK call on an 8 × 8 block costs microseconds of call overhead (K = 129 blocks
+of b = 4, one solve 0.62 -> 0.21 ms on a 2-core AMD EPYC; issue 19). Otherwise, and for
+larger super-blocks, LAPACK factorises (L, triangular solves).
 """
 
 from __future__ import annotations
@@ -17,6 +25,63 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
+
+from .._programs import SMALL_LOOP_BYTES, small_loop_bytes
+
+#: the largest super-block (2b rows) factorised by written-out arithmetic; larger ones call
+#: LAPACK (the written-out code grows like the block's size squared; at 8 rows, K = 129: 0.21
+#: against LAPACK's 0.62 ms, compile 0.72 against 0.65 s; at 12 rows 0.41 against 0.76 ms,
+#: compile 1.19 against 0.78 s)
+WRITTEN_OUT = 8
+
+
+def _inverse_cholesky(A):
+    """W = L⁻¹ for the lower Cholesky factor L of a small SPD matrix A (s rank-one updates
+    give L's columns; W's rows follow from L W = I); NaN where A is not numerically positive
+    definite, as LAPACK's factor."""
+    s = A.shape[-1]
+    idx = jnp.arange(s)
+    eye = jnp.eye(s, dtype=A.dtype)
+    cols, rows = [], []
+    for j in range(s):
+        d = jnp.sqrt(A[j, j])
+        col = jnp.where(idx >= j, A[:, j] / d, 0.0)
+        A = A - col[:, None] * col[None, :]
+        cols.append(col)
+        row = eye[j]
+        for k in range(j):
+            row = row - cols[k][j] * rows[k]
+        rows.append(row / d)
+    return jnp.stack(rows)
+
+
+def written_out_default() -> bool:
+    """Whether ``written_out=None`` means written-out factors: where XLA:CPU emits the
+    factorisation's loops as one kernel each (without that the written-out code is no faster
+    than LAPACK's calls and compiles longer)."""
+    return small_loop_bytes() >= SMALL_LOOP_BYTES
+
+
+def _written(F, written_out):
+    """Whether super-blocks of F's size are factorised by written-out arithmetic."""
+    if written_out is None:
+        written_out = written_out_default()
+    return written_out and F.shape[-1] <= WRITTEN_OUT
+
+
+def _factor(A, written_out):
+    """The factor F of an SPD super-block: W = L⁻¹ where ``_written``, else L."""
+    return _inverse_cholesky(A) if _written(A, written_out) else jnp.linalg.cholesky(A)
+
+
+def _inv(F, B, written_out):
+    """L⁻¹ B for the factor F of ``_factor``."""
+    return F @ B if _written(F, written_out) else solve_triangular(F, B, lower=True)
+
+
+def _inv_t(F, B, written_out):
+    """L⁻ᵀ B for the factor F of ``_factor``."""
+    return F.T @ B if _written(F, written_out) else solve_triangular(F.T, B, lower=False)
 
 
 def _super_blocks(diag, sub1, sub2):
@@ -47,87 +112,90 @@ def _pair_rows(rhs):
     return r.reshape(-1, 2 * b)
 
 
-def _factor_scan(diag, sub1, sub2, r=None):
-    """The block Cholesky factors (L, C) per super-block, in one scan; with super-block rows
-    ``r`` (S, 2b) the forward substitution L y = r runs in the same scan (y; else None)."""
+def _factor_scan(diag, sub1, sub2, r=None, written_out=None):
+    """The block Cholesky factors (F, C) per super-block (F as ``_factor``'s), in one scan;
+    with super-block rows ``r`` (S, 2b) the forward substitution L y = r runs in the same scan
+    (y; else None)."""
     S, T = _super_blocks(diag, sub1, sub2)
     b2 = S.shape[-1]
     forward = r is not None
     r = r if forward else jnp.zeros(S.shape[:2], S.dtype)
 
     def step(carry, inp):
-        L_prev, y_prev = carry
+        F_prev, y_prev = carry
         S_s, T_s, r_s = inp
-        # C = T_s L_prev^{-T}: solve L_prev Cᵀ = T_sᵀ.
-        C = solve_triangular(L_prev, T_s.T, lower=True).T
-        L = jnp.linalg.cholesky(S_s - C @ C.T)
-        y = solve_triangular(L, r_s - C @ y_prev, lower=True) if forward else y_prev
-        return (L, y), (L, C, y)
+        C = _inv(F_prev, T_s.T, written_out).T  # T_s L_prev^{-T}
+        F = _factor(S_s - C @ C.T, written_out)
+        y = _inv(F, r_s - C @ y_prev, written_out) if forward else y_prev
+        return (F, y), (F, C, y)
 
     # The first super-block has no predecessor: an identity factor and zero coupling.
     T = T.at[0].set(jnp.zeros_like(T[0]))
     init = (jnp.eye(b2, dtype=diag.dtype), jnp.zeros(b2, r.dtype))
-    _, (L, C, y) = jax.lax.scan(step, init, (S, T, r))
-    return L, C, (y if forward else None)
+    _, (F, C, y) = jax.lax.scan(step, init, (S, T, r))
+    return F, C, (y if forward else None)
 
 
-def _back(L, C, y, K):
+def _back(F, C, y, K, written_out=None):
     """The back substitution Lᵀ x = y of the block factors: x (K, b)."""
 
     def back(x_next, inp):
-        L_s, C_next, y_s = inp
-        x = solve_triangular(L_s.T, y_s - C_next.T @ x_next, lower=False)
+        F_s, C_next, y_s = inp
+        x = _inv_t(F_s, y_s - C_next.T @ x_next, written_out)
         return x, x
 
     C_next = jnp.concatenate([C[1:], jnp.zeros_like(C[:1])])
-    _, x = jax.lax.scan(back, jnp.zeros(y.shape[-1], y.dtype), (L, C_next, y), reverse=True)
+    _, x = jax.lax.scan(back, jnp.zeros(y.shape[-1], y.dtype), (F, C_next, y), reverse=True)
     return x.reshape(2 * x.shape[0], -1)[:K]
 
 
-def banded_factor(diag, sub1, sub2):
+def banded_factor(diag, sub1, sub2, written_out=None):
     """Block Cholesky factors of a symmetric positive-definite block-pentadiagonal H.
 
-    Returns ``(L, C, ok)``: per super-block the lower factor L_s (S, 2b, 2b) and the
-    coupling C_s = T_s L_{s−1}^{-T}, and whether H was numerically positive definite (no
-    NaN in the factors). ``banded_factor_solve`` solves with them (for many right-hand
-    sides; one solve is ``banded_solve``).
+    Returns ``(F, C, ok)``: per super-block the factor F_s (S, 2b, 2b) of its Cholesky factor
+    L_s (L_s⁻¹ up to ``WRITTEN_OUT`` rows, else L_s) and the coupling C_s = T_s L_{s−1}^{-T},
+    and whether H was numerically positive definite (no NaN in the factors).
+    ``banded_factor_solve`` solves with them (for many right-hand sides; one solve is
+    ``banded_solve``), given the same ``written_out``: True or False force the written-out
+    factors (up to ``WRITTEN_OUT`` rows) or LAPACK's, None chooses (``written_out_default``);
+    Newton–CG's per-agent preconditioner keeps LAPACK's.
     """
-    L, C, _ = _factor_scan(diag, sub1, sub2)
-    return L, C, jnp.all(jnp.isfinite(L))
+    F, C, _ = _factor_scan(diag, sub1, sub2, written_out=written_out)
+    return F, C, jnp.all(jnp.isfinite(F))
 
 
-def banded_factor_solve(L, C, rhs):
-    """Solve H x = rhs (K, b) with the factors of ``banded_factor``."""
+def banded_factor_solve(F, C, rhs, written_out=None):
+    """Solve H x = rhs (K, b) with the factors of ``banded_factor`` (the same ``written_out``)."""
 
     def forward(y_prev, inp):
-        L_s, C_s, r_s = inp
-        y = solve_triangular(L_s, r_s - C_s @ y_prev, lower=True)
+        F_s, C_s, r_s = inp
+        y = _inv(F_s, r_s - C_s @ y_prev, written_out)
         return y, y
 
-    _, y = jax.lax.scan(forward, jnp.zeros(L.shape[-1], rhs.dtype), (L, C, _pair_rows(rhs)))
-    return _back(L, C, y, rhs.shape[0])
+    _, y = jax.lax.scan(forward, jnp.zeros(F.shape[-1], rhs.dtype), (F, C, _pair_rows(rhs)))
+    return _back(F, C, y, rhs.shape[0], written_out)
 
 
-def banded_solve(diag, sub1, sub2, rhs):
+def banded_solve(diag, sub1, sub2, rhs, written_out=None):
     """Solve H x = rhs for a symmetric positive-definite block-pentadiagonal H.
 
     The factorisation and the forward substitution run in one scan (the right-hand side is
     known when the factors are formed), then the back substitution: two sequential loops,
-    not three (measured in one process, alternating: K = 129 blocks of b = 4, 0.515 -> 0.490 ms;
-    each of the 65 steps is ~7 µs, mostly the per-call cost of the LAPACK custom calls on
-    small blocks).
+    not three (measured in one process, alternating, with LAPACK's factors: K = 129 blocks of
+    b = 4, 0.515 -> 0.490 ms).
 
     Args:
       diag, sub1, sub2: (K, b, b) blocks as in the module docstring.
       rhs: (K, b).
+      written_out: the factors' kind, as ``banded_factor``'s.
 
     Returns:
       ``(x, ok)``: the solution (K, b) and whether H was numerically positive definite
       (the factorisation produced no NaN). Where ``ok`` is False, x is meaningless.
     """
-    L, C, y = _factor_scan(diag, sub1, sub2, _pair_rows(rhs))
-    x = _back(L, C, y, rhs.shape[0])
-    return x, jnp.all(jnp.isfinite(L)) & jnp.all(jnp.isfinite(x))
+    F, C, y = _factor_scan(diag, sub1, sub2, _pair_rows(rhs), written_out)
+    x = _back(F, C, y, rhs.shape[0], written_out)
+    return x, jnp.all(jnp.isfinite(F)) & jnp.all(jnp.isfinite(x))
 
 
 def banded_matvec(diag, sub1, sub2, x):

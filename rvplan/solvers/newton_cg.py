@@ -397,7 +397,7 @@ def factor_agents(bands):
         shifts = jnp.asarray(_SHIFTS, d.dtype) * scale
 
         def attempt(k):
-            return banded_factor(d + shifts[k] * eye, s1, s2)
+            return banded_factor(d + shifts[k] * eye, s1, s2, written_out=False)
 
         # one traced factorisation: the loop starts before the first shift
         L0, C0, _ = jax.eval_shape(attempt, 0)
@@ -420,7 +420,7 @@ def factor_agents(bands):
 def precondition(factors, r):
     """P⁻¹ r for r (K, n, m): one banded solve per agent."""
     L, C = factors
-    x = jax.vmap(banded_factor_solve)(L, C, jnp.moveaxis(r, 1, 0))
+    x = jax.vmap(lambda f, c, rr: banded_factor_solve(f, c, rr, written_out=False))(L, C, jnp.moveaxis(r, 1, 0))
     return jnp.moveaxis(x, 0, 1)
 
 
