@@ -72,10 +72,9 @@ def _loop_passes(solver, prob) -> bool:
     """Whether a solver's program keeps XLA's optional loop passes (``_programs.LOOP_PASSES``):
     not Newton–CG's (nested loops; 128 dense rings' compile 6.2 -> 4.9 s, the solve
     unchanged), nor the banded Newton's whose super-blocks are factorised by written-out
-    arithmetic (``linalg.written_out_default``, ``WRITTEN_OUT``: the sphere example at
-    N = 128, compile 10.0 -> 6.8 s,
-    the warm solve 7.6 vs 7.5 ms); the banded Newton with LAPACK's factors keeps them (the
-    sphere demo's warm solve was 6.6 -> 7.6 ms without them, with LAPACK's)."""
+    arithmetic (``linalg.written_out_default``, ``WRITTEN_OUT``; the sphere example at
+    N = 128: compile 10.0 -> 6.8 s, the warm solve 7.6 vs 7.5 ms); the banded Newton with
+    LAPACK's factors keeps them (the sphere demo's warm solve was 6.6 -> 7.6 ms without them)."""
     if solver == "newton-cg":
         return False
     small = 2 * prob.n_agents * prob.manifold.dim <= WRITTEN_OUT
