@@ -17,14 +17,17 @@ Solvers, each minimising the same discrete energy J_h (DESIGN.md §2) from the s
 * CasADi + IPOPT: J_h transcribed by hand in CasADi's symbolic language, nodes in ℝ³ with the
   equality constraints ‖x‖² = 1, exact Hessian of the Lagrangian (sparse, MUMPS), tol 1e-10 —
   what a user would write instead of rvplan; built once, re-solved warm;
+* CasADi + FATROP: the same J_h staged (``fatrop_solver``: s_k = (x_k, x_{k+1}), u_k = x_{k+2},
+  the shift as dynamics, norms and barriers as path constraints), structure detection, exact
+  Hessian, tol 1e-10 (absolute: FATROP does not scale the objective); built once, re-solved warm;
 * scipy L-BFGS-B (``sphere`` only): J_h and its gradient from rvplan's jitted energy, nodes
   parametrised as y/‖y‖ (the first-order baseline).
 
 Times are medians over ``--repeats`` warm runs after a first one (compile/setup time reported
 apart). Final J_h of every solver is evaluated by ``rv.energy`` on its path (IPOPT's nodes
-projected onto the sphere), and the table prints IPOPT's |ΔJ|/J against rvplan's. FATROP is not
-run here (it needs the staged transcription issue 19 describes). Writes
-benchmarks/results/vs_ipopt.json and .png and prints a table.
+projected onto the sphere), and the table prints each baseline's |ΔJ|/J against rvplan's and
+rvplan's speed-up against the faster of IPOPT and FATROP. Writes benchmarks/results/vs_ipopt.json
+and .png and prints a table.
 
     python benchmarks/vs_ipopt.py [--steps 32 64 128 256] [--problems sphere passing] [--repeats 3]
 
@@ -68,54 +71,57 @@ def _dist(x, y):
     return ca.atan2(ca.sqrt(ca.dot(w, w) + 1e-30), ca.dot(x, y))
 
 
+def energy_of_nodes(prob, node, potential):
+    """J_h on S² of CasADi nodes: ``node(i, k, j)`` is agent i's node k (fixed ends included) as
+    stage j's variables hold it (stage j: the terms of window j + 1, the κ term of segment j and
+    the potential at node j; a transcription in free nodes ignores j). The kinetic part (start,
+    interior and end acceleration terms, and the κ term) is written out here, ``potential(nodes,
+    k)`` gives the potential at node k (``nodes[i][k]``), weighted by the trapezoidal rule."""
+    n, N, h = prob.n_agents, prob.steps, float(prob.h)
+    v0, vN = np.asarray(prob.start_velocity), np.asarray(prob.end_velocity)
+    kappa = float(prob.kappa)
+    J = 0
+    for i in range(n):
+        a0 = 2 * (_log(node(i, 0, 0), node(i, 1, 0)) - h * ca.DM(v0[i])) / h**2
+        aN = 2 * (_log(node(i, N, N - 1), node(i, N - 1, N - 1)) + h * ca.DM(vN[i])) / h**2
+        J += 0.5 * h * 0.5 * (ca.dot(a0, a0) + ca.dot(aN, aN))
+        for k in range(1, N):
+            x = node(i, k, k - 1)
+            a = (_log(x, node(i, k + 1, k - 1)) + _log(x, node(i, k - 1, k - 1))) / h**2
+            J += h * 0.5 * ca.dot(a, a)
+        if kappa:
+            J += kappa / (2 * h) * sum(_dist(node(i, k, k), node(i, k + 1, k)) ** 2 for k in range(N))
+    for k in range(N + 1):
+        j = min(k, N - 1)
+        J += (0.5 * h if k in (0, N) else h) * potential([{k: node(i, k, j)} for i in range(n)], k)
+    return J
+
+
 def casadi_transcription(prob, potential):
     """J_h on S² as a CasADi NLP in the free interior nodes (ℝ³ each): (Z, J, g).
 
-    The kinetic part (start, interior and end acceleration terms, and the κ term) is written out here;
-    ``potential(nodes, k)`` gives the potential at node k (``nodes[i][k]``: agent i's node k),
-    weighted by the trapezoidal rule. ``g`` holds the unit-norm constraints of the free nodes.
+    ``potential`` as ``energy_of_nodes``'; ``g`` holds the unit-norm constraints of the free nodes.
     """
-    n, N, h = prob.n_agents, prob.steps, float(prob.h)
-    x0, v0 = np.asarray(prob.start), np.asarray(prob.start_velocity)
-    xN, vN = np.asarray(prob.end), np.asarray(prob.end_velocity)
+    n, N = prob.n_agents, prob.steps
+    x0, xN = np.asarray(prob.start), np.asarray(prob.end)
     Z = ca.SX.sym("z", 3 * n * (N - 1))
     nodes = []
     for i in range(n):
         free = [Z[3 * (i * (N - 1) + k) : 3 * (i * (N - 1) + k) + 3] for k in range(N - 1)]
         nodes.append([ca.DM(x0[i]), *free, ca.DM(xN[i])])
-    J = 0
-    for i in range(n):
-        X = nodes[i]
-        a0 = 2 * (_log(X[0], X[1]) - h * ca.DM(v0[i])) / h**2
-        aN = 2 * (_log(X[N], X[N - 1]) + h * ca.DM(vN[i])) / h**2
-        J += 0.5 * h * 0.5 * (ca.dot(a0, a0) + ca.dot(aN, aN))
-        for k in range(1, N):
-            a = (_log(X[k], X[k + 1]) + _log(X[k], X[k - 1])) / h**2
-            J += h * 0.5 * ca.dot(a, a)
-        kappa = float(prob.kappa)
-        if kappa:
-            J += kappa / (2 * h) * sum(_dist(X[k], X[k + 1]) ** 2 for k in range(N))
-    for k in range(N + 1):
-        J += (0.5 * h if k in (0, N) else h) * potential(nodes, k)
+    J = energy_of_nodes(prob, lambda i, k, j: nodes[i][k], potential)
     g = ca.vertcat(*[ca.dot(nodes[i][k], nodes[i][k]) - 1 for i in range(n) for k in range(1, N)])
     return Z, J, g
 
 
-def casadi_sphere_problem(prob, parametric=False):
-    """J_h of a sphere problem (caps τ/(θ − r)², collision σ/(d² − 4d²)^p, κ; no cut-offs) as a
-    CasADi NLP in the free interior nodes (ℝ³ each).
-
-    With ``parametric`` the weights (τ of the first cap, σ) are NLP parameters (returned
-    last): one solver then serves every problem of the family, as a user solving many of them
-    would build it.
-    """
+def sphere_potential(prob, taus=None, sigma=None):
+    """``potential(nodes, k)`` of a sphere problem (caps τ/(θ − r)², collision σ/(d² − 4d²)^p;
+    no cut-offs) for ``energy_of_nodes``; ``taus``, ``sigma``: symbolic weights instead of the
+    problem's."""
     n = prob.n_agents
     caps = [(np.asarray(c.center), float(c.radius), float(c.tau)) for c in prob.obstacles]
     col = prob.collision
-    if parametric:
-        P = ca.SX.sym("p", 2)
-        taus, sigma = [P[0]] + [t for _, _, t in caps[1:]], P[1]
-    else:
+    if taus is None:
         taus, sigma = [t for _, _, t in caps], None if col is None else float(col.sigma)
 
     def potential(nodes, k):
@@ -130,12 +136,38 @@ def casadi_sphere_problem(prob, parametric=False):
                     V += sigma / (_dist(nodes[i][k], nodes[j][k]) ** 2 - d4) ** p
         return V
 
-    Z, J, g = casadi_transcription(prob, potential)
-    return (Z, J, g, P) if parametric else (Z, J, g)
+    return potential
+
+
+def casadi_sphere_problem(prob, parametric=False):
+    """J_h of a sphere problem (``sphere_potential``'s barriers, κ) as a CasADi NLP in the free
+    interior nodes (ℝ³ each).
+
+    With ``parametric`` the weights (τ of the first cap, σ) are NLP parameters (returned
+    last): one solver then serves every problem of the family, as a user solving many of them
+    would build it.
+    """
+    if parametric:
+        P = ca.SX.sym("p", 2)
+        taus = [P[0]] + [float(c.tau) for c in prob.obstacles[1:]]
+        Z, J, g = casadi_transcription(prob, sphere_potential(prob, taus, P[1]))
+        return Z, J, g, P
+    return casadi_transcription(prob, sphere_potential(prob))
 
 
 #: the name the other benchmarks import
 casadi_problem = casadi_sphere_problem
+
+
+def barrier_gaps(prob, xs):
+    """The one-sided barrier constraints (each ≥ 0) of one node k of every agent (``xs[i]``):
+    outside every cap (θ − r) and every pair apart (d² − (2d)²)."""
+    n = prob.n_agents
+    gaps = [_dist(ca.DM(np.asarray(c.center)), xs[i]) - float(c.radius) for c in prob.obstacles for i in range(n)]
+    if prob.collision is not None:
+        d4 = (2 * float(prob.collision.radius)) ** 2
+        gaps += [_dist(xs[i], xs[j]) ** 2 - d4 for i in range(n) for j in range(i + 1, n)]
+    return gaps
 
 
 def one_sided(prob, Z, g):
@@ -147,15 +179,67 @@ def one_sided(prob, Z, g):
     (g, lbg, ubg)."""
     n, N = prob.n_agents, prob.steps
     nodes = [[Z[3 * (i * (N - 1) + k) : 3 * (i * (N - 1) + k) + 3] for k in range(N - 1)] for i in range(n)]
-    gaps = [_dist(ca.DM(np.asarray(c.center)), x) - float(c.radius) for c in prob.obstacles for i in range(n)
-            for x in nodes[i]]  # fmt: skip
-    if prob.collision is not None:
-        d4 = (2 * float(prob.collision.radius)) ** 2
-        gaps += [_dist(nodes[i][k], nodes[j][k]) ** 2 - d4 for k in range(N - 1) for i in range(n)
-                 for j in range(i + 1, n)]  # fmt: skip
+    gaps = [gap for k in range(N - 1) for gap in barrier_gaps(prob, [nodes[i][k] for i in range(n)])]
     lbg = np.concatenate([np.zeros(g.shape[0]), np.zeros(len(gaps))])
     ubg = np.concatenate([np.zeros(g.shape[0]), np.full(len(gaps), np.inf)])
     return ca.vertcat(g, *gaps), lbg, ubg
+
+
+def fatrop_solver(prob, constrained):
+    """The same J_h for FATROP (KU Leuven's structure-exploiting interior point, in the casadi
+    wheel), staged as issue 19 describes: state s_k = (x_k, x_{k+1}) and control u_k = x_{k+2},
+    the shift s_{k+1} = (x_{k+1}, u_k) as each stage's first constraint, ‖x_{k+1}‖² = 1 (and
+    with ``constrained`` the one-sided barriers) as stage k's path constraints, x_0 fixed in
+    stage 0 and x_N = u_{N-2} fixed without its redundant norm constraint. Returns a CasADi
+    function from the free nodes' initial guess (n, N − 1, 3, flattened per stage) to the
+    stages' states, and a function that reads the path out of them."""
+    n, N = prob.n_agents, prob.steps
+    nb = 3 * n
+    x0, xN = np.asarray(prob.start), np.asarray(prob.end)
+    opti = ca.Opti()
+    S, U = [], []
+    for k in range(N):  # declaration order = stage order: s_0, u_0, s_1, u_1, ..., s_{N-1}
+        S.append(opti.variable(2 * nb))
+        if k < N - 1:
+            U.append(opti.variable(nb))
+
+    def node(i, k, j):
+        if k == j:
+            return S[j][3 * i : 3 * i + 3]
+        if k == j + 1:
+            return S[j][nb + 3 * i : nb + 3 * i + 3]
+        return U[j][3 * i : 3 * i + 3]  # k = j + 2
+
+    for k in range(N - 1):
+        opti.subject_to(S[k + 1] == ca.vertcat(S[k][nb:], U[k]))
+        if k == 0:
+            opti.subject_to(S[0][:nb] == ca.DM(x0.reshape(-1)))
+        xs = [node(i, k + 1, k) for i in range(n)]
+        for x in xs:
+            opti.subject_to(ca.dot(x, x) == 1)
+        if constrained:
+            for gap in barrier_gaps(prob, xs):
+                if not (gap >= 0).is_constant():  # d² ≥ 0 for point agents: CasADi folds it to true
+                    opti.subject_to(gap >= 0)
+        if k == N - 2:
+            opti.subject_to(U[k] == ca.DM(xN.reshape(-1)))
+    opti.minimize(energy_of_nodes(prob, node, sphere_potential(prob)))
+    opts = {"structure_detection": "auto", "expand": True, "print_time": False, "fatrop.print_level": 0,
+            "fatrop.tol": 1e-10, "fatrop.max_iter": 3000}  # fmt: skip
+    opti.solver("fatrop", opts)
+    variables = [*S, *U]
+    solve = opti.to_function("fatrop_solve", variables, [*S])
+
+    def guesses(path):
+        nodes = np.moveaxis(np.asarray(path), 1, 0).reshape(N + 1, nb)  # time-major
+        states = [np.concatenate([nodes[k], nodes[k + 1]]) for k in range(N)]
+        return [*states, *[nodes[k + 2] for k in range(N - 1)]]
+
+    def path_of(states):
+        nodes = [np.asarray(st).ravel()[:nb] for st in states] + [np.asarray(states[-1]).ravel()[nb:]]
+        return np.moveaxis(np.stack(nodes).reshape(N + 1, n, 3), 0, 1)
+
+    return solve, guesses, path_of
 
 
 def _ipopt(prob, init, repeats, constrained):
@@ -188,6 +272,30 @@ def _ipopt(prob, init, repeats, constrained):
         energy=float(rv.energy(prob, path)),
         setup_s=setup,
         solve_s=float(np.median(ip_times[1:])),
+    )
+
+
+def _fatrop(prob, init, repeats, constrained):
+    """FATROP on the problem's J_h from ``init`` (``fatrop_solver``, built once, re-solved warm):
+    the row's dict."""
+    t0 = time.perf_counter()
+    solve, guesses, path_of = fatrop_solver(prob, constrained)
+    setup = time.perf_counter() - t0
+    g = guesses(init)
+    times, out = [], None
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        out = solve(*g)
+        times.append(time.perf_counter() - t0)
+    stats = solve.stats()
+    path = path_of(out)
+    path = path / np.linalg.norm(path, axis=-1, keepdims=True)
+    return dict(
+        status=f"{stats.get('unified_return_status')} (return_status {stats.get('return_status')})",
+        iterations=int(stats.get("iter_count", -1)),
+        energy=float(rv.energy(prob, path)),
+        setup_s=setup,
+        solve_s=float(np.median(times[1:])),
     )
 
 
@@ -252,21 +360,27 @@ def main():
                 ms_per_iteration=1e3 * float(np.median(times)) / max(sol.iterations, 1),
             )
             row["ipopt"] = _ipopt(prob, init, args.repeats, constrained)
+            row["fatrop"] = _fatrop(prob, init, args.repeats, constrained)
             if with_lbfgs:
                 row["lbfgs"] = _lbfgs(prob, init, args.lbfgs_max_iter)
             rows.append(row)
-            rp, ip = row["rvplan"], row["ipopt"]
-            rel = abs(ip["energy"] - rp["energy"]) / abs(rp["energy"])
+            rp, ip, fa = row["rvplan"], row["ipopt"], row["fatrop"]
+
+            def rel(r):
+                return abs(r["energy"] - rp["energy"]) / abs(rp["energy"])
+
             line = (
                 f"{name:8s} N={N:4d} | rvplan {rp['iterations']:3d} it {rp['solve_s'] * 1e3:8.1f} ms "
                 f"({rp['ms_per_iteration']:.2f} ms/it) J={rp['energy']:.10f} (compile {rp['compile_s']:.1f} s) | "
-                f"IPOPT {ip['iterations']:4d} it {ip['solve_s'] * 1e3:8.1f} ms J={ip['energy']:.10f} "
-                f"(|dJ|/J {rel:.0e}, {ip['status']})"
+                f"IPOPT {ip['iterations']:4d} it {ip['solve_s'] * 1e3:8.1f} ms (|dJ|/J {rel(ip):.0e}, "
+                f"{ip['status']}) | "
+                f"FATROP {fa['iterations']:4d} it {fa['solve_s'] * 1e3:8.1f} ms (|dJ|/J {rel(fa):.0e}, {fa['status']})"
             )
             if with_lbfgs:
                 lbr = row["lbfgs"]
                 line += f" | L-BFGS {lbr['iterations']:6d} it {lbr['solve_s']:7.2f} s J={lbr['energy']:.10f}"
-            print(line + f" | speed-up vs IPOPT {ip['solve_s'] / rp['solve_s']:.1f}x", flush=True)
+            best = min(ip["solve_s"], fa["solve_s"])
+            print(line + f" | speed-up vs the faster {best / rp['solve_s']:.1f}x", flush=True)
     out.mkdir(exist_ok=True)
     meta = dict(
         machine=platform.processor() or platform.machine(),
@@ -295,6 +409,7 @@ def plot(rows, out):
     series = (
         ("rvplan", "rvplan (banded Newton)", "o"),
         ("ipopt", "CasADi + IPOPT", "s"),
+        ("fatrop", "CasADi + FATROP", "D"),
         ("lbfgs", "scipy L-BFGS-B", "^"),
     )
     for ax, name in zip(axes[0], problems):
@@ -303,12 +418,11 @@ def plot(rows, out):
         for key, label, m in series:
             if all(key in r for r in sub):
                 ax.loglog(Ns, [r[key]["solve_s"] for r in sub], marker=m, label=label)
-        other = [
-            r for r in sub if abs(r["ipopt"]["energy"] - r["rvplan"]["energy"]) > 1e-8 * abs(r["rvplan"]["energy"])
-        ]
+        J = {r["steps"]: r["rvplan"]["energy"] for r in sub}
+        other = [(r["steps"], r[key]["solve_s"]) for r in sub for key in ("ipopt", "fatrop")
+                 if key in r and abs(r[key]["energy"] - J[r["steps"]]) > 1e-6 * abs(J[r["steps"]])]  # fmt: skip
         if other:  # not the same minimiser: not a like-for-like time
-            ax.loglog([r["steps"] for r in other], [r["ipopt"]["solve_s"] for r in other], "o", ms=14,
-                      mfc="none", mec="red", label="IPOPT at another minimum (J_h differs)")  # fmt: skip
+            ax.loglog(*zip(*other), "o", ms=14, mfc="none", mec="red", label="at another minimum (J_h differs)")
         ax.set_xlabel("N")
         ax.set_ylabel("warm solve time (s, median)")
         ax.set_title(titles.get(name, name), fontsize=10)
