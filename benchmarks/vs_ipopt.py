@@ -242,6 +242,17 @@ def fatrop_solver(prob, constrained):
     return solve, guesses, path_of
 
 
+def _warm(call, repeats):
+    """``call()`` once, then ``repeats`` more times: (its last result, the median time of the
+    warm repeats)."""
+    times, out = [], None
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        out = call()
+        times.append(time.perf_counter() - t0)
+    return out, float(np.median(times[1:]))
+
+
 def _ipopt(prob, init, repeats, constrained):
     """CasADi + IPOPT on the problem's J_h from ``init`` (built once, then re-solved warm):
     the row's dict. ``constrained``: the barriers one-sided (``one_sided``), for a hard start
@@ -256,11 +267,7 @@ def _ipopt(prob, init, repeats, constrained):
     solver = ca.nlpsol("ipopt", "ipopt", {"x": Z, "f": J, "g": g}, opts)
     setup = time.perf_counter() - t0
     z0 = init[:, 1:-1].reshape(-1)
-    ip_times, res = [], None
-    for _ in range(repeats + 1):
-        t0 = time.perf_counter()
-        res = solver(x0=z0, lbg=lbg, ubg=ubg)
-        ip_times.append(time.perf_counter() - t0)
+    res, solve_s = _warm(lambda: solver(x0=z0, lbg=lbg, ubg=ubg), repeats)
     stats = solver.stats()
     zs = np.asarray(res["x"]).reshape(prob.n_agents, N - 1, 3)
     zs = zs / np.linalg.norm(zs, axis=-1, keepdims=True)
@@ -271,7 +278,7 @@ def _ipopt(prob, init, repeats, constrained):
         iterations=int(stats["iter_count"]),
         energy=float(rv.energy(prob, path)),
         setup_s=setup,
-        solve_s=float(np.median(ip_times[1:])),
+        solve_s=solve_s,
     )
 
 
@@ -282,11 +289,7 @@ def _fatrop(prob, init, repeats, constrained):
     solve, guesses, path_of = fatrop_solver(prob, constrained)
     setup = time.perf_counter() - t0
     g = guesses(init)
-    times, out = [], None
-    for _ in range(repeats + 1):
-        t0 = time.perf_counter()
-        out = solve(*g)
-        times.append(time.perf_counter() - t0)
+    out, solve_s = _warm(lambda: solve(*g), repeats)
     stats = solve.stats()
     path = path_of(out)
     path = path / np.linalg.norm(path, axis=-1, keepdims=True)
@@ -295,7 +298,7 @@ def _fatrop(prob, init, repeats, constrained):
         iterations=int(stats.get("iter_count", -1)),
         energy=float(rv.energy(prob, path)),
         setup_s=setup,
-        solve_s=float(np.median(times[1:])),
+        solve_s=solve_s,
     )
 
 

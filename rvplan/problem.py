@@ -563,6 +563,11 @@ def flag_axis(flag):
     return None if flag is True or flag is False else 0
 
 
+def flag_array(flag, n, dtype):
+    """A flag of ``Problem.agents_in`` as an (n,) array of ``dtype`` (True, False broadcast)."""
+    return jnp.broadcast_to(jnp.asarray(flag), (n,)).astype(dtype)
+
+
 def node_times(prob, dtype):
     """t_k = k h of the nodes k = 0 … N (N + 1,), or None where nothing depends on time
     (the programs of problems without moving obstacles or V(X, t) do not carry them)."""

@@ -25,7 +25,7 @@ from .manifolds import SE2, Euclidean
 from .problem import Problem, check_path
 from .solution import BatchSolution, Solution, outcome, result_fields
 from .solvers import minimise, newton_cg
-from .solvers.linalg import WRITTEN_OUT, written_out_default
+from .solvers.linalg import uses_written_out
 from .solvers.status import OVERFLOW
 from .starts import MULTISTARTS, initial, multistart_inits
 
@@ -72,13 +72,12 @@ def _loop_passes(solver, prob) -> bool:
     """Whether a solver's program keeps XLA's optional loop passes (``_programs.LOOP_PASSES``):
     not Newton–CG's (nested loops; 128 dense rings' compile 6.2 -> 4.9 s, the solve
     unchanged), nor the banded Newton's whose super-blocks are factorised by written-out
-    arithmetic (``linalg.written_out_default``, ``WRITTEN_OUT``; the sphere example at
+    arithmetic (``linalg.uses_written_out``; the sphere example at
     N = 128: compile 10.0 -> 6.8 s, the warm solve 7.6 vs 7.5 ms); the banded Newton with
     LAPACK's factors keeps them (the sphere demo's warm solve was 6.6 -> 7.6 ms without them)."""
     if solver == "newton-cg":
         return False
-    small = 2 * prob.n_agents * prob.manifold.dim <= WRITTEN_OUT
-    return not (solver == "newton" and small and written_out_default())
+    return not (solver == "newton" and uses_written_out(prob.n_agents * prob.manifold.dim))
 
 
 def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None):
@@ -88,7 +87,7 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
     many devices) and the program is vmapped over it. Returns (program, build seconds)."""
     leaves, treedef = jax.tree.flatten(args)
     parts = (solver, max_iter, max_step, batch_devices, capacity)
-    small = _programs.small_loop_bytes()  # (the factorisation's kind, ``linalg.written_out_default``)
+    small = _programs.small_loop_bytes()  # (the factorisation's kind, ``linalg.uses_written_out``)
     key = ("solver", treedef, tuple(_programs.leaf_key(a) for a in leaves), small, *parts)
     t0 = time.perf_counter()
 

@@ -62,26 +62,28 @@ def written_out_default() -> bool:
     return small_loop_bytes() >= SMALL_LOOP_BYTES
 
 
-def _written(F, written_out):
-    """Whether super-blocks of F's size are factorised by written-out arithmetic."""
+def uses_written_out(b, written_out=None) -> bool:
+    """Whether blocks of size b (super-blocks of 2b rows) are factorised by written-out
+    arithmetic: ``written_out`` True or False forces it or LAPACK (up to ``WRITTEN_OUT`` rows),
+    None chooses (``written_out_default``)."""
     if written_out is None:
         written_out = written_out_default()
-    return written_out and F.shape[-1] <= WRITTEN_OUT
+    return bool(written_out) and 2 * b <= WRITTEN_OUT
 
 
-def _factor(A, written_out):
-    """The factor F of an SPD super-block: W = L⁻¹ where ``_written``, else L."""
-    return _inverse_cholesky(A) if _written(A, written_out) else jnp.linalg.cholesky(A)
+def _factor(A, w):
+    """The factor F of an SPD super-block: W = L⁻¹ where ``w`` (written out), else L."""
+    return _inverse_cholesky(A) if w else jnp.linalg.cholesky(A)
 
 
-def _inv(F, B, written_out):
+def _inv(F, B, w):
     """L⁻¹ B for the factor F of ``_factor``."""
-    return F @ B if _written(F, written_out) else solve_triangular(F, B, lower=True)
+    return F @ B if w else solve_triangular(F, B, lower=True)
 
 
-def _inv_t(F, B, written_out):
+def _inv_t(F, B, w):
     """L⁻ᵀ B for the factor F of ``_factor``."""
-    return F.T @ B if _written(F, written_out) else solve_triangular(F.T, B, lower=False)
+    return F.T @ B if w else solve_triangular(F.T, B, lower=False)
 
 
 def _super_blocks(diag, sub1, sub2):
@@ -112,8 +114,8 @@ def _pair_rows(rhs):
     return r.reshape(-1, 2 * b)
 
 
-def _factor_scan(diag, sub1, sub2, r=None, written_out=None):
-    """The block Cholesky factors (F, C) per super-block (F as ``_factor``'s), in one scan;
+def _factor_scan(diag, sub1, sub2, w, r=None):
+    """The block Cholesky factors (F, C) per super-block (F as ``_factor``'s for ``w``), in one scan;
     with super-block rows ``r`` (S, 2b) the forward substitution L y = r runs in the same scan
     (y; else None)."""
     S, T = _super_blocks(diag, sub1, sub2)
@@ -124,9 +126,9 @@ def _factor_scan(diag, sub1, sub2, r=None, written_out=None):
     def step(carry, inp):
         F_prev, y_prev = carry
         S_s, T_s, r_s = inp
-        C = _inv(F_prev, T_s.T, written_out).T  # T_s L_prev^{-T}
-        F = _factor(S_s - C @ C.T, written_out)
-        y = _inv(F, r_s - C @ y_prev, written_out) if forward else y_prev
+        C = _inv(F_prev, T_s.T, w).T  # T_s L_prev^{-T}
+        F = _factor(S_s - C @ C.T, w)
+        y = _inv(F, r_s - C @ y_prev, w) if forward else y_prev
         return (F, y), (F, C, y)
 
     # The first super-block has no predecessor: an identity factor and zero coupling.
@@ -136,12 +138,12 @@ def _factor_scan(diag, sub1, sub2, r=None, written_out=None):
     return F, C, (y if forward else None)
 
 
-def _back(F, C, y, K, written_out=None):
+def _back(F, C, y, K, w):
     """The back substitution Lᵀ x = y of the block factors: x (K, b)."""
 
     def back(x_next, inp):
         F_s, C_next, y_s = inp
-        x = _inv_t(F_s, y_s - C_next.T @ x_next, written_out)
+        x = _inv_t(F_s, y_s - C_next.T @ x_next, w)
         return x, x
 
     C_next = jnp.concatenate([C[1:], jnp.zeros_like(C[:1])])
@@ -156,24 +158,25 @@ def banded_factor(diag, sub1, sub2, written_out=None):
     L_s (L_s⁻¹ up to ``WRITTEN_OUT`` rows, else L_s) and the coupling C_s = T_s L_{s−1}^{-T},
     and whether H was numerically positive definite (no NaN in the factors).
     ``banded_factor_solve`` solves with them (for many right-hand sides; one solve is
-    ``banded_solve``), given the same ``written_out``: True or False force the written-out
-    factors (up to ``WRITTEN_OUT`` rows) or LAPACK's, None chooses (``written_out_default``);
-    Newton–CG's per-agent preconditioner keeps LAPACK's.
+    ``banded_solve``), given the same ``written_out`` (``uses_written_out``); Newton–CG's
+    per-agent preconditioner keeps LAPACK's.
     """
-    F, C, _ = _factor_scan(diag, sub1, sub2, written_out=written_out)
+    F, C, _ = _factor_scan(diag, sub1, sub2, uses_written_out(diag.shape[-1], written_out))
     return F, C, jnp.all(jnp.isfinite(F))
 
 
 def banded_factor_solve(F, C, rhs, written_out=None):
     """Solve H x = rhs (K, b) with the factors of ``banded_factor`` (the same ``written_out``)."""
 
+    w = uses_written_out(rhs.shape[-1], written_out)
+
     def forward(y_prev, inp):
         F_s, C_s, r_s = inp
-        y = _inv(F_s, r_s - C_s @ y_prev, written_out)
+        y = _inv(F_s, r_s - C_s @ y_prev, w)
         return y, y
 
     _, y = jax.lax.scan(forward, jnp.zeros(F.shape[-1], rhs.dtype), (F, C, _pair_rows(rhs)))
-    return _back(F, C, y, rhs.shape[0], written_out)
+    return _back(F, C, y, rhs.shape[0], w)
 
 
 def banded_solve(diag, sub1, sub2, rhs, written_out=None):
@@ -193,8 +196,9 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None):
       ``(x, ok)``: the solution (K, b) and whether H was numerically positive definite
       (the factorisation produced no NaN). Where ``ok`` is False, x is meaningless.
     """
-    F, C, y = _factor_scan(diag, sub1, sub2, _pair_rows(rhs), written_out)
-    x = _back(F, C, y, rhs.shape[0], written_out)
+    w = uses_written_out(diag.shape[-1], written_out)
+    F, C, y = _factor_scan(diag, sub1, sub2, w, _pair_rows(rhs))
+    x = _back(F, C, y, rhs.shape[0], w)
     return x, jnp.all(jnp.isfinite(F)) & jnp.all(jnp.isfinite(x))
 
 

@@ -36,7 +36,7 @@ from ..energy import (
     node_potential,
 )
 from ..potentials import obstacle_groups
-from ..problem import flag_axis, interior_times, pick
+from ..problem import flag_array, flag_axis, interior_times, pick
 from ..sets import Mixed
 
 
@@ -148,10 +148,9 @@ def window_data(prob, it: Iterate, fr: Frame):
     bs = jnp.stack([fr.nodes[c - 1], fr.nodes[c], fr.nodes[c + 1]], axis=1)
     fixed_end, on_end = prob.agents_in(1, 2), prob.agents_in(3, 4)
     if prob.case is None:
-        per_agent = lambda f, dtype: jnp.broadcast_to(jnp.asarray(f), (n,)).astype(dtype)  # noqa: E731
         free = jnp.ones((N - 1, 3, n), it.path.dtype).at[0, 0].set(0.0)
-        free = free.at[N - 2, 2].set(1.0 - per_agent(fixed_end, it.path.dtype))
-        on_set = jnp.zeros((N - 1, n), bool).at[N - 2].set(per_agent(on_end, bool))
+        free = free.at[N - 2, 2].set(1.0 - flag_array(fixed_end, n, it.path.dtype))
+        on_set = jnp.zeros((N - 1, n), bool).at[N - 2].set(flag_array(on_end, n, bool))
         return xs, bs, free, on_set
     free = jnp.ones((N - 1, 3), it.path.dtype).at[0, 0].set(0.0)
     if fixed_end:
@@ -414,8 +413,8 @@ def used_mask(prob, fr: Frame, dtype):
         return jnp.repeat(rows[:, None, :], n, axis=1).reshape(N + 1, n * m)
     # per agent: its own dim S (a padded basis row is zero) and its own case
     own = jnp.pad(jnp.sum(fr.end**2, axis=tuple(range(2, fr.end.ndim))) > 0.25, [(0, 0), (0, m - ms)]).astype(dtype)
-    node_end = own * jnp.broadcast_to(jnp.asarray(prob.agents_in(3, 4)), (n,)).astype(dtype)[:, None]
-    vel_end = own * jnp.broadcast_to(jnp.asarray(prob.agents_in(1, 3)), (n,)).astype(dtype)[:, None]
+    node_end = own * flag_array(prob.agents_in(3, 4), n, dtype)[:, None]
+    vel_end = own * flag_array(prob.agents_in(1, 3), n, dtype)[:, None]
     rows = jnp.concatenate([jnp.ones((N - 1, n, m), dtype), node_end[None], vel_end[None]])
     return rows.reshape(N + 1, n * m)
 
