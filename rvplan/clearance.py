@@ -40,6 +40,7 @@ import numpy as np
 
 from . import neighbors as nbm
 from ._programs import program
+from ._pytree import stack
 from .manifolds import Sphere
 from .manifolds._numerics import safe_norm
 from .potentials import (
@@ -496,44 +497,62 @@ def _along(M, x, y, lo, hi):
     return jax.vmap(lambda t: M.exp(x, t * v))(s)
 
 
-@program(once=True)
-def _refine_obstacles(prob, path, group, agent, seg, index, lo, hi):
-    """Pieces of segments against obstacles of one group: at PIECES + 1 points of each
-    item's fraction [lo, hi] of segment ``seg`` of ``agent`` against obstacle ``index``, the
-    1-Lipschitz gap g, the clearance (the certificate's units) and the lower bound of g on
-    each of the PIECES pieces."""
+def _take_problem(prob_b, b):
+    """Problem ``b`` of a stack of problems (``_pytree.stack``), traceable."""
+    return jax.tree.map(lambda leaf: leaf[b], prob_b)
+
+
+def _obstacle_piece(prob, path, group, a, k, o, s0, s1):
+    """One item of ``_refine_obstacles``: fraction [s0, s1] of segment k of agent a against
+    obstacle o of ``group``."""
     M, h = prob.manifold, prob.h
-    length = type(group).segment_length
+    ob = jax.tree.map(lambda leaf: leaf[o], group)
+    x, y = path[a, k], path[a, k + 1]
+    pts = _along(M, x, y, s0, s1)
+    t = (k + s0 + (s1 - s0) * jnp.linspace(0.0, 1.0, PIECES + 1, dtype=x.dtype)) * h  # the points' times
+    g = jax.vmap(lambda p, s: ob.at(M, s).lipschitz_gap(M, p))(pts, t)
+    value = jax.vmap(lambda p, s: ob.at(M, s).clearance(M, p))(pts, t)
+    rate = type(group).segment_length(M, x, y) + ob.motion(h)  # per unit fraction of the segment
+    return g, value, pair_segment_bound(g[:-1], g[1:], rate * (s1 - s0) / PIECES, 0.0)
 
-    def one(a, k, o, s0, s1):
-        ob = jax.tree.map(lambda leaf: leaf[o], group)
-        x, y = path[a, k], path[a, k + 1]
-        pts = _along(M, x, y, s0, s1)
-        t = (k + s0 + (s1 - s0) * jnp.linspace(0.0, 1.0, PIECES + 1, dtype=x.dtype)) * h  # the points' times
-        g = jax.vmap(lambda p, s: ob.at(M, s).lipschitz_gap(M, p))(pts, t)
-        value = jax.vmap(lambda p, s: ob.at(M, s).clearance(M, p))(pts, t)
-        rate = length(M, x, y) + ob.motion(h)  # per unit fraction of the segment
-        return g, value, pair_segment_bound(g[:-1], g[1:], rate * (s1 - s0) / PIECES, 0.0)
 
-    return jax.vmap(one)(agent, seg, index, lo, hi)
+@program(static_argnames=("group",), once=True)
+def _refine_obstacles(prob_b, path_b, group, owner, index, agent, seg, lo, hi):
+    """Pieces of segments against the obstacles of group number ``group`` (of
+    ``obstacle_groups``), items of a stack of problems: at PIECES + 1 points of each item's
+    fraction [lo, hi] of segment ``seg`` of ``agent`` of problem ``owner`` against obstacle
+    ``index``, the 1-Lipschitz gap g, the clearance (the certificate's units) and the lower
+    bound of g on each of the PIECES pieces."""
+
+    def one(b, o, a, k, s0, s1):
+        prob = _take_problem(prob_b, b)
+        return _obstacle_piece(prob, path_b[b], obstacle_groups(prob.obstacles)[group], a, k, o, s0, s1)
+
+    return jax.vmap(one)(owner, index, agent, seg, lo, hi)
+
+
+def _pair_piece(prob, path, i, j, k, s0, s1):
+    """One item of ``_refine_pairs``: fraction [s0, s1] of segment k of agents i and j."""
+    M, col = prob.manifold, prob.collision
+    P = _along(M, path[i, k], path[i, k + 1], s0, s1)
+    Q = _along(M, path[j, k], path[j, k + 1], s0, s1)
+    d = jnp.sqrt(jnp.maximum(jax.vmap(lambda a, b: nbm.pair_sqdist(M, col, a, b))(P, Q), 0.0))
+    g = jax.vmap(lambda a, b: pair_gap(M, col, a, b))(P, Q)
+    rate = pair_rate(M, col, path[i, k], path[i, k + 1], path[j, k], path[j, k + 1])
+    return g, d, pair_segment_bound(g[:-1], g[1:], rate * (s1 - s0) / PIECES, 0.0)
 
 
 @program(once=True)
-def _refine_pairs(prob, path, first, second, seg, lo, hi):
-    """Pieces of segments of agent pairs: at PIECES + 1 points of each item's fraction
-    [lo, hi] of segment ``seg``, the ``pair_gap``, the distance d_ij and the lower bound of
-    the gap on each piece (``pair_rate``)."""
-    M, col = prob.manifold, prob.collision
+def _refine_pairs(prob_b, path_b, owner, first, second, seg, lo, hi):
+    """Pieces of segments of agent pairs, items of a stack of problems: at PIECES + 1 points
+    of each item's fraction [lo, hi] of segment ``seg`` of problem ``owner``, the
+    ``pair_gap``, the distance d_ij and the lower bound of the gap on each piece
+    (``pair_rate``)."""
 
-    def one(i, j, k, s0, s1):
-        P = _along(M, path[i, k], path[i, k + 1], s0, s1)
-        Q = _along(M, path[j, k], path[j, k + 1], s0, s1)
-        d = jnp.sqrt(jnp.maximum(jax.vmap(lambda a, b: nbm.pair_sqdist(M, col, a, b))(P, Q), 0.0))
-        g = jax.vmap(lambda a, b: pair_gap(M, col, a, b))(P, Q)
-        rate = pair_rate(M, col, path[i, k], path[i, k + 1], path[j, k], path[j, k + 1])
-        return g, d, pair_segment_bound(g[:-1], g[1:], rate * (s1 - s0) / PIECES, 0.0)
+    def one(b, i, j, k, s0, s1):
+        return _pair_piece(_take_problem(prob_b, b), path_b[b], i, j, k, s0, s1)
 
-    return jax.vmap(one)(first, second, seg, lo, hi)
+    return jax.vmap(one)(owner, first, second, seg, lo, hi)
 
 
 class _Proof(NamedTuple):
@@ -542,22 +561,34 @@ class _Proof(NamedTuple):
     at: tuple | None  # (*item, fraction) where it is
 
 
-def _prove(refine, items, bounds, margin) -> _Proof:
-    """Subdivide the pieces whose whole-segment lower ``bounds`` do not exceed ``margin``
-    until every piece is settled, a point with a gap ≤ 0 is found, or the depth limit.
+def _prove(refine, items, bounds, margins) -> list[_Proof]:
+    """Subdivide the pieces whose whole-segment lower ``bounds`` do not exceed their
+    problem's margin until every piece is settled, a point with a gap ≤ 0 is found, or the
+    depth limit; one proof per problem.
 
-    ``items``: int array (K, q), one row per segment item (e.g. agent, segment, obstacle);
-    ``refine(*columns, lo, hi)`` evaluates pieces as ``_refine_*`` do.
+    ``items``: int array (K, q), one row per segment item, its first column the problem
+    (e.g. problem, agent, segment, obstacle); ``margins`` (problems,);
+    ``refine(*columns, lo, hi)`` evaluates pieces as ``_refine_*`` do. Every round evaluates
+    the open pieces of all problems together; a problem with a crossing stops there, one
+    with more than ``MAX_PIECES`` open pieces or open pieces after ``MAX_ROUNDS`` rounds is
+    "uncertified". A proof's ``at`` is (*item without the problem, fraction).
     """
-    open_ = np.flatnonzero(~(bounds > margin))  # NaN bounds stay open, and fail below
-    rows = np.asarray(items)[open_]
+    margins = np.asarray(margins, dtype=float)
+    count = len(margins)
+    items = np.asarray(items).reshape(-1, np.shape(items)[-1])
+    open_ = np.flatnonzero(~(np.asarray(bounds) > margins[items[:, 0]]))  # NaN bounds stay open, and fail below
+    rows = items[open_]
     lo = np.zeros(len(rows))
     hi = np.ones(len(rows))
-    least, at = math.inf, None
+    verdict = ["proven clear"] * count
+    least, at = [math.inf] * count, [None] * count
     for _ in range(MAX_ROUNDS):
+        crowded = np.flatnonzero(np.bincount(rows[:, 0], minlength=count) > MAX_PIECES)
+        for b in crowded:
+            verdict[b] = "uncertified"
+        keep = ~np.isin(rows[:, 0], crowded)
+        rows, lo, hi = rows[keep], lo[keep], hi[keep]
         if len(rows) == 0:
-            return _Proof("proven clear", least, at)
-        if len(rows) > MAX_PIECES:
             break
         size = max(64, 1 << int(np.ceil(np.log2(len(rows)))))  # a few program shapes only
         pad = size - len(rows)
@@ -565,24 +596,30 @@ def _prove(refine, items, bounds, margin) -> _Proof:
         g, value, lb = (
             np.asarray(a)[: len(rows)] for a in refine(*cols, *(np.pad(a, (0, pad), mode="edge") for a in (lo, hi)))
         )
-        w = np.unravel_index(np.argmin(np.where(np.isnan(value), -np.inf, value)), value.shape)
-        if value[w] < least:
-            fraction = lo[w[0]] + (hi[w[0]] - lo[w[0]]) * w[1] / PIECES
-            least, at = float(value[w]), (*(int(c) for c in rows[w[0]]), float(fraction))
-        if not np.all(g > 0):  # a point inside an obstacle or a collision (or a NaN)
-            return _Proof("crossing", least, at)
-        item, piece = np.nonzero(~(lb > margin))
+        value = np.where(np.isnan(value), -np.inf, value)
+        row_min = np.min(value, axis=1)
+        crossing = np.zeros(count, bool)
+        np.logical_or.at(crossing, rows[:, 0], ~np.all(g > 0, axis=1))  # a point inside (or a NaN)
+        for b in np.unique(rows[:, 0]):
+            mine = np.flatnonzero(rows[:, 0] == b)
+            w = mine[np.argmin(row_min[mine])]
+            q = int(np.argmin(value[w]))
+            if value[w, q] < least[b]:
+                fraction = lo[w] + (hi[w] - lo[w]) * q / PIECES
+                least[b], at[b] = float(value[w, q]), (*(int(c) for c in rows[w, 1:]), float(fraction))
+            if crossing[b]:
+                verdict[b] = "crossing"
+        item, piece = np.nonzero(~(lb > margins[rows[:, 0], None]) & ~crossing[rows[:, 0], None])
         width = (hi - lo)[item] / PIECES
         rows, lo = rows[item], lo[item] + width * piece
         hi = lo + width
-    return _Proof("uncertified", least, at)
+    else:
+        for b in np.unique(rows[:, 0]):
+            verdict[b] = "uncertified"
+    return [_Proof(v, lst, a) for v, lst, a in zip(verdict, least, at)]
 
 
-@program(static_argnames=("samples", "pairs"), once=True)
-def _certificate_arrays(prob, path, samples, pairs):
-    """The certificate's arrays in one program: the ``clearance_profile``, the whole-segment
-    bounds of every obstacle group with a 1-Lipschitz gap (None for the others), and of every
-    pair (None where ``pairs`` is False or there is no collision term)."""
+def _certificate_arrays_one(prob, path, samples, pairs):
     M, col = prob.manifold, prob.collision
     profile = clearance_profile(prob, path, samples, pairs)
     times = node_times(prob, path.dtype)
@@ -593,18 +630,30 @@ def _certificate_arrays(prob, path, samples, pairs):
     return profile, groups, all_pair_bounds(prob, path) if with_pairs else None
 
 
-def _prove_obstacles(prob, path, group_bounds, margin) -> tuple[_Proof, bool]:
-    """The obstacle part of the proof, and whether it is one (every obstacle has a
-    1-Lipschitz gap; obstacles without one are only sampled by the profile)."""
-    proofs = []
-    for group, bounds in zip(obstacle_groups(prob.obstacles), group_bounds):
+@program(static_argnames=("samples", "pairs"), once=True)
+def _certificate_arrays(prob_b, path_b, samples, pairs):
+    """The certificate's arrays of a stack of problems in one program: each one's
+    ``clearance_profile``, the whole-segment bounds of every obstacle group with a
+    1-Lipschitz gap (None for the others), and of every pair (None where ``pairs`` is False
+    or there is no collision term)."""
+    return jax.vmap(lambda prob, path: _certificate_arrays_one(prob, path, samples, pairs))(prob_b, path_b)
+
+
+def _prove_obstacles(prob_b, path_b, group_bounds, margins) -> tuple[list[_Proof], bool]:
+    """The obstacle part of the proofs of a stack of problems, and whether they are proofs
+    (every obstacle has a 1-Lipschitz gap; obstacles without one are only sampled)."""
+    per_group = []
+    for group, bounds in enumerate(group_bounds):
         if bounds is None:
             continue
-        bounds = np.asarray(bounds)  # (o, n, N)
-        items = np.stack(np.meshgrid(*(np.arange(d) for d in bounds.shape), indexing="ij"), -1).reshape(-1, 3)
-        refine = lambda o, a, k, lo, hi, group=group: _refine_obstacles(prob, path, group, a, k, o, lo, hi)  # noqa: E731
-        proofs.append(_prove(refine, items, bounds.reshape(-1), margin))
-    return _worst(proofs), all(b is not None for b in group_bounds)
+        bounds = np.asarray(bounds)  # (problems, o, n, N)
+        items = np.stack(np.meshgrid(*(np.arange(d) for d in bounds.shape), indexing="ij"), -1).reshape(-1, 4)
+        refine = lambda b, o, a, k, lo, hi, group=group: _refine_obstacles(  # noqa: E731
+            prob_b, path_b, group, b, o, a, k, lo, hi
+        )
+        per_group.append(_prove(refine, items, bounds.reshape(-1), margins))
+    proofs = [_worst([p[b] for p in per_group]) for b in range(len(margins))]
+    return proofs, all(b is not None for b in group_bounds)
 
 
 def _worst(proofs) -> _Proof:
@@ -631,36 +680,44 @@ def _listed_pair_minimum(prob, path, capacity, samples):
     return jnp.max(nb.count), gaps[k, i, slot], jnp.stack([i, j, k, q]), listed_pair_bounds(prob, path, nb), nb.nbr[:-1]
 
 
-def _pair_part(prob, path, samples, profile, pair_bounds, margin):
-    """(d_min, (i, j, k, s), proof) of the pairs: the sampled minimum and the proof by
-    subdivision, over all pairs (few agents) or through the certificate's lists (many: every
-    pair that can come closer than the sampled minimum is listed,
+def _pair_parts(probs, prob_b, path_b, samples, profiles, pair_bounds, margins):
+    """For each problem of a stack, (d_min, (i, j, k, s), proof) of the pairs: the sampled
+    minimum and the proof by subdivision, over all pairs (few agents; the proofs of all
+    problems refined together) or through the certificate's lists (many, problem by problem:
+    every pair that can come closer than the sampled minimum is listed,
     ``neighbors.certificate_reach``)."""
     s = np.linspace(0.0, 1.0, samples)
-    refine = lambda i, j, k, lo, hi: _refine_pairs(prob, path, i, j, k, lo, hi)  # noqa: E731
-    if nbm.pairs_listed(prob):
+    refine = lambda b, i, j, k, lo, hi: _refine_pairs(prob_b, path_b, b, i, j, k, lo, hi)  # noqa: E731
+    B = len(probs)
+    if nbm.pairs_listed(probs[0]):
+        out = []
+        for b, prob in enumerate(probs):
 
-        def run(cap):
-            worst, gap, where, bounds, nbr = _listed_pair_minimum(prob, path, cap, samples)
-            return (gap, where, bounds, nbr), worst
+            def run(cap, b=b, prob=prob):
+                worst, gap, where, bounds, nbr = _listed_pair_minimum(prob, path_b[b], cap, samples)
+                return (gap, where, bounds, nbr), worst
 
-        gap, where, bounds, nbr = nbm.grow_until_complete(run, 16)
-        i, j, k, q = (int(v) for v in np.asarray(where))
-        bounds, nbr = np.asarray(bounds), np.asarray(nbr)  # (N, n, capacity)
-        kk, ii, slot = np.unravel_index(np.arange(bounds.size), bounds.shape)
-        items = np.stack([ii, nbr[kk, ii, slot], kk], -1)
-        proof = _prove(refine, items, bounds.reshape(-1), margin)
-        return float(gap) + 2.0 * float(prob.collision.radius), (min(i, j), max(i, j), k, float(s[q])), proof
-    dist = profile.pair_distance
-    p, k, q = np.unravel_index(np.argmin(dist), dist.shape)
-    i, j = np.triu_indices(prob.n_agents, 1)
-    where = (int(i[p]), int(j[p]), int(k), float(s[q]))
+            gap, where, bounds, nbr = nbm.grow_until_complete(run, 16)
+            i, j, k, q = (int(v) for v in np.asarray(where))
+            bounds, nbr = np.asarray(bounds), np.asarray(nbr)  # (N, n, capacity)
+            kk, ii, slot = np.unravel_index(np.arange(bounds.size), bounds.shape)
+            items = np.stack([np.full_like(ii, b), ii, nbr[kk, ii, slot], kk], -1)
+            proof = _prove(refine, items, bounds.reshape(-1), margins)[b]
+            out.append((float(gap) + 2.0 * float(prob.collision.radius), (min(i, j), max(i, j), k, float(s[q])), proof))
+        return out
+    i, j = np.triu_indices(probs[0].n_agents, 1)
     if pair_bounds is None:  # no collision term: distances are reported, nothing is a barrier
-        return float(dist[p, k, q]), where, _Proof("proven clear", math.inf, None)
-    bounds = np.asarray(pair_bounds)  # (pairs, N)
-    pp, kk = np.unravel_index(np.arange(bounds.size), bounds.shape)
-    proof = _prove(refine, np.stack([i[pp], j[pp], kk], -1), bounds.reshape(-1), margin)
-    return float(dist[p, k, q]), where, proof
+        proofs = [_Proof("proven clear", math.inf, None)] * B
+    else:
+        bounds = np.asarray(pair_bounds)  # (problems, pairs, N)
+        bb, pp, kk = np.unravel_index(np.arange(bounds.size), bounds.shape)
+        proofs = _prove(refine, np.stack([bb, i[pp], j[pp], kk], -1), bounds.reshape(-1), margins)
+    out = []
+    for b in range(B):
+        dist = profiles[b].pair_distance
+        p, k, q = np.unravel_index(np.argmin(dist), dist.shape)
+        out.append((float(dist[p, k, q]), (int(i[p]), int(j[p]), int(k), float(s[q])), proofs[b]))
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -709,48 +766,74 @@ def clearance(prob, path, samples: int = SEGMENT_SAMPLES) -> Clearance:
     (``Clearance``). Above ``neighbors.DENSE_MAX_AGENTS`` agents with a collision term, the
     pairs come from lists of every pair that can attain a segment's closest approach, so the
     result is the all-pairs one with memory linear in the number of agents."""
+    return clearances([prob], [path], samples)[0]
+
+
+def clearances(probs, paths, samples: int = SEGMENT_SAMPLES) -> list[Clearance]:
+    """``clearance`` of each of ``probs`` (problems of one structure, as ``rv.solve_batch``
+    takes them) at its path of ``paths``: the certificates' arrays of all of them in one
+    program, their pieces refined together (one program call per round for the whole
+    batch, not per problem)."""
     if int(samples) != samples or samples < 2:
         raise ValueError(f"samples: need an integer >= 2, got {samples!r}")
     samples = int(samples)
-    path = check_path(prob, path)
-    profile, group_bounds, pair_bounds = _certificate_arrays(prob, path, samples, not nbm.pairs_listed(prob))
-    profile = Profile(*(np.asarray(a) for a in profile))
-    margin = float(bound_margin(np.asarray(path)))
+    probs = list(probs)
+    path_b = np.stack([np.asarray(check_path(p, x)) for p, x in zip(probs, paths)])
+    prob_b = stack(probs)
+    prob = probs[0]
+    arrays = _certificate_arrays(prob_b, path_b, samples, not nbm.pairs_listed(prob))
+    (obs_b, dist_b, radius_b), group_bounds, pair_bounds = jax.tree.map(np.asarray, arrays)
+    profiles = [Profile(obs_b[b], dist_b[b], radius_b[b]) for b in range(len(probs))]
+    margins = np.array([float(bound_margin(path)) for path in path_b])
     s = np.linspace(0.0, 1.0, samples)
-    obs, dist = profile.obstacle, profile.pair_distance
-    o_min, obstacle_at = float(np.min(obs)), None
-    proofs, proven = [], True
+    obstacle_proofs, proven = (None, True)
     if prob.obstacles:
-        a, k, q = np.unravel_index(np.argmin(obs), obs.shape)
-        obstacle_at = (int(a), int(k), float(s[q]))
-        proof, proven = _prove_obstacles(prob, path, group_bounds, margin)
-        if proof.least < o_min:
-            o_min, obstacle_at = proof.least, proof.at[1:]
-        proofs.append(proof)
-    d_min, pair_at = math.inf, None
+        obstacle_proofs, proven = _prove_obstacles(prob_b, path_b, group_bounds, margins)
+    pair_parts = None
     if prob.n_agents > 1:
-        d_min, pair_at, proof = _pair_part(prob, path, samples, profile, pair_bounds, margin)
-        if proof.least < d_min:
-            i, j, *rest = proof.at
-            d_min, pair_at = proof.least, (min(i, j), max(i, j), *rest)
-        proofs.append(proof)
-    gap = d_min - (0.0 if prob.collision is None else 2.0 * float(prob.collision.radius))
-    verdict = _worst(proofs).verdict
-    nan = not (np.all(np.isfinite(obs) | np.isposinf(obs)) and np.all(np.isfinite(dist) | np.isposinf(dist)))
-    if nan or not ((o_min > 0) and (prob.collision is None or gap > 0)):
-        verdict = "crossing"  # at a sample (a NaN anywhere is never certified)
-    elif verdict == "proven clear" and not proven:
-        verdict = "sampled clear"
-    feasible = verdict in ("proven clear", "sampled clear")
-    return Clearance(o_min, d_min, gap, feasible, obstacle_at, pair_at, samples, verdict)
+        pair_parts = _pair_parts(probs, prob_b, path_b, samples, profiles, pair_bounds, margins)
+    out = []
+    for b, (p, profile) in enumerate(zip(probs, profiles)):
+        obs, dist = profile.obstacle, profile.pair_distance
+        o_min, obstacle_at = float(np.min(obs)), None
+        proofs = []
+        if p.obstacles:
+            a, k, q = np.unravel_index(np.argmin(obs), obs.shape)
+            obstacle_at = (int(a), int(k), float(s[q]))
+            proof = obstacle_proofs[b]
+            if proof.least < o_min:
+                o_min, obstacle_at = proof.least, proof.at[1:]
+            proofs.append(proof)
+        d_min, pair_at = math.inf, None
+        if pair_parts is not None:
+            d_min, pair_at, proof = pair_parts[b]
+            if proof.least < d_min:
+                i, j, *rest = proof.at
+                d_min, pair_at = proof.least, (min(i, j), max(i, j), *rest)
+            proofs.append(proof)
+        gap = d_min - (0.0 if p.collision is None else 2.0 * float(p.collision.radius))
+        verdict = _worst(proofs).verdict
+        nan = not (np.all(np.isfinite(obs) | np.isposinf(obs)) and np.all(np.isfinite(dist) | np.isposinf(dist)))
+        if nan or not ((o_min > 0) and (p.collision is None or gap > 0)):
+            verdict = "crossing"  # at a sample (a NaN anywhere is never certified)
+        elif verdict == "proven clear" and not proven:
+            verdict = "sampled clear"
+        feasible = verdict in ("proven clear", "sampled clear")
+        out.append(Clearance(o_min, d_min, gap, feasible, obstacle_at, pair_at, samples, verdict))
+    return out
 
 
 def certified(prob, path) -> bool:
     """Whether ``path`` passes the certificate (``clearance(...).feasible``); trivially True
     without obstacles and collisions."""
-    if not prob.obstacles and prob.collision is None:
-        return True
-    return clearance(prob, path).feasible
+    return certified_all([prob], [path])[0]
+
+
+def certified_all(probs, paths) -> list[bool]:
+    """``certified`` of each problem of one structure at its path (``clearances``)."""
+    if not probs[0].obstacles and probs[0].collision is None:
+        return [True] * len(probs)
+    return [c.feasible for c in clearances(probs, paths)]
 
 
 __all__ = [
@@ -762,8 +845,10 @@ __all__ = [
     "all_pair_bounds",
     "bound_margin",
     "certified",
+    "certified_all",
     "clearance",
     "clearance_profile",
+    "clearances",
     "dense_points",
     "listed_pair_bounds",
     "listed_segments_clear",

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import is_concrete, pytree_dataclass, static_field
-from .clearance import certified
+from .clearance import certified_all
 from .solvers.status import LABELS, UNCERTIFIED, success
 
 
@@ -33,10 +33,19 @@ def converged(code, energy, path, clear):
 def outcome(prob, code, path, energy) -> tuple[bool, str]:
     """(converged, status label) of a finished concrete solve: a solver that succeeded at a
     path the certificate rejects is not converged and says so (``UNCERTIFIED``)."""
-    solved = converged(code, energy, path, lambda: True)
-    if solved and not certified(prob, path):
-        return False, UNCERTIFIED
-    return solved, LABELS[int(code)]
+    return outcomes([prob], [code], [path], [energy])[0]
+
+
+def outcomes(probs, codes, paths, energies) -> list[tuple[bool, str]]:
+    """``outcome`` of each solve of a batch (problems of one structure): the paths of those
+    that succeeded certified together (``clearance.certified_all``)."""
+    solved = [converged(c, e, x, lambda: True) for c, e, x in zip(codes, energies, paths)]
+    todo = [b for b, ok in enumerate(solved) if ok]
+    clear = dict(zip(todo, certified_all([probs[b] for b in todo], [paths[b] for b in todo]))) if todo else {}
+    out = []
+    for b, (ok, code) in enumerate(zip(solved, codes)):
+        out.append((False, UNCERTIFIED) if ok and not clear[b] else (ok, LABELS[int(code)]))
+    return out
 
 
 def result_fields(out, prob) -> dict:

@@ -19,15 +19,15 @@ import numpy as np
 
 from . import _programs
 from . import neighbors as nbm
-from ._pytree import is_concrete
+from ._pytree import is_concrete, stack
 from .implicit import solve_batch_traced, solve_traced
 from .manifolds import SE2, Euclidean
 from .problem import Problem, check_path
-from .solution import BatchSolution, Solution, outcome, result_fields
+from .solution import BatchSolution, Solution, outcome, outcomes, result_fields
 from .solvers import minimise, newton_cg
 from .solvers.linalg import uses_written_out
 from .solvers.status import OVERFLOW
-from .starts import MULTISTARTS, initial, multistart_inits
+from .starts import MULTISTARTS, initial, initials, multistart_inits
 
 METHODS = ("newton", "newton-banded", "newton-cg", "lbfgs")
 #: ``method="newton"`` uses the banded Newton up to this many agents and Newton–CG above
@@ -225,9 +225,12 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
     Every problem keeps its own convergence mask and status inside the while loop: a
     finished problem stops changing and a failing one does not affect the others. The batch
     axis is sharded over ``jax.devices()`` (padded to a multiple of the device count by
-    repeating the last problem), so the same call uses every GPU of a machine. For several
-    hosts, call ``jax.distributed.initialize()`` first on every host: ``jax.devices()`` then
-    lists all of them and the same sharding spans the cluster.
+    repeating the last problem), so the same call uses every GPU of a machine. On a CPU, JAX
+    makes one device (one core) unless ``jax.config.update("jax_num_cpu_devices", k)`` runs
+    before JAX starts (README, "Batches on a CPU"). For several hosts, call
+    ``jax.distributed.initialize()`` first on every host: ``jax.devices()`` then lists all of
+    them and the same sharding spans the cluster. The starts are checked and the solutions
+    certified batch-wise (``starts.initials``, ``clearance.clearances``).
 
     Returns:
       A ``BatchSolution``.
@@ -255,17 +258,12 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
         return solve_batch_traced(probs, init, solver, tol, max_iter, max_step)
     if init is not None:
         init = np.asarray(check_path(probs[0], init, "init", batch=(B,)))
-    its = []
-    for i, p in enumerate(probs):
-        try:
-            its.append(initial(p, None if init is None else init[i]))
-        except ValueError as e:  # say which problem has no feasible start
-            raise ValueError(f"probs[{i}]: {e}") from None
+    it_b = initials(probs, init)
     sharding, ndev = _batch_sharding(B)
     pad = (-B) % ndev
-    stack = lambda *xs: jnp.stack(xs)  # noqa: E731
-    prob_b = jax.tree.map(stack, *(probs + [probs[-1]] * pad))
-    it_b = jax.tree.map(stack, *(its + [its[-1]] * pad))
+    prob_b = stack(probs + [probs[-1]] * pad)
+    if pad:
+        it_b = jax.tree.map(lambda a: np.concatenate([a, np.repeat(np.asarray(a)[-1:], pad, axis=0)]), it_b)
     tol_arr = jnp.asarray(tol, dtype=probs[0].start.dtype)
     if sharding is not None:
         prob_b, it_b = jax.device_put((prob_b, it_b), sharding)
@@ -276,15 +274,15 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
     solve_time = time.perf_counter() - t0
     out = jax.tree.map(lambda a: a[:B], out)
     codes = np.asarray(out.status)
-    outcomes = [outcome(p, codes[i], out.it.path[i], out.energy[i]) for i, p in enumerate(probs)]
+    results = outcomes(probs, codes, np.asarray(out.it.path), np.asarray(out.energy))
     fields = result_fields(out, probs[0]) | {
         "iterations": np.asarray(out.iterations),
         "grad_norm": np.asarray(out.gnorm),
         "history": np.asarray(out.history),
     }
     return BatchSolution(
-        **fields, times=jnp.stack([p.times for p in probs]), converged=np.array([c for c, _ in outcomes]),
-        status=tuple(label for _, label in outcomes), compile_time=compile_time, solve_time=solve_time,
+        **fields, times=jnp.stack([p.times for p in probs]), converged=np.array([c for c, _ in results]),
+        status=tuple(label for _, label in results), compile_time=compile_time, solve_time=solve_time,
         problems=tuple(probs), method=solver, devices=ndev,
     )  # fmt: skip
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from . import neighbors as nbm
 from ._programs import program
+from ._pytree import stack
 from .clearance import (
     SEGMENT_SAMPLES,
     certified,
@@ -344,17 +345,21 @@ def feasible_start(prob) -> Iterate:
     )
 
 
-@program(static_argnames=("feasibility",), once=True)
-def _checked(prob, path, feasibility=True):
-    """A user's initial path in one program: whether it is finite, on M and starts at the
-    start, its completed iterate (``_completed``) and (``feasibility``: few agents) whether
-    that iterate is feasible."""
+def _checked_one(prob, path, feasibility):
     M = prob.manifold
     finite = jnp.all(jnp.isfinite(path))
     on = jnp.all(jax.vmap(jax.vmap(lambda x: M.belongs(x, atol=1e-6)))(path))
     start_gap = jnp.max(jax.vmap(M.dist)(path[:, 0], prob.start))
     it = _completed(prob, path)
     return finite, on, start_gap, it, _clear(prob, it.path, it.v_end) if feasibility else jnp.asarray(True)
+
+
+@program(static_argnames=("feasibility",), once=True)
+def _checked(prob_b, path_b, feasibility=True):
+    """Users' initial paths of a stack of problems in one program: whether each is finite,
+    on M and starts at the start, its completed iterate (``_completed``) and
+    (``feasibility``: few agents) whether that iterate is feasible."""
+    return jax.vmap(lambda prob, path: _checked_one(prob, path, feasibility))(prob_b, path_b)
 
 
 def initial(prob, init) -> Iterate:
@@ -364,20 +369,49 @@ def initial(prob, init) -> Iterate:
     set on the end data (projected onto S where free) and its end velocities guessed."""
     if init is None:
         return feasible_start(prob)
-    path = check_path(prob, init, "init").astype(prob.start.dtype)
-    listed = nbm.pairs_listed(prob)
-    finite, on, start_gap, it, feasible = _checked(prob, path, feasibility=not listed)
-    if not bool(finite):
-        raise ValueError("init: contains NaN or inf")
-    if not bool(on):
-        raise ValueError(f"init: some nodes are not points of {prob.manifold!r}")
-    if float(start_gap) > 1e-8:
-        raise ValueError("init: the first node of every agent must be its start")
-    if not (is_feasible(prob, it.path, it.v_end) if listed else bool(feasible)):
-        raise ValueError(
-            "init: the path is infeasible (a node, or a segment between nodes, is inside an obstacle or in collision)"
-        )
-    return it
+    path, v_end = _checked_inits([prob], np.asarray(check_path(prob, init, "init"))[None])
+    return Iterate(jax.device_put(path[0]), jax.device_put(v_end[0]))
+
+
+def initials(probs, inits) -> Iterate:
+    """``initial`` of each problem of a list (one structure, as ``rv.solve_batch`` takes
+    them), stacked: feasible starts one by one (``inits`` None), or the users' paths
+    ``inits`` (batch, *sol.path.shape), checked as ``initial`` checks one, all in one
+    program. The ``ValueError`` of a batch names the problem ("probs[i]: ...")."""
+    probs = list(probs)
+    if inits is None:
+        its = []
+        for i, p in enumerate(probs):
+            try:
+                its.append(feasible_start(p))
+            except ValueError as e:  # say which problem has no feasible start
+                raise _named(probs, i, str(e)) from None
+        return stack(its)
+    path, v_end = _checked_inits(probs, inits)
+    return Iterate(jax.device_put(path), jax.device_put(v_end))
+
+
+def _named(probs, i, message):
+    return ValueError(message if len(probs) == 1 else f"probs[{i}]: {message}")
+
+
+def _checked_inits(probs, inits):
+    """The completed iterates (numpy, stacked) of users' initial paths, checked (``initials``)."""
+    path_b = np.asarray(inits, dtype=probs[0].start.dtype)
+    listed = nbm.pairs_listed(probs[0])
+    checks = _checked(stack(probs), path_b, feasibility=not listed)
+    finite, on, start_gap, it, feasible = jax.tree.map(np.asarray, checks)
+    for i, p in enumerate(probs):
+        if not finite[i]:
+            raise _named(probs, i, "init: contains NaN or inf")
+        if not on[i]:
+            raise _named(probs, i, f"init: some nodes are not points of {p.manifold!r}")
+        if start_gap[i] > 1e-8:
+            raise _named(probs, i, "init: the first node of every agent must be its start")
+        if not (is_feasible(p, it.path[i], it.v_end[i]) if listed else feasible[i]):
+            message = "a node, or a segment between nodes, is inside an obstacle or in collision"
+            raise _named(probs, i, f"init: the path is infeasible ({message})")
+    return it.path, it.v_end
 
 
 def multistart_inits(prob) -> np.ndarray:

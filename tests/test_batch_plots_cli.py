@@ -11,6 +11,7 @@ from exact import geodesic_problem, latitude_problem
 
 import rvplan as rv
 from rvplan.cli import main
+from rvplan.starts import feasible_start
 
 matplotlib.use("Agg")
 
@@ -38,6 +39,17 @@ def test_solve_batch_rejects_problems_of_different_structure():
         rv.solve_batch([])
     with pytest.raises(ValueError, match="init"):
         rv.solve_batch([latitude_problem(16)[0]], init=np.zeros((2, 1, 17, 3)))
+    # the starts are checked in one program; the error names the problem
+    probs = [latitude_problem(16, omega=w)[0] for w in (1.5, 1.0, 0.7)]
+    good = np.stack([np.asarray(feasible_start(p).path) for p in probs])
+    for i, (change, message) in enumerate([(np.nan, "contains NaN"), (2.0, "not points of"), (None, "start")]):
+        bad = good.copy()
+        if change is None:
+            bad[i, :, 0] = bad[i, :, 5]
+        else:
+            bad[i, 0, 7] *= change
+        with pytest.raises(ValueError, match=rf"probs\[{i}\]: init: .*{message}"):
+            rv.solve_batch(probs, init=bad)
 
 
 def test_figures_render(tmp_path):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import rvplan as rv
-from rvplan.clearance import clearance_profile, segments_clear, segments_settled
+from rvplan.clearance import clearance_profile, clearances, segments_clear, segments_settled
 from rvplan.examples import sphere_example, sphere_point
 from rvplan.starts import geodesic_start
 
@@ -107,6 +107,54 @@ def test_the_proof_agrees_with_the_exact_distance_of_segments_to_a_disk():
         if exact > 0:  # the reported minimum is the disk's B = ‖q − c‖² − r², sampled from above
             assert c.obstacle >= (exact + radius) ** 2 - radius**2 - 1e-12
     assert min(verdicts.values()) >= 10  # both kinds occur
+
+
+def test_a_batch_of_certificates_is_each_paths_own():
+    """``clearances`` proves the paths of a batch together (one refinement call per round for
+    all of them): each one's verdict, minima and where they are equal ``clearance`` of that
+    path alone, with crossing, proven and uncertified paths in one batch (a crossing found in
+    one problem ends its proof only), and the pairs' part likewise."""
+    M = rv.Euclidean(2)
+    rng = np.random.default_rng(1)
+    probs, paths = [], []
+    for _ in range(12):  # as in the exact-distance test: over the top of a disk, some through it
+        angle = np.sort(rng.uniform(0.2, np.pi - 0.2, 3))[::-1]
+        r = rng.uniform(0.51, 1.25, 3)
+        mid = r[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+        paths.append(np.concatenate([[[-2.0, 0.3]], mid, [[2.0, -0.3]]])[None])
+        disk = rv.Disk(np.zeros(2), 0.5, 1e-3)
+        probs.append(one_agent(M, jnp.array([-2.0, 0.3]), jnp.array([2.0, -0.3]), obstacles=[disk]))
+    paths[3] = np.array([[[-2.0, 0.3], [-0.6, 0.1], [0.6, 0.1], [1.0, 0.0], [2.0, -0.3]]])  # through the disk
+    y = 1.0 + 1e-15  # a segment 1e-15 from a disk: uncertified
+    probs.append(one_agent(M, jnp.array([-2.0, y]), jnp.array([2.0, y]), obstacles=[rv.Disk(np.zeros(2), 1.0, 1e-6)]))
+    paths.append(np.stack([np.linspace(-2.0, 2.0, 5), np.full(5, y)], -1)[None])
+
+    def same(batch, alone):
+        for a, b in zip(batch, alone):
+            assert (a.verdict, a.feasible, a.obstacle_at[:2]) == (b.verdict, b.feasible, b.obstacle_at[:2])
+            assert a.obstacle == pytest.approx(b.obstacle, rel=1e-12, abs=1e-15)
+            assert a.obstacle_at[2] == pytest.approx(b.obstacle_at[2], abs=1e-12)
+            assert a.pair_distance == pytest.approx(b.pair_distance, rel=1e-12)
+
+    batch = clearances(probs, paths)
+    same(batch, [rv.clearance(p, x) for p, x in zip(probs, paths)])
+    verdicts = [c.verdict for c in batch]
+    assert {"proven clear", "crossing"} <= set(verdicts[:-1]) and verdicts[-1] == "uncertified"
+
+    # pairs: two agents passing 1e-3 apart between the samples (crossing), or 0.5 apart (clear)
+    a = np.stack([np.linspace(-1.75, 2.25, 5), np.zeros(5)], -1)
+    col = rv.Collision(sigma=0.1, radius=0.01)
+    probs, paths = [], []
+    for dy in (1e-3, 0.5, 0.05):
+        b = np.stack([np.linspace(1.75, -2.25, 5), np.full(5, dy)], -1)
+        agents = [rv.Agent(start=p[0], start_velocity=np.zeros(2), end=p[-1], end_velocity=np.zeros(2)) for p in (a, b)]
+        probs.append(rv.Problem(M, agents, horizon=1.0, steps=4, collision=col))
+        paths.append(np.stack([a, b]))
+    batch = clearances(probs, paths)
+    assert [c.verdict for c in batch] == ["crossing", "proven clear", "proven clear"]
+    for c, alone in zip(batch, (rv.clearance(p, x) for p, x in zip(probs, paths))):
+        assert (c.verdict, c.pair_at[:3]) == (alone.verdict, alone.pair_at[:3])
+        assert c.pair_gap == pytest.approx(alone.pair_gap, rel=1e-12, abs=1e-15)
 
 
 def test_a_gap_below_rounding_is_uncertified_never_clear():
