@@ -37,6 +37,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 
 from . import _diskcache
 
@@ -359,3 +360,11 @@ def program(fun=None, *, static_argnames=(), once=False):
         return exe(*dynamic)
 
     return call
+
+
+@program(once=True)
+def stacked(trees):
+    """Pytrees of one structure (a tuple of them) stacked leaf by leaf along a new leading
+    axis, in one program: device arrays stay on the device (``_pytree.stack`` goes through
+    the host, one transfer per leaf and tree; a problem's certificate paid ~2 ms for it)."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)

@@ -39,8 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import neighbors as nbm
-from ._programs import program
-from ._pytree import stack
+from ._programs import program, stacked
 from .manifolds import Sphere
 from .manifolds._numerics import safe_norm
 from .potentials import (
@@ -516,16 +515,17 @@ def _obstacle_piece(prob, path, group, a, k, o, s0, s1):
     return g, value, pair_segment_bound(g[:-1], g[1:], rate * (s1 - s0) / PIECES, 0.0)
 
 
-@program(static_argnames=("group",), once=True)
-def _refine_obstacles(prob_b, path_b, group, owner, index, agent, seg, lo, hi):
+@program(static_argnames=("group", "batched"), once=True)
+def _refine_obstacles(prob_b, path_b, group, owner, index, agent, seg, lo, hi, batched=True):
     """Pieces of segments against the obstacles of group number ``group`` (of
     ``obstacle_groups``), items of a stack of problems: at PIECES + 1 points of each item's
     fraction [lo, hi] of segment ``seg`` of ``agent`` of problem ``owner`` against obstacle
     ``index``, the 1-Lipschitz gap g, the clearance (the certificate's units) and the lower
-    bound of g on each of the PIECES pieces."""
+    bound of g on each of the PIECES pieces. ``batched`` False: ``prob_b`` is one problem
+    (not stacked; ``path_b`` is, with one path)."""
 
     def one(b, o, a, k, s0, s1):
-        prob = _take_problem(prob_b, b)
+        prob = _take_problem(prob_b, b) if batched else prob_b
         return _obstacle_piece(prob, path_b[b], obstacle_groups(prob.obstacles)[group], a, k, o, s0, s1)
 
     return jax.vmap(one)(owner, index, agent, seg, lo, hi)
@@ -542,15 +542,15 @@ def _pair_piece(prob, path, i, j, k, s0, s1):
     return g, d, pair_segment_bound(g[:-1], g[1:], rate * (s1 - s0) / PIECES, 0.0)
 
 
-@program(once=True)
-def _refine_pairs(prob_b, path_b, owner, first, second, seg, lo, hi):
+@program(static_argnames=("batched",), once=True)
+def _refine_pairs(prob_b, path_b, owner, first, second, seg, lo, hi, batched=True):
     """Pieces of segments of agent pairs, items of a stack of problems: at PIECES + 1 points
     of each item's fraction [lo, hi] of segment ``seg`` of problem ``owner``, the
     ``pair_gap``, the distance d_ij and the lower bound of the gap on each piece
-    (``pair_rate``)."""
+    (``pair_rate``; ``batched`` as ``_refine_obstacles``')."""
 
     def one(b, i, j, k, s0, s1):
-        return _pair_piece(_take_problem(prob_b, b), path_b[b], i, j, k, s0, s1)
+        return _pair_piece(_take_problem(prob_b, b) if batched else prob_b, path_b[b], i, j, k, s0, s1)
 
     return jax.vmap(one)(owner, first, second, seg, lo, hi)
 
@@ -630,16 +630,21 @@ def _certificate_arrays_one(prob, path, samples, pairs):
     return profile, groups, all_pair_bounds(prob, path) if with_pairs else None
 
 
-@program(static_argnames=("samples", "pairs"), once=True)
-def _certificate_arrays(prob_b, path_b, samples, pairs):
+@program(static_argnames=("samples", "pairs", "batched"), once=True)
+def _certificate_arrays(prob_b, path_b, samples, pairs, batched=True):
     """The certificate's arrays of a stack of problems in one program: each one's
     ``clearance_profile``, the whole-segment bounds of every obstacle group with a
     1-Lipschitz gap (None for the others), and of every pair (None where ``pairs`` is False
-    or there is no collision term)."""
-    return jax.vmap(lambda prob, path: _certificate_arrays_one(prob, path, samples, pairs))(prob_b, path_b)
+    or there is no collision term). ``batched`` False: one problem, not stacked (the arrays
+    still get the leading axis; a vmapped program of one is slower at this optimisation
+    level: rv.clearance of the passing example 5.1-6.3 -> 8.4-8.8 ms)."""
+    one = lambda prob, path: _certificate_arrays_one(prob, path, samples, pairs)  # noqa: E731
+    if batched:
+        return jax.vmap(one)(prob_b, path_b)
+    return jax.tree.map(lambda a: a[None], one(prob_b, path_b[0]))
 
 
-def _prove_obstacles(prob_b, path_b, group_bounds, margins) -> tuple[list[_Proof], bool]:
+def _prove_obstacles(prob_b, path_b, group_bounds, margins, batched) -> tuple[list[_Proof], bool]:
     """The obstacle part of the proofs of a stack of problems, and whether they are proofs
     (every obstacle has a 1-Lipschitz gap; obstacles without one are only sampled)."""
     per_group = []
@@ -649,7 +654,7 @@ def _prove_obstacles(prob_b, path_b, group_bounds, margins) -> tuple[list[_Proof
         bounds = np.asarray(bounds)  # (problems, o, n, N)
         items = np.stack(np.meshgrid(*(np.arange(d) for d in bounds.shape), indexing="ij"), -1).reshape(-1, 4)
         refine = lambda b, o, a, k, lo, hi, group=group: _refine_obstacles(  # noqa: E731
-            prob_b, path_b, group, b, o, a, k, lo, hi
+            prob_b, path_b, group, b, o, a, k, lo, hi, batched
         )
         per_group.append(_prove(refine, items, bounds.reshape(-1), margins))
     proofs = [_worst([p[b] for p in per_group]) for b in range(len(margins))]
@@ -680,14 +685,14 @@ def _listed_pair_minimum(prob, path, capacity, samples):
     return jnp.max(nb.count), gaps[k, i, slot], jnp.stack([i, j, k, q]), listed_pair_bounds(prob, path, nb), nb.nbr[:-1]
 
 
-def _pair_parts(probs, prob_b, path_b, samples, profiles, pair_bounds, margins):
+def _pair_parts(probs, prob_b, path_b, samples, profiles, pair_bounds, margins, batched):
     """For each problem of a stack, (d_min, (i, j, k, s), proof) of the pairs: the sampled
     minimum and the proof by subdivision, over all pairs (few agents; the proofs of all
     problems refined together) or through the certificate's lists (many, problem by problem:
     every pair that can come closer than the sampled minimum is listed,
     ``neighbors.certificate_reach``)."""
     s = np.linspace(0.0, 1.0, samples)
-    refine = lambda b, i, j, k, lo, hi: _refine_pairs(prob_b, path_b, b, i, j, k, lo, hi)  # noqa: E731
+    refine = lambda b, i, j, k, lo, hi: _refine_pairs(prob_b, path_b, b, i, j, k, lo, hi, batched)  # noqa: E731
     B = len(probs)
     if nbm.pairs_listed(probs[0]):
         out = []
@@ -778,20 +783,21 @@ def clearances(probs, paths, samples: int = SEGMENT_SAMPLES) -> list[Clearance]:
         raise ValueError(f"samples: need an integer >= 2, got {samples!r}")
     samples = int(samples)
     probs = list(probs)
-    path_b = np.stack([np.asarray(check_path(p, x)) for p, x in zip(probs, paths)])
-    prob_b = stack(probs)
+    host = np.stack([np.asarray(check_path(p, x)) for p, x in zip(probs, paths)])
+    batched = len(probs) > 1
+    path_b, prob_b = jax.device_put(host), stacked(tuple(probs)) if batched else probs[0]
     prob = probs[0]
-    arrays = _certificate_arrays(prob_b, path_b, samples, not nbm.pairs_listed(prob))
+    arrays = _certificate_arrays(prob_b, path_b, samples, not nbm.pairs_listed(prob), batched)
     (obs_b, dist_b, radius_b), group_bounds, pair_bounds = jax.tree.map(np.asarray, arrays)
     profiles = [Profile(obs_b[b], dist_b[b], radius_b[b]) for b in range(len(probs))]
-    margins = np.array([float(bound_margin(path)) for path in path_b])
+    margins = np.array([float(bound_margin(path)) for path in host])
     s = np.linspace(0.0, 1.0, samples)
     obstacle_proofs, proven = (None, True)
     if prob.obstacles:
-        obstacle_proofs, proven = _prove_obstacles(prob_b, path_b, group_bounds, margins)
+        obstacle_proofs, proven = _prove_obstacles(prob_b, path_b, group_bounds, margins, batched)
     pair_parts = None
     if prob.n_agents > 1:
-        pair_parts = _pair_parts(probs, prob_b, path_b, samples, profiles, pair_bounds, margins)
+        pair_parts = _pair_parts(probs, prob_b, path_b, samples, profiles, pair_bounds, margins, batched)
     out = []
     for b, (p, profile) in enumerate(zip(probs, profiles)):
         obs, dist = profile.obstacle, profile.pair_distance

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import neighbors as nbm
-from ._programs import program
+from ._programs import program, stacked
 from ._pytree import stack
 from .clearance import (
     SEGMENT_SAMPLES,
@@ -354,12 +354,16 @@ def _checked_one(prob, path, feasibility):
     return finite, on, start_gap, it, _clear(prob, it.path, it.v_end) if feasibility else jnp.asarray(True)
 
 
-@program(static_argnames=("feasibility",), once=True)
-def _checked(prob_b, path_b, feasibility=True):
+@program(static_argnames=("feasibility", "batched"), once=True)
+def _checked(prob_b, path_b, feasibility=True, batched=True):
     """Users' initial paths of a stack of problems in one program: whether each is finite,
     on M and starts at the start, its completed iterate (``_completed``) and
-    (``feasibility``: few agents) whether that iterate is feasible."""
-    return jax.vmap(lambda prob, path: _checked_one(prob, path, feasibility))(prob_b, path_b)
+    (``feasibility``: few agents) whether that iterate is feasible. ``batched`` False: one
+    problem, not stacked (the results still get the leading axis)."""
+    one = lambda prob, path: _checked_one(prob, path, feasibility)  # noqa: E731
+    if batched:
+        return jax.vmap(one)(prob_b, path_b)
+    return jax.tree.map(lambda a: a[None], one(prob_b, path_b[0]))
 
 
 def initial(prob, init) -> Iterate:
@@ -399,7 +403,8 @@ def _checked_inits(probs, inits):
     """The completed iterates (numpy, stacked) of users' initial paths, checked (``initials``)."""
     path_b = np.asarray(inits, dtype=probs[0].start.dtype)
     listed = nbm.pairs_listed(probs[0])
-    checks = _checked(stack(probs), path_b, feasibility=not listed)
+    batched = len(probs) > 1
+    checks = _checked(stacked(tuple(probs)) if batched else probs[0], path_b, not listed, batched)
     finite, on, start_gap, it, feasible = jax.tree.map(np.asarray, checks)
     for i, p in enumerate(probs):
         if not finite[i]:
