@@ -774,18 +774,25 @@ def clearance(prob, path, samples: int = SEGMENT_SAMPLES) -> Clearance:
     return clearances([prob], [path], samples)[0]
 
 
-def clearances(probs, paths, samples: int = SEGMENT_SAMPLES) -> list[Clearance]:
+def clearances(probs, paths, samples: int = SEGMENT_SAMPLES, prob_b=None) -> list[Clearance]:
     """``clearance`` of each of ``probs`` (problems of one structure, as ``rv.solve_batch``
     takes them) at its path of ``paths``: the certificates' arrays of all of them in one
     program, their pieces refined together (one program call per round for the whole
-    batch, not per problem)."""
+    batch, not per problem). ``prob_b``: the problems already stacked, or None."""
     if int(samples) != samples or samples < 2:
         raise ValueError(f"samples: need an integer >= 2, got {samples!r}")
     samples = int(samples)
     probs = list(probs)
-    host = np.stack([np.asarray(check_path(p, x)) for p, x in zip(probs, paths)])
+    if isinstance(paths, np.ndarray):  # stacked (a batch's solutions): checked at once
+        host = np.asarray(check_path(probs[0], paths, batch=(len(probs),)))
+    else:
+        host = np.stack([np.asarray(check_path(p, x)) for p, x in zip(probs, paths)])
     batched = len(probs) > 1
-    path_b, prob_b = jax.device_put(host), stacked(tuple(probs)) if batched else probs[0]
+    path_b = jax.device_put(host)
+    if not batched:
+        prob_b = probs[0]
+    elif prob_b is None:
+        prob_b = stacked(tuple(probs))
     prob = probs[0]
     arrays = _certificate_arrays(prob_b, path_b, samples, not nbm.pairs_listed(prob), batched)
     (obs_b, dist_b, radius_b), group_bounds, pair_bounds = jax.tree.map(np.asarray, arrays)
@@ -835,11 +842,12 @@ def certified(prob, path) -> bool:
     return certified_all([prob], [path])[0]
 
 
-def certified_all(probs, paths) -> list[bool]:
-    """``certified`` of each problem of one structure at its path (``clearances``)."""
+def certified_all(probs, paths, prob_b=None) -> list[bool]:
+    """``certified`` of each problem of one structure at its path (``clearances``;
+    ``prob_b``: the problems stacked, or None)."""
     if not probs[0].obstacles and probs[0].collision is None:
         return [True] * len(probs)
-    return [c.feasible for c in clearances(probs, paths)]
+    return [c.feasible for c in clearances(probs, paths, prob_b=prob_b)]
 
 
 __all__ = [

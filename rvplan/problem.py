@@ -259,8 +259,7 @@ class Problem:
         if isinstance(self.horizon, jax.core.Tracer):
             return jnp.linspace(0.0, 1.0, self.steps + 1, dtype=self.horizon.dtype) * self.horizon
         # concrete: on the host (an op-by-op linspace would compile two small programs)
-        dtype = self.horizon.dtype
-        return jax.device_put(np.linspace(0.0, 1.0, self.steps + 1).astype(dtype) * np.asarray(self.horizon))
+        return jax.device_put(_unit_times(self) * np.asarray(self.horizon))
 
     @property
     def space(self) -> Manifold:
@@ -580,6 +579,17 @@ def interior_times(prob, dtype):
     """``node_times`` of the interior nodes 1 … N − 1 (N − 1,), or None."""
     times = node_times(prob, dtype)
     return None if times is None else times[1 : prob.steps]
+
+
+def _unit_times(prob):
+    return np.linspace(0.0, 1.0, prob.steps + 1).astype(prob.horizon.dtype)
+
+
+def batch_times(probs):
+    """``times`` of concrete problems of one structure, stacked (batch, steps + 1): the same
+    arithmetic on the host, one transfer."""
+    horizons = np.stack([np.asarray(p.horizon) for p in probs])
+    return jax.device_put(_unit_times(probs[0])[None] * horizons[:, None])
 
 
 def check_path(prob, path, name="path", batch=()):

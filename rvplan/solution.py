@@ -36,12 +36,18 @@ def outcome(prob, code, path, energy) -> tuple[bool, str]:
     return outcomes([prob], [code], [path], [energy])[0]
 
 
-def outcomes(probs, codes, paths, energies) -> list[tuple[bool, str]]:
-    """``outcome`` of each solve of a batch (problems of one structure): the paths of those
-    that succeeded certified together (``clearance.certified_all``)."""
+def outcomes(probs, codes, paths, energies, prob_b=None) -> list[tuple[bool, str]]:
+    """``outcome`` of each solve of a batch (problems of one structure; ``prob_b``: them
+    stacked, or None): the paths of those that succeeded certified together
+    (``clearance.certified_all``)."""
     solved = [converged(c, e, x, lambda: True) for c, e, x in zip(codes, energies, paths)]
     todo = [b for b, ok in enumerate(solved) if ok]
-    clear = dict(zip(todo, certified_all([probs[b] for b in todo], [paths[b] for b in todo]))) if todo else {}
+    every = len(todo) == len(probs)
+    clear = {}
+    if todo:
+        chosen = paths if every else [paths[b] for b in todo]
+        ok = certified_all([probs[b] for b in todo], chosen, prob_b if every else None)
+        clear = dict(zip(todo, ok))
     out = []
     for b, (ok, code) in enumerate(zip(solved, codes)):
         out.append((False, UNCERTIFIED) if ok and not clear[b] else (ok, LABELS[int(code)]))

@@ -22,7 +22,7 @@ from . import neighbors as nbm
 from ._pytree import is_concrete, stack
 from .implicit import solve_batch_traced, solve_traced
 from .manifolds import SE2, Euclidean
-from .problem import Problem, check_path
+from .problem import Problem, batch_times, check_path
 from .solution import BatchSolution, Solution, outcome, outcomes, result_fields
 from .solvers import minimise, newton_cg
 from .solvers.linalg import uses_written_out
@@ -242,8 +242,8 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
     solver = resolve_method(method, probs[0], "solve_batch")
     first = jax.tree.structure(probs[0])
 
-    def shapes(p):
-        return [(jnp.shape(a), jnp.result_type(a)) for a in jax.tree.leaves(p)]
+    def shapes(p):  # attributes, not jnp calls: 64 problems' checks were ~10 ms
+        return [(np.shape(a), a.dtype if hasattr(a, "dtype") else np.result_type(a)) for a in jax.tree.leaves(p)]
 
     shapes0 = shapes(probs[0])
     for i, p in enumerate(probs[1:], 1):
@@ -258,10 +258,11 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
         return solve_batch_traced(probs, init, solver, tol, max_iter, max_step)
     if init is not None:
         init = np.asarray(check_path(probs[0], init, "init", batch=(B,)))
-    it_b = initials(probs, init)
+    prob_s = stack(probs)  # stacked once: the starts' check, the solver and the certificates
+    it_b = initials(probs, init, prob_s)
     sharding, ndev = _batch_sharding(B)
     pad = (-B) % ndev
-    prob_b = stack(probs + [probs[-1]] * pad)
+    prob_b = stack(probs + [probs[-1]] * pad) if pad else prob_s
     if pad:
         it_b = jax.tree.map(lambda a: np.concatenate([a, np.repeat(np.asarray(a)[-1:], pad, axis=0)]), it_b)
     tol_arr = jnp.asarray(tol, dtype=probs[0].start.dtype)
@@ -274,14 +275,14 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
     solve_time = time.perf_counter() - t0
     out = jax.tree.map(lambda a: a[:B], out)
     codes = np.asarray(out.status)
-    results = outcomes(probs, codes, np.asarray(out.it.path), np.asarray(out.energy))
+    results = outcomes(probs, codes, np.asarray(out.it.path), np.asarray(out.energy), prob_s)
     fields = result_fields(out, probs[0]) | {
         "iterations": np.asarray(out.iterations),
         "grad_norm": np.asarray(out.gnorm),
         "history": np.asarray(out.history),
     }
     return BatchSolution(
-        **fields, times=jnp.stack([p.times for p in probs]), converged=np.array([c for c, _ in results]),
+        **fields, times=batch_times(probs), converged=np.array([c for c, _ in results]),
         status=tuple(label for _, label in results), compile_time=compile_time, solve_time=solve_time,
         problems=tuple(probs), method=solver, devices=ndev,
     )  # fmt: skip

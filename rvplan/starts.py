@@ -377,11 +377,12 @@ def initial(prob, init) -> Iterate:
     return Iterate(jax.device_put(path[0]), jax.device_put(v_end[0]))
 
 
-def initials(probs, inits) -> Iterate:
+def initials(probs, inits, prob_b=None) -> Iterate:
     """``initial`` of each problem of a list (one structure, as ``rv.solve_batch`` takes
     them), stacked: feasible starts one by one (``inits`` None), or the users' paths
     ``inits`` (batch, *sol.path.shape), checked as ``initial`` checks one, all in one
-    program. The ``ValueError`` of a batch names the problem ("probs[i]: ...")."""
+    program (``prob_b``: the problems already stacked, or None). The ``ValueError`` of a batch
+    names the problem ("probs[i]: ...")."""
     probs = list(probs)
     if inits is None:
         its = []
@@ -391,7 +392,7 @@ def initials(probs, inits) -> Iterate:
             except ValueError as e:  # say which problem has no feasible start
                 raise _named(probs, i, str(e)) from None
         return stack(its)
-    path, v_end = _checked_inits(probs, inits)
+    path, v_end = _checked_inits(probs, inits, prob_b)
     return Iterate(jax.device_put(path), jax.device_put(v_end))
 
 
@@ -399,12 +400,14 @@ def _named(probs, i, message):
     return ValueError(message if len(probs) == 1 else f"probs[{i}]: {message}")
 
 
-def _checked_inits(probs, inits):
+def _checked_inits(probs, inits, prob_b=None):
     """The completed iterates (numpy, stacked) of users' initial paths, checked (``initials``)."""
     path_b = np.asarray(inits, dtype=probs[0].start.dtype)
     listed = nbm.pairs_listed(probs[0])
     batched = len(probs) > 1
-    checks = _checked(stacked(tuple(probs)) if batched else probs[0], path_b, not listed, batched)
+    if batched and prob_b is None:
+        prob_b = stacked(tuple(probs))
+    checks = _checked(prob_b if batched else probs[0], path_b, not listed, batched)
     finite, on, start_gap, it, feasible = jax.tree.map(np.asarray, checks)
     for i, p in enumerate(probs):
         if not finite[i]:
