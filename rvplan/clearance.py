@@ -50,7 +50,7 @@ from .potentials import (
     obstacles_segment_bound,
     position,
 )
-from .problem import check_path, node_times
+from .problem import check_path, node_times, per_problem, problem_of
 
 #: dense points per segment in the solvers' step acceptance, the starts and ``rv.clearance``
 #: (one number, so that a path the solver accepts is one the certificate passes)
@@ -496,11 +496,6 @@ def _along(M, x, y, lo, hi):
     return jax.vmap(lambda t: M.exp(x, t * v))(s)
 
 
-def _take_problem(prob_b, b):
-    """Problem ``b`` of a stack of problems (``_pytree.stack``), traceable."""
-    return jax.tree.map(lambda leaf: leaf[b], prob_b)
-
-
 def _obstacle_piece(prob, path, group, a, k, o, s0, s1):
     """One item of ``_refine_obstacles``: fraction [s0, s1] of segment k of agent a against
     obstacle o of ``group``."""
@@ -525,7 +520,7 @@ def _refine_obstacles(prob_b, path_b, group, owner, index, agent, seg, lo, hi, b
     (not stacked; ``path_b`` is, with one path)."""
 
     def one(b, o, a, k, s0, s1):
-        prob = _take_problem(prob_b, b) if batched else prob_b
+        prob = problem_of(prob_b, b, batched)
         return _obstacle_piece(prob, path_b[b], obstacle_groups(prob.obstacles)[group], a, k, o, s0, s1)
 
     return jax.vmap(one)(owner, index, agent, seg, lo, hi)
@@ -550,7 +545,7 @@ def _refine_pairs(prob_b, path_b, owner, first, second, seg, lo, hi, batched=Tru
     (``pair_rate``; ``batched`` as ``_refine_obstacles``')."""
 
     def one(b, i, j, k, s0, s1):
-        return _pair_piece(_take_problem(prob_b, b) if batched else prob_b, path_b[b], i, j, k, s0, s1)
+        return _pair_piece(problem_of(prob_b, b, batched), path_b[b], i, j, k, s0, s1)
 
     return jax.vmap(one)(owner, first, second, seg, lo, hi)
 
@@ -635,13 +630,10 @@ def _certificate_arrays(prob_b, path_b, samples, pairs, batched=True):
     """The certificate's arrays of a stack of problems in one program: each one's
     ``clearance_profile``, the whole-segment bounds of every obstacle group with a
     1-Lipschitz gap (None for the others), and of every pair (None where ``pairs`` is False
-    or there is no collision term). ``batched`` False: one problem, not stacked (the arrays
-    still get the leading axis; a vmapped program of one is slower at this optimisation
-    level: rv.clearance of the passing example 5.1-6.3 -> 8.4-8.8 ms)."""
-    one = lambda prob, path: _certificate_arrays_one(prob, path, samples, pairs)  # noqa: E731
-    if batched:
-        return jax.vmap(one)(prob_b, path_b)
-    return jax.tree.map(lambda a: a[None], one(prob_b, path_b[0]))
+    or there is no collision term). ``batched`` False: one problem, not stacked
+    (``problem.per_problem``; vmapped, rv.clearance of the passing example took 8.4-8.8 ms
+    against 5.1-6.3)."""
+    return per_problem(lambda prob, path: _certificate_arrays_one(prob, path, samples, pairs), prob_b, path_b, batched)
 
 
 def _prove_obstacles(prob_b, path_b, group_bounds, margins, batched) -> tuple[list[_Proof], bool]:

@@ -581,6 +581,22 @@ def interior_times(prob, dtype):
     return None if times is None else times[1 : prob.steps]
 
 
+def problem_of(prob_b, b, batched=True):
+    """Problem ``b`` of a stack of problems (``_pytree.stack``), traceable; ``batched`` False:
+    ``prob_b`` is one problem, not stacked, and is returned."""
+    return jax.tree.map(lambda leaf: leaf[b], prob_b) if batched else prob_b
+
+
+def per_problem(fn, prob_b, path_b, batched=True):
+    """``fn(prob, path)`` of every problem of a stack and its path of ``path_b`` (vmapped),
+    or, ``batched`` False, of the one problem ``prob_b`` (not stacked) at ``path_b[0]``, the
+    results given the leading axis a stack's would have: a batch's programs and a single
+    problem's share one body (a vmapped program of one is slower at LLVM level 0)."""
+    if batched:
+        return jax.vmap(fn)(prob_b, path_b)
+    return jax.tree.map(lambda a: a[None], fn(prob_b, path_b[0]))
+
+
 def _unit_times(prob):
     return np.linspace(0.0, 1.0, prob.steps + 1).astype(prob.horizon.dtype)
 

@@ -262,9 +262,11 @@ def solve_batch(probs, init=None, method="newton", tol=1e-9, max_iter=200, max_s
     it_b = initials(probs, init, prob_s)
     sharding, ndev = _batch_sharding(B)
     pad = (-B) % ndev
-    prob_b = stack(probs + [probs[-1]] * pad) if pad else prob_s
-    if pad:
-        it_b = jax.tree.map(lambda a: np.concatenate([a, np.repeat(np.asarray(a)[-1:], pad, axis=0)]), it_b)
+    prob_b = prob_s
+    if pad:  # repeats of the last problem (only with several devices: sharded below)
+        prob_b, it_b = jax.tree.map(
+            lambda a: np.concatenate([a, np.repeat(np.asarray(a)[-1:], pad, 0)]), (prob_s, it_b)
+        )
     tol_arr = jnp.asarray(tol, dtype=probs[0].start.dtype)
     if sharding is not None:
         prob_b, it_b = jax.device_put((prob_b, it_b), sharding)

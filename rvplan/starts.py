@@ -40,7 +40,7 @@ from .clearance import (
 from .energy import agent_kinetic, end_acceleration, end_velocity_of, energy_of_path, trapezoid_weights
 from .manifolds import SE2, Euclidean, FlatProduct
 from .potentials import obstacles_value
-from .problem import check_path, flag_axis, node_times, pick
+from .problem import check_path, flag_axis, node_times, per_problem, pick
 from .solvers.tangent import Iterate, trial_energy
 
 #: detour amplitudes (× the bump scale: 1 on curved spaces, the start–end distance on flat ones)
@@ -359,11 +359,8 @@ def _checked(prob_b, path_b, feasibility=True, batched=True):
     """Users' initial paths of a stack of problems in one program: whether each is finite,
     on M and starts at the start, its completed iterate (``_completed``) and
     (``feasibility``: few agents) whether that iterate is feasible. ``batched`` False: one
-    problem, not stacked (the results still get the leading axis)."""
-    one = lambda prob, path: _checked_one(prob, path, feasibility)  # noqa: E731
-    if batched:
-        return jax.vmap(one)(prob_b, path_b)
-    return jax.tree.map(lambda a: a[None], one(prob_b, path_b[0]))
+    problem, not stacked (``problem.per_problem``)."""
+    return per_problem(lambda prob, path: _checked_one(prob, path, feasibility), prob_b, path_b, batched)
 
 
 def initial(prob, init) -> Iterate:
