@@ -57,10 +57,11 @@ from .problem import check_path, node_times, per_problem, problem_of
 SEGMENT_SAMPLES = 16
 
 
-def segment_points(M, x, y, samples: int):
-    """``samples`` points along the geodesic segment from x to y, both ends included."""
+def segment_points(M, x, y, samples: int, v=None):
+    """``samples`` points along the geodesic segment from x to y, both ends included (``v``:
+    log_x y where the caller has it)."""
     s = jnp.linspace(0.0, 1.0, samples, dtype=x.dtype)
-    v = M.log(x, y)
+    v = M.log(x, y) if v is None else v
     return jax.vmap(lambda t: M.exp(x, t * v))(s)
 
 
@@ -321,18 +322,22 @@ def listed_pair_bounds(prob, path, nb: nbm.Neighbors):
 
 
 def _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin):
-    """One pair's segments x0 → x1, y0 → y1 proven clear at ``samples`` points and between them."""
-    P, Q = segment_points(M, x0, x1, samples), segment_points(M, y0, y1, samples)
+    """One pair's segments x0 → x1, y0 → y1 proven clear at ``samples`` points and between them
+    (on spheres the segments' points reuse the logs of their ``segment_motion``)."""
+    mx, my = segment_motion(M, col, x0, x1), segment_motion(M, col, y0, y1)
+    vx, vy = (mx[0], my[0]) if isinstance(M, Sphere) else (None, None)
+    P, Q = segment_points(M, x0, x1, samples, vx), segment_points(M, y0, y1, samples, vy)
     gap = jax.vmap(lambda a, b: pair_gap(M, col, a, b))(P, Q)
-    return _pieces_proven(gap, pair_rate(M, col, x0, x1, y0, y1), margin)
+    return _pieces_proven(gap, motion_rate(M, mx, my), margin)
 
 
-def _pair_pieces_proven(M, col, x0, x1, y0, y1, samples, margin):
-    """The same on each of the ``PIECES`` sub-arcs of the segments, each with its own rate:
-    the finer grid of ``_unless_settled``, for one pair."""
-    X, Y = segment_points(M, x0, x1, PIECES + 1), segment_points(M, y0, y1, PIECES + 1)
-    proven = jax.vmap(lambda a, b, c, d: _pair_segment_proven(M, col, a, b, c, d, samples, margin))
-    return jnp.all(proven(X[:-1], X[1:], Y[:-1], Y[1:]))
+def _sub_arc(M, x, y, r):
+    """Round r's part of the segment x → y: the segment itself (r = 0), else its piece r − 1
+    of ``PIECES`` (the geodesic sub-arc between fractions (r − 1)/PIECES and r/PIECES)."""
+    lo = (jnp.maximum(r, 1) - 1).astype(x.dtype) / PIECES
+    v = M.log(x, y)
+    a, b = M.exp(x, lo * v), M.exp(x, (lo + 1.0 / PIECES) * v)
+    return jnp.where(r == 0, x, a), jnp.where(r == 0, y, b)
 
 
 def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_SAMPLES):
@@ -342,9 +347,11 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
     segment lengths (``neighbors.solver_reach``). Obstacles are ``obstacles_clear``'s.
 
     Only the pair segments the bound does not settle are sampled: they are taken in batches
-    of ``_budget`` entries (a loop that stops at the first batch not proven), and a batch goes
-    to the finer grid only where its 16 samples leave one open, so that a few close pairs
-    among thousands cost a few hundred sampled segments, not a resampling of every slot.
+    of ``_budget`` entries (a loop that stops at the first batch not proven). A batch runs in
+    rounds of one sampled test (one copy of it in the program): round 0 the segments
+    themselves, rounds 1 … ``PIECES`` the sub-arcs of the finer grid, only while some entry
+    of the batch is open and none has failed; so a few close pairs among thousands cost a
+    few hundred sampled segments, not a resampling of every slot.
     """
     (prob, path, nb) = jax.lax.stop_gradient((prob, path, nb))  # a yes/no answer
     M, col = prob.manifold, prob.collision
@@ -354,18 +361,28 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
     rank = jnp.cumsum(todo, dtype=jnp.int32)  # the r-th open entry is where rank steps to r
     total = rank[-1]
     shape = nb.valid[:-1].shape
+    proven = jax.vmap(lambda *e: _pair_segment_proven(M, col, *e, samples, margin))
+    sub_arcs = jax.vmap(lambda x, y, r: _sub_arc(M, x, y, r), in_axes=(0, 0, None))
 
     def batch(b):
         want = b * size + jnp.arange(1, size + 1, dtype=jnp.int32)
         k, i, s = jnp.unravel_index(jnp.minimum(jnp.searchsorted(rank, want), todo.size - 1), shape)
         j = nb.nbr[k, i, s]
-        ends = (path[i, k], path[i, k + 1], path[j, k], path[j, k + 1])
-        done = (want > total) | jax.vmap(lambda *e: _pair_segment_proven(M, col, *e, samples, margin))(*ends)
 
-        def finer():
-            return jnp.all(done | jax.vmap(lambda *e: _pair_pieces_proven(M, col, *e, samples, margin))(*ends))
+        def more(c):
+            r, open_, clear = c
+            return clear & (r <= PIECES) & jnp.any(open_)
 
-        return jax.lax.cond(jnp.all(done), lambda: jnp.asarray(True), finer)
+        def body(c):
+            r, open_, clear = c
+            ends = (*sub_arcs(path[i, k], path[i, k + 1], r), *sub_arcs(path[j, k], path[j, k + 1], r))
+            ok = proven(*ends)
+            # round 0 leaves open what its samples do not prove; later rounds must prove every
+            # piece of what is open
+            return r + 1, jnp.where(r == 0, open_ & ~ok, open_), clear & ((r == 0) | jnp.all(ok | ~open_))
+
+        init = (jnp.asarray(0, jnp.int32), want <= total, jnp.asarray(True))
+        return jax.lax.while_loop(more, body, init)[2]
 
     def more(c):
         b, clear = c

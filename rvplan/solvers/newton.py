@@ -71,19 +71,21 @@ def _linearise(prob, it):
 
 
 def _init(prob, it0: tg.Iterate, max_iter: int) -> State:
+    """The state before the first turn: J_h at the start (NaN here) is the first turn's to
+    evaluate, with the trial's code (``_step``), so that the program holds one copy of J_h and
+    of the segment test, not a second one for the start."""
     dtype = it0.path.dtype
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     K, b = N + 1, n * m
-    J0 = tg.energy_at(prob, it0)
     return State(
         it=it0,
-        energy=J0,
+        energy=jnp.asarray(jnp.nan, dtype),
         grad=jnp.zeros((K, b), dtype),
         hess=(jnp.zeros((K, b, b), dtype),) * 3,
         gnorm=jnp.asarray(jnp.inf, dtype),
         damping=Damping(jnp.zeros((), dtype), jnp.asarray(2.0, dtype)),
         iteration=jnp.asarray(0),
-        status=jnp.where(jnp.isfinite(J0), RUNNING, NON_FINITE),
+        status=jnp.asarray(RUNNING),
         history=jnp.full((max_iter + 1, 3), jnp.nan, dtype),
         fresh=jnp.asarray(True),
         frame=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda it: tg.frame(prob, it), it0)),
@@ -102,17 +104,18 @@ def _linearised(prob, s: State) -> State:
     return s._replace(frame=fr, grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
 
 
-def _candidate(prob, s: State, lam, scale, max_step):
-    """The step solving (H + λ s I) p = −g, capped, tried and scored."""
+def _candidate(prob, s: State, lam, scale, max_step, start):
+    """The step solving (H + λ s I) p = −g, capped, tried and scored (``start``: the first
+    turn, whose trial is the iterate itself)."""
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     diag, sub1, sub2 = s.hess
     eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
     p, ok = banded_solve(diag + (lam * scale) * eye, sub1, sub2, -s.grad)
-    p = jnp.where(ok, p, 0.0)
+    p = jnp.where(ok & ~start, p, 0.0)
     if max_step is not None:
         p = p * driver.cap_step(p, max_step, (N + 1, n, m))
     pred = -(jnp.sum(s.grad * p) + 0.5 * jnp.sum(p * banded_matvec(diag, sub1, sub2, p)))
-    trial = tg.retract(prob, s.it, s.frame, p.reshape(N + 1, n, m))
+    trial = driver.select(start, s.it, tg.retract(prob, s.it, s.frame, p.reshape(N + 1, n, m)))
     J_nodes = tg.energy_at(prob, trial)
     clear = tg.clear_where_feasible(prob, trial.path, J_nodes)
     J_t = jnp.where(clear, J_nodes, jnp.inf)
@@ -123,7 +126,10 @@ def _candidate(prob, s: State, lam, scale, max_step):
 
 
 def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
-    """One turn of the loop: one linear solve and one trial."""
+    """One turn of the loop: one linear solve and one trial. The first turn (J_h not yet
+    known: NaN) linearises at the start and takes the start itself as its trial: J_h there
+    (NON_FINITE where it is not finite); it is no iteration."""
+    start = jnp.isnan(s.energy)
     s = _linearised(prob, s)
     scale = jnp.mean(jnp.abs(jnp.diagonal(s.hess[0], axis1=1, axis2=2)))
     # One candidate per turn: the pure Newton step (λ = 0), taken whenever it is good
@@ -133,25 +139,28 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     newton_try = s.newton_next
     lam = s.damping.lam
     lam_try = jnp.where(newton_try, 0.0, lam)
-    p, ok, trial, J_t, rho, usable, negl, between = _candidate(prob, s, lam_try, scale, max_step)
+    p, ok, trial, J_t, rho, usable, negl, between = _candidate(prob, s, lam_try, scale, max_step, start)
     # A pure Newton step at the rounding level with a rounding-level decrement: the minimiser
     # to working precision.
-    floor = newton_try & ok & driver.at_rounding_floor(p, s.grad, s.it.path, s.energy)
+    floor = ~start & newton_try & ok & driver.at_rounding_floor(p, s.grad, s.it.path, s.energy)
     stop = driver.stopping(s.gnorm, tol, floor, s.iteration, max_iter)
-    take_n = stop.go & newton_try & usable & ((rho > 0.25) | negl)
-    take_d = stop.go & ~take_n & (~newton_try | (lam == 0)) & usable & ((rho > 1e-4) | negl)
+    take_n = ~start & stop.go & newton_try & usable & ((rho > 0.25) | negl)
+    take_d = ~start & stop.go & ~take_n & (~newton_try | (lam == 0)) & usable & ((rho > 1e-4) | negl)
     accept = take_n | take_d
-    fall_through = stop.go & ~accept & newton_try & (lam > 0)  # the damped step next turn
-    decided = stop.go & ~fall_through
+    fall_through = ~start & stop.go & ~accept & newton_try & (lam > 0)  # the damped step next turn
+    decided = ~start & stop.go & ~fall_through
     damping = _damped(s.damping, rho, accept, decided)
-    J = jnp.where(accept, J_t, s.energy)
+    J = jnp.where(accept | start, J_t, s.energy)
     # Either trial of this iteration was feasible at the nodes but crossed a barrier between
     # them: when the solve then stalls (λ runs away, or max_iter), that is the reason.
     between_iter = between | (~newton_try & s.between_newton)
     blocked = jnp.where(decided, between_iter, s.blocked)
     status = driver.next_status(stop, s.gnorm, damping.lam > 1e12, blocked)
     step_len = jnp.where(accept, jnp.sqrt(jnp.sum(p * p)), 0.0)
-    k, history = driver.advance(s.iteration, s.history, stop.any | fall_through, jnp.stack([J, jnp.nan, step_len]))
+    status = jnp.where(start & ~jnp.isfinite(J_t), NON_FINITE, status)
+    hold = start | stop.any | fall_through
+    k, history = driver.advance(s.iteration, s.history, hold, jnp.stack([J, jnp.nan, step_len]))
+    history = jnp.where(start, history.at[s.iteration, 0].set(J), history)  # the start's row
     return s._replace(
         it=driver.select(accept, trial, s.it),
         energy=J,

@@ -510,107 +510,127 @@ class Resume(NamedTuple):
 
 
 def _init(prob, it0: tg.Iterate, capacity, resume: Resume) -> State:
+    """The state before the first turn: J_h (NaN) and the lists (empty) at the start are the
+    first turn's to evaluate, with the trial's code (``_step``), so that the program holds one
+    copy of J_h, of the list search and of the segment tests, not a second one for the start."""
     dtype = it0.path.dtype
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
-    nb0 = neighbour_lists(prob, it0.path, capacity)
-    J0 = energy(prob, it0, nb0)
-    over0 = jnp.asarray(False) if nb0 is None else nb0.overflow()
+    nb0 = None
+    if uses_lists(prob):
+        shape = (N + 1, n, capacity)
+        nb0 = nbm.Neighbors(jnp.zeros(shape, jnp.int32), jnp.zeros(shape, bool), jnp.zeros(shape[:2], jnp.int32))
     return State(
         it=it0,
-        energy=J0,
+        energy=jnp.asarray(jnp.nan, dtype),
         nb=nb0,
         grad=jnp.zeros((N + 1, n, m), dtype),
         gnorm=jnp.asarray(jnp.inf, dtype),
         delta=jnp.asarray(resume.delta, dtype),
         iteration=jnp.asarray(resume.iteration),
-        status=jnp.where(over0, OVERFLOW, jnp.where(jnp.isfinite(J0), RUNNING, NON_FINITE)),
+        status=jnp.asarray(RUNNING),
         history=resume.history,
         blocked=jnp.asarray(False),
         rejects=jnp.asarray(0),
         cg_total=jnp.asarray(0),
-        need=jnp.asarray(0) if nb0 is None else jnp.max(nb0.count),
+        need=jnp.asarray(0) if nb0 is None else jnp.max(nb0.count),  # (the loop's dtype: no retrace)
         g0=jnp.asarray(-1.0, dtype),
     )
 
 
 def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
-    """One trust-region iteration: linearise, truncated PCG, one trial."""
+    """One trust-region iteration: linearise, truncated PCG, one trial. The first turn (J_h
+    not yet known: NaN) only evaluates the start as a trial and takes it: J_h and the lists
+    there, or the status NON_FINITE or OVERFLOW; it is no iteration."""
     dtype = s.it.path.dtype
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     K = N + 1
     eps = jnp.finfo(dtype).eps
     max_cg = int(min(250, 2 * K * m + 10))
     it, nb = s.it, s.nb
+    fresh = jnp.isnan(s.energy)
     fr = tg.frame(prob, it)
     used = _used(prob, fr, dtype)
     Z0 = jnp.zeros((K, n, m), dtype)
 
-    if prob.potential is None:
-        # J_h but the pair terms is a sum over agents: every agent's gradient and banded
-        # Hessian as the banded Newton forms them (written-out derivatives), one linear map per agent
-        g, bands = agent_systems(prob, it, fr)
-        g = g * used
+    def linearised():
+        """(g, ‖g‖ measure, p, Hp, CG steps, on boundary, ‖p‖_P, radius, g0, rounding floor)."""
+        if prob.potential is None:
+            # J_h but the pair terms is a sum over agents: every agent's gradient and banded
+            # Hessian as the banded Newton forms them (written-out derivatives), one linear map per agent
+            g, bands = agent_systems(prob, it, fr)
+            g = g * used
 
-        def lin(v):
-            return jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*bands, v), 0, 1)
+            def lin(v):
+                return jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*bands, v), 0, 1)
 
-    else:  # a user potential couples the agents: autodiff of J_h but the pair terms
+        else:  # a user potential couples the agents: autodiff of J_h but the pair terms
 
-        def grad_fn(Z):  # J_h but the pair terms, which ``pair_terms`` differentiates
-            return jax.grad(lambda z: energy_of_path(prob, *tg.retract(prob, it, fr, z), collisions=False))(Z) * used
+            def grad_fn(Z):  # J_h but the pair terms, which ``pair_terms`` differentiates
+                return (
+                    jax.grad(lambda z: energy_of_path(prob, *tg.retract(prob, it, fr, z), collisions=False))(Z) * used
+                )
 
-        g, lin = jax.linearize(grad_fn, Z0)
-    pairs = None if nb is None else pair_terms(prob, it, fr, nb)
-    if pairs is not None:
-        g = g + jnp.concatenate([pairs.grad, jnp.zeros_like(g[N:])]) * used
-    gn = tg.node_gradient_norm(prob, g.reshape(K, n * m))
-    history = driver.record(s.history, s.iteration, s.energy, gn)
-    factors = factor_agents(agent_bands(prob, it, fr, None if pairs is None else pairs.gauss_newton))
-
-    def prec(r):
-        return precondition(factors, r) * used
-
-    def hvp(v):
-        Hv = lin(v * used)
+            g, lin = jax.linearize(grad_fn, Z0)
+        pairs = None if nb is None else pair_terms(prob, it, fr, nb)
         if pairs is not None:
-            Hv = Hv + pair_product(pairs, v * used)
-        return Hv * used + v * (1.0 - used)
+            g = g + jnp.concatenate([pairs.grad, jnp.zeros_like(g[N:])]) * used
+        gn = tg.node_gradient_norm(prob, g.reshape(K, n * m))
+        factors = factor_agents(agent_bands(prob, it, fr, None if pairs is None else pairs.gauss_newton))
 
-    gP = jnp.sqrt(jnp.maximum(_dot(g, prec(g)), 0.0))
-    g0 = jnp.where(s.g0 > 0, s.g0, jnp.maximum(gP, 1e-300))
-    delta = jnp.where(s.delta > 0, s.delta, jnp.maximum(gP, 1e-12))
-    eta = jnp.minimum(0.1, jnp.sqrt(gP / g0))
-    p, Hp, k_cg, boundary = steihaug(g, hvp, prec, delta, eta, max_cg)
-    if max_step is not None:
-        c = driver.cap_step(p, max_step, p.shape)
-        p, Hp = c * p, c * Hp
+        def prec(r):
+            return precondition(factors, r) * used
+
+        def hvp(v):
+            Hv = lin(v * used)
+            if pairs is not None:
+                Hv = Hv + pair_product(pairs, v * used)
+            return Hv * used + v * (1.0 - used)
+
+        gP = jnp.sqrt(jnp.maximum(_dot(g, prec(g)), 0.0))
+        g0 = jnp.where(s.g0 > 0, s.g0, jnp.maximum(gP, 1e-300))
+        delta = jnp.where(s.delta > 0, s.delta, jnp.maximum(gP, 1e-12))
+        eta = jnp.minimum(0.1, jnp.sqrt(gP / g0))
+        p, Hp, k_cg, boundary = steihaug(g, hvp, prec, delta, eta, max_cg)
+        if max_step is not None:
+            c = driver.cap_step(p, max_step, p.shape)
+            p, Hp = c * p, c * Hp
+        pP = jnp.sqrt(jnp.maximum(_dot(p, _apply_P(factors, p, used)), 0.0))
+        floor = driver.at_rounding_floor(p, g, it.path, s.energy)
+        return g, gn, p, Hp, k_cg, boundary, pP, delta, g0, floor
+
+    def first():
+        zero, no = jnp.zeros_like(Z0), jnp.asarray(False)
+        inf = jnp.asarray(jnp.inf, dtype)
+        return zero, inf, zero, zero, jnp.asarray(0), no, jnp.zeros((), dtype), s.delta, s.g0, no
+
+    g, gn, p, Hp, k_cg, boundary, pP, delta, g0, floor = jax.lax.cond(fresh, first, linearised)
+    history = jnp.where(fresh, s.history, driver.record(s.history, s.iteration, s.energy, gn))
     pred = -(_dot(g, p) + 0.5 * _dot(p, Hp))
-    pP = jnp.sqrt(jnp.maximum(_dot(p, _apply_P(factors, p, used)), 0.0))
-    stop = driver.stopping(
-        gn, tol, ~boundary & driver.at_rounding_floor(p, g, it.path, s.energy), s.iteration, max_iter
-    )
+    stop = driver.stopping(gn, tol, ~boundary & floor, s.iteration, max_iter)
+    stop = driver.Stop(stop.done & ~fresh, stop.floor & ~fresh, stop.limit & ~fresh, stop.go | fresh)
 
-    trial = tg.retract(prob, it, fr, p)
+    trial = driver.select(fresh, it, tg.retract(prob, it, fr, p))
     nb_t = neighbour_lists(prob, trial.path, capacity)
     over = jnp.asarray(False) if nb_t is None else nb_t.overflow()
     J_t, why = trial_energy(prob, trial, nb_t)
     between = why >= 2
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
     usable = jnp.isfinite(J_t) & ~over
-    accept = stop.go & usable & ((rho > 1e-4) | negligible)
+    accept = jnp.where(fresh, usable, stop.go & usable & ((rho > 1e-4) | negligible))
     shrink = ~usable | (rho < 0.25)
     grow = usable & (rho > 0.75) & boundary
     delta_new = jnp.where(shrink, 0.25 * jnp.minimum(delta, pP), jnp.where(grow, 2.0 * delta, delta))
-    J = jnp.where(accept, J_t, s.energy)
-    rejects = jnp.where(accept, 0, s.rejects + 1)
+    J = jnp.where(accept | fresh, J_t, s.energy)
+    rejects = jnp.where(accept | fresh, 0, s.rejects + 1)
     # a trial feasible at the nodes but not between them since the last real decrease:
     # when the solve then stalls, that is the reason
-    real = accept & ~negligible
-    blocked = jnp.where(stop.go, jnp.where(real, between, s.blocked | between), s.blocked)
+    real = accept & ~negligible & ~fresh
+    blocked = jnp.where(stop.go & ~fresh, jnp.where(real, between, s.blocked | between), s.blocked)
     # the radius at the rounding level of the path: no step can change anything any more
     tiny = delta_new <= 1e3 * eps * (1.0 + jnp.max(jnp.abs(it.path)))
-    failing = (rejects >= MAX_REJECTS) | (stop.go & tiny & ~real)
-    status = driver.next_status(stop, gn, failing, blocked, overflow=over)
+    failing = ~fresh & ((rejects >= MAX_REJECTS) | (stop.go & tiny & ~real))
+    status = driver.next_status(stop, jnp.where(fresh, 0.0, gn), failing, blocked, overflow=over)
+    status = jnp.where(fresh & ~over & ~jnp.isfinite(J_t), NON_FINITE, status)
     # an overflowing trial is not an iteration: it is redone with more capacity
     step_len = jnp.where(accept, jnp.sqrt(_dot(p, p)), 0.0)
     row = jnp.stack(
@@ -625,14 +645,14 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
             why.astype(dtype),
         ]
     )
-    k, history = driver.advance(s.iteration, history, stop.any | (status == OVERFLOW), row)
+    k, history = driver.advance(s.iteration, history, fresh | stop.any | (status == OVERFLOW), row)
     return State(
         it=driver.select(accept, trial, it),
         energy=J,
-        nb=None if nb is None else driver.select(accept, nb_t, nb),
+        nb=None if nb is None else driver.select(accept | fresh, nb_t, nb),
         grad=g,
         gnorm=gn,
-        delta=jnp.where(stop.go, delta_new, delta),
+        delta=jnp.where(stop.go & ~fresh, delta_new, delta),
         iteration=k,
         status=status,
         history=history,
