@@ -36,9 +36,9 @@ from .starts import traced_initial
 
 
 def _run(config, prob, it0):
-    solver, tol, max_iter, max_step = config
+    solver, tol, max_iter, max_step, batched = config
     # Newton hands back its last linearisation (at the final iterate) for the JVP to reuse
-    options = {"linearisation": True} if solver == "newton" else {}
+    options = {"linearisation": True, "batched": batched} if solver == "newton" else {}
     return minimise(solver, prob, it0, jnp.asarray(tol, prob.start.dtype), max_iter, max_step, **options)
 
 
@@ -96,7 +96,7 @@ def _solve_jit(config, prob, init):
 
 def solve_traced(prob, init, solver, tol, max_iter, max_step) -> Solution:
     """``rv.solve`` for a problem (or init) that is being traced (jit, grad, jvp, vmap)."""
-    out, ok = _solve_jit((solver, float(tol), int(max_iter), max_step), prob, init)
+    out, ok = _solve_jit((solver, float(tol), int(max_iter), max_step, False), prob, init)
     return Solution(
         **result_fields(out, prob), converged=ok, times=prob.times, status=TRACED, compile_time=0.0, solve_time=0.0,
         problem=prob, method=solver,
@@ -105,7 +105,7 @@ def solve_traced(prob, init, solver, tol, max_iter, max_step) -> Solution:
 
 def solve_batch_traced(probs, init, solver, tol, max_iter, max_step) -> BatchSolution:
     """``rv.solve_batch`` for traced problems: the differentiable solve, vmapped."""
-    config = (solver, float(tol), int(max_iter), max_step)
+    config = (solver, float(tol), int(max_iter), max_step, True)
     prob_b = jax.tree.map(lambda *xs: jnp.stack(xs), *probs)
     if init is None:
         out, ok = jax.vmap(lambda p: _solve_jit(config, p, None))(prob_b)

@@ -94,6 +94,8 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
     def build():
         def run(prob, it0, tol, *resume):
             options = {"capacity": capacity, "resume": resume[0]} if solver == "newton-cg" else {}
+            if solver == "newton":
+                options["batched"] = batch_devices is not None
             return minimise(solver, prob, it0, tol, max_iter, max_step, **options)
 
         if batch_devices is not None:

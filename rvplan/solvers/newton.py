@@ -62,6 +62,7 @@ class State(NamedTuple):
     blocked: jax.Array  # the last trials were feasible at the nodes but crossed a barrier between them
     newton_next: jax.Array  # the next turn tries the pure Newton step (else the damped one, same iteration)
     between_newton: jax.Array  # this iteration's Newton trial crossed a barrier between nodes
+    first: jax.Array  # before the first turn (which evaluates the start: ``_step``)
 
 
 def _linearise(prob, it):
@@ -70,28 +71,32 @@ def _linearise(prob, it):
     return fr, g, H
 
 
-def _init(prob, it0: tg.Iterate, max_iter: int) -> State:
-    """The state before the first turn: J_h at the start (NaN here) is the first turn's to
-    evaluate, with the trial's code (``_step``), so that the program holds one copy of J_h and
-    of the segment test, not a second one for the start."""
+def _init(prob, it0: tg.Iterate, max_iter: int, batched: bool) -> State:
+    """The state before the first turn. J_h at the start is the first turn's to evaluate, with
+    the trial's code (``_step``), so that the program holds one copy of J_h, not a second one
+    for the start; where the program is ``batched`` (vmapped over problems) it is evaluated
+    here: under vmap every cond computes both branches, and that first turn would cost a whole
+    iteration (a batch of 64 passing problems: 3-5 % of its time)."""
     dtype = it0.path.dtype
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     K, b = N + 1, n * m
+    J0 = tg.energy_at(prob, it0) if batched else jnp.asarray(jnp.nan, dtype)
     return State(
         it=it0,
-        energy=jnp.asarray(jnp.nan, dtype),
+        energy=J0,
         grad=jnp.zeros((K, b), dtype),
         hess=(jnp.zeros((K, b, b), dtype),) * 3,
         gnorm=jnp.asarray(jnp.inf, dtype),
         damping=Damping(jnp.zeros((), dtype), jnp.asarray(2.0, dtype)),
         iteration=jnp.asarray(0),
-        status=jnp.asarray(RUNNING),
+        status=jnp.where(jnp.isfinite(J0) if batched else True, RUNNING, NON_FINITE),
         history=jnp.full((max_iter + 1, 3), jnp.nan, dtype),
         fresh=jnp.asarray(True),
         frame=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda it: tg.frame(prob, it), it0)),
         blocked=jnp.asarray(False),
         newton_next=jnp.asarray(True),
         between_newton=jnp.asarray(False),
+        first=jnp.asarray(not batched),
     )
 
 
@@ -110,14 +115,19 @@ def _candidate(prob, s: State, lam, scale, max_step, start):
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     diag, sub1, sub2 = s.hess
     eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
-    p, ok = banded_solve(diag + (lam * scale) * eye, sub1, sub2, -s.grad)
-    p = jnp.where(ok & ~start, p, 0.0)
+
+    def solve():
+        p, ok = banded_solve(diag + (lam * scale) * eye, sub1, sub2, -s.grad)
+        return jnp.where(ok, p, 0.0), ok
+
+    # ``start`` is the same for every problem of a batch: under vmap these conds stay branches
+    p, ok = jax.lax.cond(start, lambda: (jnp.zeros_like(s.grad), jnp.asarray(True)), solve)
     if max_step is not None:
         p = p * driver.cap_step(p, max_step, (N + 1, n, m))
     pred = -(jnp.sum(s.grad * p) + 0.5 * jnp.sum(p * banded_matvec(diag, sub1, sub2, p)))
     trial = driver.select(start, s.it, tg.retract(prob, s.it, s.frame, p.reshape(N + 1, n, m)))
     J_nodes = tg.energy_at(prob, trial)
-    clear = tg.clear_where_feasible(prob, trial.path, J_nodes)
+    clear = jax.lax.cond(start, lambda: jnp.asarray(True), lambda: tg.clear_where_feasible(prob, trial.path, J_nodes))
     J_t = jnp.where(clear, J_nodes, jnp.inf)
     between = ok & jnp.isfinite(J_nodes) & ~clear
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
@@ -126,10 +136,10 @@ def _candidate(prob, s: State, lam, scale, max_step, start):
 
 
 def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
-    """One turn of the loop: one linear solve and one trial. The first turn (J_h not yet
-    known: NaN) linearises at the start and takes the start itself as its trial: J_h there
-    (NON_FINITE where it is not finite); it is no iteration."""
-    start = jnp.isnan(s.energy)
+    """One turn of the loop: one linear solve and one trial. The first turn linearises at the
+    start and takes the start itself as its trial (no linear solve, no segment test: the start
+    is checked): J_h there (NON_FINITE where it is not finite); it is no iteration."""
+    start = s.first
     s = _linearised(prob, s)
     scale = jnp.mean(jnp.abs(jnp.diagonal(s.hess[0], axis1=1, axis2=2)))
     # One candidate per turn: the pure Newton step (λ = 0), taken whenever it is good
@@ -172,16 +182,20 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
         blocked=blocked,
         newton_next=~fall_through,
         between_newton=fall_through & between,
+        first=jnp.asarray(False),
     )
 
 
-def newton(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None, linearisation=False) -> driver.Result:
+def newton(
+    prob, it0: tg.Iterate, tol, max_iter: int, max_step=None, linearisation=False, batched=False
+) -> driver.Result:
     """Run damped Newton from a feasible iterate.
 
     Every exit happens right after a linearisation at the final iterate (or after rejected
     steps, which leave it unchanged): the result's gradient measure belongs to its iterate.
     With ``linearisation`` the result's stats hold that linearisation's "frame" and banded
     "hess" (``tangent.gradient_and_hessian``'s) for the implicit derivatives to reuse.
+    ``batched``: the program is vmapped over problems (``_init``).
     """
-    state = driver.run(lambda s: _step(prob, tol, max_iter, max_step, s), _init(prob, it0, max_iter))
+    state = driver.run(lambda s: _step(prob, tol, max_iter, max_step, s), _init(prob, it0, max_iter, batched))
     return driver.result(state, **({"frame": state.frame, "hess": state.hess} if linearisation else {}))

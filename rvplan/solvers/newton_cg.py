@@ -88,18 +88,24 @@ def energy(prob, it: tg.Iterate, nb):
     return energy_of_path(prob, it.path, it.v_end, nb)
 
 
-def trial_energy(prob, it: tg.Iterate, nb):
+def trial_energy(prob, it: tg.Iterate, nb, segments=True):
     """(J_h, +∞ unless clear of obstacles and of the listed pairs along every segment;
     why not: 0 clear, 1 infeasible at a node, 2 an obstacle between nodes, 3 a pair between
-    nodes)."""
+    nodes). ``segments`` (a traced bool): False skips the segment tests (the start, which
+    ``rvplan.starts`` checked)."""
     J = energy(prob, it, nb)
     finite = jnp.isfinite(J)
 
-    def segments():  # only for a trial feasible at its nodes
+    def tests():  # only for a trial feasible at its nodes
         pairs = jnp.asarray(True) if nb is None else listed_segments_clear(prob, it.path, nb)
         return obstacles_clear(prob, it.path), pairs
 
-    obstacles, pairs = jax.lax.cond(finite, segments, lambda: (jnp.asarray(True), jnp.asarray(True)))
+    def skipped():
+        return jnp.asarray(True), jnp.asarray(True)
+
+    # nested: ``segments`` is the same for every problem of a batch (the first turn), so under
+    # vmap the outer cond stays a branch and the first turn skips the tests for all of them
+    obstacles, pairs = jax.lax.cond(segments, lambda: jax.lax.cond(finite, tests, skipped), skipped)
     why = jnp.where(~finite, 1, jnp.where(~obstacles, 2, jnp.where(~pairs, 3, 0)))
     return jnp.where(finite & obstacles & pairs, J, jnp.inf), why
 
@@ -498,6 +504,7 @@ class State(NamedTuple):
     cg_total: jax.Array
     need: jax.Array  # the largest partner count seen (for growing the capacity)
     g0: jax.Array  # ‖g‖_{P⁻¹} at the first iteration (forcing sequence)
+    first: jax.Array  # before the first turn (which evaluates the start: ``_step``)
 
 
 class Resume(NamedTuple):
@@ -512,7 +519,7 @@ class Resume(NamedTuple):
 def _init(prob, it0: tg.Iterate, capacity, resume: Resume) -> State:
     """The state before the first turn: J_h (NaN) and the lists (empty) at the start are the
     first turn's to evaluate, with the trial's code (``_step``), so that the program holds one
-    copy of J_h, of the list search and of the segment tests, not a second one for the start."""
+    copy of J_h and of the list search, not a second one for the start."""
     dtype = it0.path.dtype
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     nb0 = None
@@ -534,20 +541,23 @@ def _init(prob, it0: tg.Iterate, capacity, resume: Resume) -> State:
         cg_total=jnp.asarray(0),
         need=jnp.asarray(0) if nb0 is None else jnp.max(nb0.count),  # (the loop's dtype: no retrace)
         g0=jnp.asarray(-1.0, dtype),
+        first=jnp.asarray(True),
     )
 
 
 def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
-    """One trust-region iteration: linearise, truncated PCG, one trial. The first turn (J_h
-    not yet known: NaN) only evaluates the start as a trial and takes it: J_h and the lists
-    there, or the status NON_FINITE or OVERFLOW; it is no iteration."""
+    """One trust-region iteration: linearise, truncated PCG, one trial. The first turn only
+    evaluates the start as a trial (J_h and the lists there, no segment tests: the start is
+    checked) and takes it, or ends NON_FINITE or OVERFLOW; it is no iteration."""
     dtype = s.it.path.dtype
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     K = N + 1
     eps = jnp.finfo(dtype).eps
     max_cg = int(min(250, 2 * K * m + 10))
     it, nb = s.it, s.nb
-    fresh = jnp.isnan(s.energy)
+    # the same for every problem of a batch (a constant after the first turn): under vmap the
+    # conds on it stay branches, so the first turn does no linearisation for any of them
+    fresh = s.first
     fr = tg.frame(prob, it)
     used = _used(prob, fr, dtype)
     Z0 = jnp.zeros((K, n, m), dtype)
@@ -612,7 +622,7 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     trial = driver.select(fresh, it, tg.retract(prob, it, fr, p))
     nb_t = neighbour_lists(prob, trial.path, capacity)
     over = jnp.asarray(False) if nb_t is None else nb_t.overflow()
-    J_t, why = trial_energy(prob, trial, nb_t)
+    J_t, why = trial_energy(prob, trial, nb_t, segments=~fresh)
     between = why >= 2
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
     usable = jnp.isfinite(J_t) & ~over
@@ -661,6 +671,7 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
         cg_total=s.cg_total + jnp.where(stop.go, k_cg, 0),
         need=s.need if nb_t is None else jnp.maximum(s.need, jnp.max(nb_t.count)),
         g0=g0,
+        first=jnp.asarray(False),
     )
 
 
