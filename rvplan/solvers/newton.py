@@ -120,7 +120,7 @@ def _candidate(prob, s: State, lam, scale, max_step, start):
         p, ok = banded_solve(diag + (lam * scale) * eye, sub1, sub2, -s.grad)
         return jnp.where(ok, p, 0.0), ok
 
-    # ``start`` is the same for every problem of a batch: under vmap these conds stay branches
+    # the first turn solves nothing (a branch; vmapped, a cond runs both sides: see ``_init``)
     p, ok = jax.lax.cond(start, lambda: (jnp.zeros_like(s.grad), jnp.asarray(True)), solve)
     if max_step is not None:
         p = p * driver.cap_step(p, max_step, (N + 1, n, m))

@@ -103,8 +103,7 @@ def trial_energy(prob, it: tg.Iterate, nb, segments=True):
     def skipped():
         return jnp.asarray(True), jnp.asarray(True)
 
-    # nested: ``segments`` is the same for every problem of a batch (the first turn), so under
-    # vmap the outer cond stays a branch and the first turn skips the tests for all of them
+    # nested, so that the first turn (``segments`` False) skips the tests whatever J_h is
     obstacles, pairs = jax.lax.cond(segments, lambda: jax.lax.cond(finite, tests, skipped), skipped)
     why = jnp.where(~finite, 1, jnp.where(~obstacles, 2, jnp.where(~pairs, 3, 0)))
     return jnp.where(finite & obstacles & pairs, J, jnp.inf), why
@@ -555,8 +554,7 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     eps = jnp.finfo(dtype).eps
     max_cg = int(min(250, 2 * K * m + 10))
     it, nb = s.it, s.nb
-    # the same for every problem of a batch (a constant after the first turn): under vmap the
-    # conds on it stay branches, so the first turn does no linearisation for any of them
+    # the first turn linearises nothing (a branch; under vmap a cond would run both sides)
     fresh = s.first
     fr = tg.frame(prob, it)
     used = _used(prob, fr, dtype)
