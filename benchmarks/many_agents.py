@@ -6,7 +6,14 @@
   whose agents pass agents of the other ring (``dense_rings_example``: up to 128 agents 1.5
   spacings of travel and the collision cut off at 0.3, above that 0.15 rad of travel and a
   cut-off of 0.15, as issue 20 sets them), from the agents' latitude circles
-  (``latitude_start``).
+  (``latitude_start``);
+* ``--scenario scaled-rings`` (dense at a fixed density): the 128-agent rings scaled to n
+  agents, every length of the pattern (ring gap, cut-off, start's bend) with the ring spacing
+  s = 4π/n, σ with s⁴ and τ with s², so that the partners per agent and the pair and cap terms
+  relative to the kinetic ones stay those of 128 agents (locally each n is the same problem,
+  n/128 times around the ring), from ``alternating_start`` (the latitude circles' symmetric
+  saddle makes iteration counts a matter of rounding): the CG steps per Newton iteration
+  against n at fixed density.
 
 Every n runs in its own process (peak memory is that process's max RSS): a fresh first
 call (start, compile, solve, certificate: what a user waits for), then the solve again
@@ -37,10 +44,16 @@ HERE = Path(__file__).parent
 
 def _problem(scenario, n, steps, seed):
     """The scenario's problem and start (None: rvplan's feasible start)."""
-    from rvplan.examples import dense_rings_example, flights_example, latitude_start
+    from rvplan.examples import alternating_start, dense_rings_example, flights_example, latitude_start
 
     if scenario == "flights":
         return flights_example(n_agents=n, steps=steps, seed=seed), None
+    if scenario == "scaled-rings":
+        f = 128 / n  # the ring spacing over 128 agents'
+        prob = dense_rings_example(
+            n, steps=steps, travel=1.5, cutoff=0.3 * f, gap=0.05 * f, sigma=0.05 * f**4, tau=1e-3 * f**2
+        )
+        return prob, alternating_start(prob, amplitude=0.03 * f)
     if n <= 128:  # 1.5 spacings, the collision cut off at 0.3 (issue 20's 8 … 128 agents)
         prob = dense_rings_example(n, steps=steps, travel=1.5, cutoff=0.3)
     else:  # the same 0.15 rad as 128 agents travel, cut off at 0.15 (issue 20's 1,024)
@@ -165,7 +178,7 @@ def main():
     parser.add_argument("--ipopt", type=int, nargs="*", default=[8, 16])
     parser.add_argument("--steps", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--scenario", choices=["flights", "rings"], default="flights")
+    parser.add_argument("--scenario", choices=["flights", "rings", "scaled-rings"], default="flights")
     parser.add_argument("--child", nargs=2)
     parser.add_argument("--out", default="many_agents", help="results/<out>.json and .png")
     parser.add_argument("--replot", action="store_true", help="redraw the PNG from the JSON only")
@@ -222,7 +235,7 @@ def plot(rows, steps, path, scenario="flights"):
 
     ok = [r for r in rows if "error" not in r["rvplan"]]
     ns = [r["agents"] for r in ok]
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     ax[0].loglog(ns, [r["rvplan"]["first_call_s"] for r in ok], "o-", label="rvplan first call (compile incl.)")
     ax[0].loglog(ns, [r["rvplan"]["solve_s"] for r in ok], "s-", label="rvplan solve (compiled)")
     ip = [r for r in ok if "ipopt" in r and "first_call_s" in r["ipopt"]]
@@ -236,7 +249,8 @@ def plot(rows, steps, path, scenario="flights"):
     ax[0].set_xlabel("agents n")
     ax[0].set_ylabel("seconds")
     ax[0].legend()
-    ax[0].set_title(f"{'flights (sparse)' if scenario == 'flights' else 'dense rings'} on S², N = {steps}")
+    title = {"flights": "flights (sparse)", "rings": "dense rings", "scaled-rings": "dense rings, fixed density"}
+    ax[0].set_title(f"{title[scenario]} on S², N = {steps}")
     # linear axes: linear growth in n reads as a straight line
     ax[1].plot(ns, [r["rvplan"]["peak_rss_mb"] for r in ok], "o-", label="rvplan peak RSS (MB)")
     ax[1].set_xlabel("agents n")
@@ -245,6 +259,17 @@ def plot(rows, steps, path, scenario="flights"):
     ax[1].grid(True, alpha=0.3)
     ax[1].legend()
     ax[1].set_title("memory (linear axes)")
+    cg = [r for r in ok if r["rvplan"]["method"] == "newton-cg"]
+    per = [r["rvplan"]["cg_iterations"] / max(r["rvplan"]["iterations"], 1) for r in cg]
+    ax[2].semilogx([r["agents"] for r in cg], per, "o-", label="CG steps per Newton iteration")
+    ax[2].semilogx([r["agents"] for r in cg], [r["rvplan"]["partners"] for r in cg], "s--", label="partners per agent")
+    ax[2].minorticks_off()
+    ax[2].set_xticks([r["agents"] for r in cg], [str(r["agents"]) for r in cg])
+    ax[2].set_xlabel("agents n")
+    ax[2].set_ylim(0, None)
+    ax[2].grid(True, alpha=0.3)
+    ax[2].legend()
+    ax[2].set_title("Newton–CG: CG steps and density")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
