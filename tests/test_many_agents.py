@@ -21,6 +21,7 @@ from rvplan.examples import (
     sphere_point,
 )
 from rvplan.solvers.linalg import banded_matvec
+from rvplan.starts import feasible_start
 
 S2 = rv.Sphere(2)
 
@@ -174,6 +175,13 @@ def test_newton_cg_reaches_the_banded_newton_solution():
     assert np.all((rho[taken] > 1e-4) | (np.abs(np.diff(np.r_[b.history[0, 0], J])[taken]) < 1e-9 * abs(J[-1])))
     assert np.all(np.isneginf(rho[why > 0])) and not np.any(taken[why > 0])
     assert np.all(np.diff(J) <= 1e-9 * abs(J[-1]))  # the energy never rises
+    # both solvers evaluate their start in their loop's first turn (no copy of J_h before the
+    # loop; no iteration): history row 0 holds the start's J_h and a finite gradient measure
+    it0 = feasible_start(prob)
+    J0 = float(rv.energy(prob, it0.path, it0.v_end))
+    for sol in (a, b):
+        assert float(sol.history[0, 0]) == pytest.approx(J0, rel=1e-12) and np.isfinite(float(sol.history[0, 1]))
+        assert float(sol.history[0, 0]) > float(sol.energy)
 
 
 def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):
