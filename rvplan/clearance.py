@@ -331,11 +331,10 @@ def _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin):
     return _pieces_proven(gap, motion_rate(M, mx, my), margin)
 
 
-def _sub_arc(M, x, y, r):
-    """Round r's part of the segment x → y: the segment itself (r = 0), else its piece r − 1
-    of ``PIECES`` (the geodesic sub-arc between fractions (r − 1)/PIECES and r/PIECES)."""
+def _sub_arc(M, x, y, v, r):
+    """Round r's part of the segment x → y (v = log_x y): the segment itself (r = 0), else its
+    piece r − 1 of ``PIECES`` (the geodesic sub-arc between fractions (r − 1)/PIECES and r/PIECES)."""
     lo = (jnp.maximum(r, 1) - 1).astype(x.dtype) / PIECES
-    v = M.log(x, y)
     a, b = M.exp(x, lo * v), M.exp(x, (lo + 1.0 / PIECES) * v)
     return jnp.where(r == 0, x, a), jnp.where(r == 0, y, b)
 
@@ -362,12 +361,15 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
     total = rank[-1]
     shape = nb.valid[:-1].shape
     proven = jax.vmap(lambda *e: _pair_segment_proven(M, col, *e, samples, margin))
-    sub_arcs = jax.vmap(lambda x, y, r: _sub_arc(M, x, y, r), in_axes=(0, 0, None))
+    sub_arcs = jax.vmap(lambda x, y, v, r: _sub_arc(M, x, y, v, r), in_axes=(0, 0, 0, None))
+    logs = jax.vmap(M.log)
 
     def batch(b):
         want = b * size + jnp.arange(1, size + 1, dtype=jnp.int32)
         k, i, s = jnp.unravel_index(jnp.minimum(jnp.searchsorted(rank, want), todo.size - 1), shape)
         j = nb.nbr[k, i, s]
+        xi, yi, xj, yj = path[i, k], path[i, k + 1], path[j, k], path[j, k + 1]
+        vi, vj = logs(xi, yi), logs(xj, yj)  # once per batch, not per round
 
         def more(c):
             r, open_, clear = c
@@ -375,7 +377,7 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
 
         def body(c):
             r, open_, clear = c
-            ends = (*sub_arcs(path[i, k], path[i, k + 1], r), *sub_arcs(path[j, k], path[j, k + 1], r))
+            ends = (*sub_arcs(xi, yi, vi, r), *sub_arcs(xj, yj, vj, r))
             ok = proven(*ends)
             # round 0 leaves open what its samples do not prove; later rounds must prove every
             # piece of what is open
