@@ -19,6 +19,13 @@ Every n runs in its own process (peak memory is that process's max RSS): a fresh
 call (start, compile, solve, certificate: what a user waits for), then the solve again
 (compiled). CasADi + IPOPT (exact Hessian, MUMPS) solves the same J_h (the same C² cut-off
 potentials, every pair written out) from the same start for the n given by ``--ipopt``.
+In the rings scenarios it gets the cap as one-sided constraints (θ − r ≥ 0 at every free node,
+and d² − (2d)² ≥ 0 for every pair where the collision has a radius d > 0; vs_ipopt.py's
+``one_sided``): the paper's τ/(θ − r)² is finite inside a cap, and without them IPOPT ends there
+(8 rings: 'Solve_Succeeded' at a path whose J_h is +∞; with them it reaches rvplan's J_h). The
+flights' IPOPT, whose minimum is J_h's without them, runs unconstrained (the pair constraints
+there doubled its set-up time: 8 flights 14 → 28 s). ``--ipopt-barriers one-sided | none``
+overrides the scenario's choice.
 Writes results/<out>.json and .png and prints a table with the CG steps per Newton
 iteration and the mean listed partners per agent (the density).
 
@@ -98,7 +105,7 @@ def _rvplan(scenario, n, steps, seed):
     )
 
 
-def _ipopt(scenario, n, steps, seed):
+def _ipopt(scenario, n, steps, seed, barriers="one-sided"):
     import casadi as ca
     import jax
 
@@ -107,7 +114,7 @@ def _ipopt(scenario, n, steps, seed):
     from rvplan.starts import feasible_start
 
     sys.path.insert(0, str(HERE))
-    from vs_ipopt import _dist, casadi_transcription
+    from vs_ipopt import _dist, casadi_transcription, one_sided
 
     prob, init = _problem(scenario, n, steps, seed)
     init = np.asarray(feasible_start(prob).path) if init is None else np.asarray(init)
@@ -138,17 +145,21 @@ def _ipopt(scenario, n, steps, seed):
         return V
 
     Z, J, g = casadi_transcription(prob, potential)
+    lbg = ubg = 0
+    if barriers == "one-sided":  # vacuous pair constraints (d² ≥ 0 where d = 0) left out
+        g, lbg, ubg = one_sided(prob, Z, g, pairs=float(col.radius) > 0)
     opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-10, "ipopt.max_iter": 3000}
     solver = ca.nlpsol("ipopt", "ipopt", {"x": Z, "f": J, "g": g}, opts)
     setup = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = solver(x0=init[:, 1:-1].reshape(-1), lbg=0, ubg=0)
+    res = solver(x0=init[:, 1:-1].reshape(-1), lbg=lbg, ubg=ubg)
     solve = time.perf_counter() - t0
     zs = np.asarray(res["x"]).reshape(n, N - 1, 3)
     path = init.copy()
     path[:, 1:-1] = zs / np.linalg.norm(zs, axis=-1, keepdims=True)
     return dict(
         agents=n,
+        barriers=barriers,
         status=solver.stats()["return_status"],
         iterations=int(solver.stats()["iter_count"]),
         energy=float(rv.energy(prob, path)),
@@ -159,10 +170,10 @@ def _ipopt(scenario, n, steps, seed):
     )
 
 
-def _child(scenario, kind, n, steps, seed):
+def _child(scenario, kind, n, steps, seed, barriers="one-sided"):
     out = subprocess.run(
         [sys.executable, __file__, "--child", kind, str(n), "--steps", str(steps), "--seed", str(seed)]
-        + ["--scenario", scenario],
+        + ["--scenario", scenario, "--ipopt-barriers", barriers],
         capture_output=True,
         text=True,
         env=dict(os.environ),
@@ -179,24 +190,34 @@ def main():
     parser.add_argument("--steps", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenario", choices=["flights", "rings", "scaled-rings"], default="flights")
+    parser.add_argument(
+        "--ipopt-barriers", choices=["one-sided", "none"], default=None,
+        help="IPOPT's caps (and pairs with a radius) as one-sided constraints or not; default: one-sided for the "
+        "rings (without, IPOPT ends inside the cap), none for the flights",
+    )  # fmt: skip
     parser.add_argument("--child", nargs=2)
     parser.add_argument("--out", default="many_agents", help="results/<out>.json and .png")
     parser.add_argument("--replot", action="store_true", help="redraw the PNG from the JSON only")
     args = parser.parse_args()
+    if args.ipopt_barriers is None:
+        args.ipopt_barriers = "none" if args.scenario == "flights" else "one-sided"
     if args.replot:
         meta = json.loads((HERE / "results" / f"{args.out}.json").read_text())
         plot(meta["rows"], meta["steps"], HERE / "results" / f"{args.out}.png", meta.get("scenario", "flights"))
         return
     if args.child:
         kind, n = args.child[0], int(args.child[1])
-        row = (_rvplan if kind == "rvplan" else _ipopt)(args.scenario, n, args.steps, args.seed)
+        if kind == "rvplan":
+            row = _rvplan(args.scenario, n, args.steps, args.seed)
+        else:
+            row = _ipopt(args.scenario, n, args.steps, args.seed, args.ipopt_barriers)
         print(json.dumps(row))
         return
     rows = []
     for n in args.agents:
         row = {"agents": n, "rvplan": _child(args.scenario, "rvplan", n, args.steps, args.seed)}
         if n in args.ipopt:
-            row["ipopt"] = _child(args.scenario, "ipopt", n, args.steps, args.seed)
+            row["ipopt"] = _child(args.scenario, "ipopt", n, args.steps, args.seed, args.ipopt_barriers)
         rows.append(row)
         print(json.dumps(row), flush=True)
     import jax

@@ -159,27 +159,28 @@ def casadi_sphere_problem(prob, parametric=False):
 casadi_problem = casadi_sphere_problem
 
 
-def barrier_gaps(prob, xs):
+def barrier_gaps(prob, xs, pairs=True):
     """The one-sided barrier constraints (each ≥ 0) of one node k of every agent (``xs[i]``):
-    outside every cap (θ − r) and every pair apart (d² − (2d)²)."""
+    outside every cap (θ − r) and every pair apart (d² − (2d)²; ``pairs=False`` leaves them
+    out, e.g. where d = 0 makes them vacuous)."""
     n = prob.n_agents
     gaps = [_dist(ca.DM(np.asarray(c.center)), xs[i]) - float(c.radius) for c in prob.obstacles for i in range(n)]
-    if prob.collision is not None:
+    if prob.collision is not None and pairs:
         d4 = (2 * float(prob.collision.radius)) ** 2
         gaps += [_dist(xs[i], xs[j]) ** 2 - d4 for i in range(n) for j in range(i + 1, n)]
     return gaps
 
 
-def one_sided(prob, Z, g):
+def one_sided(prob, Z, g, pairs=True):
     """The NLP's constraints with the barriers made one-sided, as rvplan's are: every free node
     outside every cap (θ − r ≥ 0) and every pair apart (d² − (2d)² ≥ 0) besides ‖x‖² = 1.
     The paper's τ/(θ − r)² is finite inside a cap, and an optimiser left alone jumps in (found:
     IPOPT's 'Solve_Succeeded' on the passing example had nodes inside the cap); at an
-    interior minimiser these constraints are inactive, so the minimiser is J_h's. Returns
-    (g, lbg, ubg)."""
+    interior minimiser these constraints are inactive, so the minimiser is J_h's. ``pairs``:
+    as in ``barrier_gaps``. Returns (g, lbg, ubg)."""
     n, N = prob.n_agents, prob.steps
     nodes = [[Z[3 * (i * (N - 1) + k) : 3 * (i * (N - 1) + k) + 3] for k in range(N - 1)] for i in range(n)]
-    gaps = [gap for k in range(N - 1) for gap in barrier_gaps(prob, [nodes[i][k] for i in range(n)])]
+    gaps = [gap for k in range(N - 1) for gap in barrier_gaps(prob, [nodes[i][k] for i in range(n)], pairs)]
     lbg = np.concatenate([np.zeros(g.shape[0]), np.zeros(len(gaps))])
     ubg = np.concatenate([np.zeros(g.shape[0]), np.full(len(gaps), np.inf)])
     return ca.vertcat(g, *gaps), lbg, ubg
