@@ -504,6 +504,20 @@ class State(NamedTuple):
     need: jax.Array  # the largest partner count seen (for growing the capacity)
     g0: jax.Array  # ‖g‖_{P⁻¹} at the first iteration (forcing sequence)
     first: jax.Array  # before the first turn (which evaluates the start: ``_step``)
+    lin: object  # the Newton system at ``it`` (``Linear``; None with a user potential)
+    lin_ok: jax.Array  # whether ``lin`` is at ``it`` (after a rejected trial: no re-linearising)
+
+
+class Linear(NamedTuple):
+    """Newton–CG's system at an iterate: what a trial rejected there leaves valid for the next
+    turn, which runs CG again in a smaller radius at the same iterate (kept in the loop's state,
+    so that a rejection costs CG and a trial, not the Hessian's pair terms and bands again)."""
+
+    grad: jax.Array  # (K, n, m)
+    gnorm: jax.Array
+    bands: tuple  # the agents' banded Hessians without pair terms (``agent_systems``)
+    pairs: object  # ``PairTerms`` (None without a collision term)
+    factors: tuple  # the preconditioner's (``factor_agents``)
 
 
 class Resume(NamedTuple):
@@ -541,7 +555,27 @@ def _init(prob, it0: tg.Iterate, capacity, resume: Resume) -> State:
         need=jnp.asarray(0) if nb0 is None else jnp.max(nb0.count),  # (the loop's dtype: no retrace)
         g0=jnp.asarray(-1.0, dtype),
         first=jnp.asarray(True),
+        lin=_no_linear(prob, dtype, capacity),
+        lin_ok=jnp.asarray(False),
     )
+
+
+def _no_linear(prob, dtype, capacity):
+    """A ``Linear`` of zeros (the loop's state before the first linearisation), or None where
+    the system is not kept (a user potential: its linear map is ``jax.linearize``'s)."""
+    if prob.potential is not None:
+        return None
+    n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
+    K = N + 1
+    band = jnp.zeros((n, K, m, m), dtype)
+    factors = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(factor_agents, (band,) * 3))
+    pairs = None
+    if uses_lists(prob):
+        z = lambda *shape: jnp.zeros(shape, dtype)  # noqa: E731
+        pairs = PairTerms(
+            z(N, n, m), z(N, n, m, m), z(N, n, m, m), z(N, n, capacity, m, m), jnp.zeros((N, n, capacity), jnp.int32)
+        )
+    return Linear(jnp.zeros((K, n, m), dtype), jnp.asarray(jnp.inf, dtype), (band,) * 3, pairs, factors)
 
 
 def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
@@ -560,16 +594,30 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     used = _used(prob, fr, dtype)
     Z0 = jnp.zeros((K, n, m), dtype)
 
+    def linearisation(bands, grad_but_pairs):
+        """The ``Linear`` system at ``it`` from J_h's but the pair terms' banded Hessians and gradient."""
+        pairs = None if nb is None else pair_terms(prob, it, fr, nb)
+        g = grad_but_pairs
+        if pairs is not None:
+            g = g + jnp.concatenate([pairs.grad, jnp.zeros_like(g[N:])]) * used
+        gn = tg.node_gradient_norm(prob, g.reshape(K, n * m))
+        factors = factor_agents(agent_bands(prob, it, fr, None if pairs is None else pairs.gauss_newton))
+        return Linear(g, gn, bands, pairs, factors)
+
     def linearised():
-        """(g, ‖g‖ measure, p, Hp, CG steps, on boundary, ‖p‖_P, radius, g0, rounding floor)."""
+        """(g, ‖g‖ measure, p, Hp, CG steps, on boundary, ‖p‖_P, radius, g0, rounding floor, system)."""
         if prob.potential is None:
             # J_h but the pair terms is a sum over agents: every agent's gradient and banded
-            # Hessian as the banded Newton forms them (written-out derivatives), one linear map per agent
-            g, bands = agent_systems(prob, it, fr)
-            g = g * used
+            # Hessian as the banded Newton forms them (written-out derivatives), one linear map
+            # per agent. After a rejected trial the system at ``it`` is the state's.
+            def formed():
+                g, bands = agent_systems(prob, it, fr)
+                return linearisation(bands, g * used)
+
+            L = jax.lax.cond(s.lin_ok, lambda: s.lin, formed)
 
             def lin(v):
-                return jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*bands, v), 0, 1)
+                return jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*L.bands, v), 0, 1)
 
         else:  # a user potential couples the agents: autodiff of J_h but the pair terms
 
@@ -579,11 +627,8 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
                 )
 
             g, lin = jax.linearize(grad_fn, Z0)
-        pairs = None if nb is None else pair_terms(prob, it, fr, nb)
-        if pairs is not None:
-            g = g + jnp.concatenate([pairs.grad, jnp.zeros_like(g[N:])]) * used
-        gn = tg.node_gradient_norm(prob, g.reshape(K, n * m))
-        factors = factor_agents(agent_bands(prob, it, fr, None if pairs is None else pairs.gauss_newton))
+            L = linearisation(None, g)
+        g, gn, pairs, factors = L.grad, L.gnorm, L.pairs, L.factors
 
         def prec(r):
             return precondition(factors, r) * used
@@ -604,14 +649,14 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
             p, Hp = c * p, c * Hp
         pP = jnp.sqrt(jnp.maximum(_dot(p, _apply_P(factors, p, used)), 0.0))
         floor = driver.at_rounding_floor(p, g, it.path, s.energy)
-        return g, gn, p, Hp, k_cg, boundary, pP, delta, g0, floor
+        return g, gn, p, Hp, k_cg, boundary, pP, delta, g0, floor, (None if prob.potential is not None else L)
 
     def first():
         zero, no = jnp.zeros_like(Z0), jnp.asarray(False)
         inf = jnp.asarray(jnp.inf, dtype)
-        return zero, inf, zero, zero, jnp.asarray(0), no, jnp.zeros((), dtype), s.delta, s.g0, no
+        return zero, inf, zero, zero, jnp.asarray(0), no, jnp.zeros((), dtype), s.delta, s.g0, no, s.lin
 
-    g, gn, p, Hp, k_cg, boundary, pP, delta, g0, floor = jax.lax.cond(fresh, first, linearised)
+    g, gn, p, Hp, k_cg, boundary, pP, delta, g0, floor, lin_now = jax.lax.cond(fresh, first, linearised)
     history = jnp.where(fresh, s.history, driver.record(s.history, s.iteration, s.energy, gn))
     pred = -(_dot(g, p) + 0.5 * _dot(p, Hp))
     stop = driver.stopping(gn, tol, ~boundary & floor, s.iteration, max_iter)
@@ -670,6 +715,8 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
         need=s.need if nb_t is None else jnp.maximum(s.need, jnp.max(nb_t.count)),
         g0=g0,
         first=jnp.asarray(False),
+        lin=lin_now,
+        lin_ok=~fresh & ~accept,  # a rejected trial leaves the iterate, and its system, as they were
     )
 
 
