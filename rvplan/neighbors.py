@@ -12,7 +12,8 @@ tests through lists are ``rvplan.clearance``'s):
   its neighbours whatever the numbering; "j > i" would give agent 0 all of its own), in at
   most ``capacity`` slots per agent (``Neighbors``). The
   search compares each agent with all others in row chunks (O(n²) arithmetic as matrix
-  products, O(n · chunk) transient memory, O(N n capacity) stored); the count per agent is
+  products, O(n · chunk) transient memory, O(N n capacity) stored; each row's partners
+  compacted from its packed bits, ``first_true``); the count per agent is
   kept, and ``overflow`` says when some agent had more neighbours than slots. Callers grow
   the capacity and rebuild: a pair is never dropped silently.
 * ``pair_potential``: the collision potential of one node summed over its list.
@@ -102,6 +103,43 @@ def owns(i, j):
     return jnp.where((i + j) % 2 == 0, j > i, j < i)
 
 
+#: bits per word of ``first_true``'s packed rows
+_WORD = 32
+
+
+def first_true(mask, capacity: int):
+    """The columns of the first ``capacity`` True entries of every row of ``mask`` (rows, n),
+    ascending ((rows, capacity) int32; slots past a row's count hold junk), and the count of
+    True entries per row (rows,).
+
+    The rows are packed into 32-bit words; a slot's word is found by a binary search over the
+    words' running population counts, its bit by a binary search over the word's low bits
+    (5 steps). Rows of a neighbour search hold a few dozen True among n: a running count over
+    every column and a binary search in it took 9× as long for 1,024 agents (the cumulative
+    sum's log₂ n passes over the whole row), ``jnp.nonzero(size=…)`` (a scatter of every column)
+    and ``lax.top_k`` longer still.
+    """
+    rows, n = mask.shape
+    W = _WORD
+    n_words = -(-n // W)
+    packed = jnp.pad(mask, ((0, 0), (0, n_words * W - n))).reshape(rows, n_words, W)
+    words = jnp.sum(packed.astype(jnp.uint32) << jnp.arange(W, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
+    per_word = jax.lax.population_count(words).astype(jnp.int32)
+    running = jnp.cumsum(per_word, axis=1)  # (rows, n_words): True entries up to each word's end
+    rank = jnp.arange(1, capacity + 1, dtype=jnp.int32)  # slot s holds the (s + 1)-th True entry
+    w = jnp.minimum(jax.vmap(lambda r: jnp.searchsorted(r, rank))(running), n_words - 1)
+    at = lambda a: jnp.take_along_axis(a, w, axis=1)  # noqa: E731
+    r = rank[None, :] - (at(running) - at(per_word))  # its rank within the word
+    x = at(words)
+    lo, hi = jnp.zeros_like(r), jnp.full_like(r, W - 1)
+    for _ in range(W.bit_length() - 1):  # the lowest bit b with popcount(x & bits 0 … b) ≥ r
+        mid = (lo + hi) // 2
+        low = jnp.where(mid >= W - 1, jnp.uint32(0xFFFFFFFF), (jnp.uint32(1) << (mid + 1).astype(jnp.uint32)) - 1)
+        left = jax.lax.population_count(x & low).astype(jnp.int32) >= r
+        hi, lo = jnp.where(left, mid, hi), jnp.where(left, lo, mid + 1)
+    return (w * W + lo).astype(jnp.int32), running[:, -1]
+
+
 def _node_slots(M, col, X, reach, capacity):
     """Partners j of every agent i (``owns(i, j)``) with d_ij < reach at one node: (n, capacity), (n,)."""
     n = X.shape[0]
@@ -125,12 +163,7 @@ def _node_slots(M, col, X, reach, capacity):
     def rows(idx):
         j = jnp.arange(n)
         mask = within(X[jnp.minimum(idx, n - 1)]) & owns(idx[:, None], j[None, :]) & (idx[:, None] < n)
-        # the first ``capacity`` True columns of each row: where the running count steps to
-        # 1, 2, …: a binary search per slot (``jnp.nonzero(size=…)`` scatters every column,
-        # 2× slower for 1,024 agents)
-        running = jnp.cumsum(mask, axis=1, dtype=jnp.int32)
-        count = running[:, -1]
-        first = jax.vmap(lambda r: jnp.searchsorted(r, jnp.arange(1, capacity + 1, dtype=jnp.int32)))(running)
+        first, count = first_true(mask, capacity)
         nbr = jnp.where(jnp.arange(capacity)[None] < count[:, None], first, jnp.minimum(idx, n - 1)[:, None])
         return nbr.astype(jnp.int32), count
 
@@ -262,6 +295,7 @@ __all__ = [
     "build_complete",
     "certificate_reach",
     "closest_pair",
+    "first_true",
     "pair_potential",
     "grow_until_complete",
     "pair_sqdist",

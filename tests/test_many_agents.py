@@ -89,6 +89,24 @@ def test_neighbour_lists_hold_exactly_the_pairs_within_reach():
     }
 
 
+@pytest.mark.parametrize(
+    "n, density, capacity",
+    [(1024, 0.02, 40), (1000, 0.05, 40), (37, 0.5, 8), (5, 0.9, 8), (64, 0.0, 8), (64, 1.0, 8), (31, 0.3, 16)],
+)
+def test_first_true_finds_each_rows_first_entries_in_order(n, density, capacity):
+    # the lists' compaction (packed words, binary searches): word boundaries, rows shorter than
+    # a word, empty and full rows, more True entries than slots
+    mask = np.random.default_rng(n).random((50, n)) < density
+    mask[0] = False
+    mask[1] = True
+    first, count = jax.jit(nbm.first_true, static_argnums=1)(jnp.asarray(mask), capacity)
+    first, count = np.asarray(first), np.asarray(count)
+    np.testing.assert_array_equal(count, mask.sum(axis=1))
+    for row, f, c in zip(mask, first, count):
+        want = np.flatnonzero(row)[:capacity]
+        np.testing.assert_array_equal(f[: min(c, capacity)], want)
+
+
 def test_list_energy_equals_the_all_pairs_energy_with_a_cutoff():
     prob = ring_example(n_agents=12, steps=10, sigma=0.02).replace(collision=rv.Collision(sigma=0.02, cutoff=0.7))
     key = jax.random.PRNGKey(1)
