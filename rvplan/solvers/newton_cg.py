@@ -375,9 +375,9 @@ def pair_product(pt: PairTerms, v):
     """The collision term's Hessian times v (K, n, m) (zero on the end-velocity block).
 
     Component by component over the slots of every node at once (flat indices into the
-    (N · n) rows: gathers and scatters of scalars, products of (N, n, capacity) planes):
-    1,024 rings with 40 slots, 96-120 ms a product against 149-188 ms for the same sums
-    over (n, capacity, m, m) blocks node by node."""
+    (N · n) rows: gathers and scatters of scalars, products of (N, n, capacity) planes): in a
+    compiled loop 38.6 ms a product for 1,024 rings with 40 slots (1.6 ms for 128 with 16),
+    against 113 ms (5.1 ms) for the same sums over (n, capacity, m, m) blocks node by node."""
     N, n, m = pt.grad.shape
     u = v[:N]
     rows = (pt.nbr + n * jnp.arange(N, dtype=pt.nbr.dtype)[:, None, None]).reshape(-1)  # slot → row of j
