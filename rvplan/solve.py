@@ -168,9 +168,11 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
 
 def _capacity_for(count: int) -> int:
     """Slots per agent for a largest partner count: a quarter more, rounded up to a multiple
-    of 8 (a power of two wasted up to 2.5×: 64 slots for 26 partners; the pair work is
-    proportional to the slots, and a solve whose lists outgrow them resumes with more)."""
-    return int(max(8, 8 * np.ceil(1.25 * count / 8)))
+    of 4 (a power of two wasted up to 2.5×: 64 slots for 26 partners; multiples of 8 gave 40
+    for 26 and 16 for 8, against 36 and 12: the 128 dense rings' warm solve 0.40-0.45 ->
+    0.37-0.42 s with the same iterates. The pair work is proportional to the slots, and a solve
+    whose lists outgrow them resumes with more)."""
+    return int(max(4, 4 * np.ceil(1.25 * count / 4)))
 
 
 def _solve_cg(prob, it0, tol_arr, max_iter, max_step):
