@@ -202,6 +202,29 @@ def test_newton_cg_reaches_the_banded_newton_solution():
         assert float(sol.history[0, 0]) > float(sol.energy)
 
 
+def test_newton_cg_keeps_its_system_after_a_rejected_trial_without_changing_an_iterate(monkeypatch):
+    # the passing agents from their latitude circles reject a quarter of their trials; the turn after
+    # each runs CG on the kept system, which must be the one formed again at the same iterate
+    from rvplan import _programs
+    from rvplan.examples import passing_example
+    from rvplan.solvers import newton_cg as ncg
+
+    prob = passing_example(steps=32)
+    init = latitude_start(prob)
+    kept = rv.solve(prob, init=init, method="newton-cg")
+    assert kept.converged and int(np.sum(np.asarray(kept.history)[1:, 2] == 0)) >= 4
+    monkeypatch.setattr(ncg, "KEEP_SYSTEM", False)
+    monkeypatch.setenv("RVPLAN_CACHE", "0")  # neither read nor store the program traced without it
+    _programs.clear()
+    try:
+        formed = rv.solve(prob, init=init, method="newton-cg")
+    finally:
+        _programs.clear()
+    assert (formed.iterations, formed.cg_iterations) == (kept.iterations, kept.cg_iterations)
+    np.testing.assert_allclose(np.asarray(formed.history), np.asarray(kept.history), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(np.asarray(formed.path), np.asarray(kept.path), rtol=0, atol=1e-13)
+
+
 def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):
     import importlib
 

@@ -69,6 +69,10 @@ _SHIFTS = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 #: and why an infeasible trial was (``trial_energy``: 1 a node, 2 an obstacle between nodes,
 #: 3 a pair between nodes; 0 feasible)
 HISTORY_COLUMNS = 8
+#: a trial rejected at an iterate leaves the Newton system formed there for the next turn
+#: (``Linear``); False forms it again every turn (read when a program is traced; for the test
+#: that both give the same iterates)
+KEEP_SYSTEM = True
 #: pair slots ``pair_terms`` differentiates in one vectorised batch (``_node_batch``)
 PAIR_SLOTS_AT_ONCE = 1 << 18
 
@@ -621,7 +625,7 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
                 g, bands = agent_systems(prob, it, fr)
                 return linearisation(bands, g * used)
 
-            L = jax.lax.cond(s.lin_ok, lambda: s.lin, formed)
+            L = jax.lax.cond(s.lin_ok, lambda: s.lin, formed) if KEEP_SYSTEM else formed()
 
             def lin(v):
                 return jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*L.bands, v), 0, 1)
