@@ -105,7 +105,7 @@ def _rvplan(scenario, n, steps, seed):
     )
 
 
-def _ipopt(scenario, n, steps, seed, barriers="one-sided"):
+def _ipopt(scenario, n, steps, seed, barriers):
     import casadi as ca
     import jax
 
@@ -170,7 +170,7 @@ def _ipopt(scenario, n, steps, seed, barriers="one-sided"):
     )
 
 
-def _child(scenario, kind, n, steps, seed, barriers="one-sided"):
+def _child(scenario, kind, n, steps, seed, barriers):
     out = subprocess.run(
         [sys.executable, __file__, "--child", kind, str(n), "--steps", str(steps), "--seed", str(seed)]
         + ["--scenario", scenario, "--ipopt-barriers", barriers],
@@ -215,7 +215,7 @@ def main():
         return
     rows = []
     for n in args.agents:
-        row = {"agents": n, "rvplan": _child(args.scenario, "rvplan", n, args.steps, args.seed)}
+        row = {"agents": n, "rvplan": _child(args.scenario, "rvplan", n, args.steps, args.seed, args.ipopt_barriers)}
         if n in args.ipopt:
             row["ipopt"] = _child(args.scenario, "ipopt", n, args.steps, args.seed, args.ipopt_barriers)
         rows.append(row)
