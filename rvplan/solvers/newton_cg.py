@@ -19,14 +19,18 @@ inexactly by conjugate gradients (Steihaug–Toint) inside a trust region:
   gather and a scatter over the slots (``pair_product``): O(N n · capacity) either way, but
   a linear pass through the pair potential's autodiff graph was 7× the work (measured on
   128 dense agents with 32 slots: 44 ms per product against 6.3 ms).
-* The preconditioner is block-diagonal over agents: each agent's own block-banded
-  Gauss–Newton Hessian (its acceleration and velocity windows, the start and end terms as
-  weighted squares; its obstacles and the diagonal blocks of its pair terms as G'' ∇s ∇sᵀ of
-  their barriers G(s), the latter from ``pair_terms``; ``agent_bands``), factored by the
-  banded Cholesky of ``linalg``
-  (vmapped over agents, an m-sized band), shifted by a multiple of its mean diagonal where it
-  is numerically singular. It removes the O(N⁴) conditioning of J_h, leaving CG to resolve
-  the coupling between agents; the Hessian-vector products themselves are exact.
+* The preconditioner is block-diagonal over agents: each agent's own block-banded part of
+  the Hessian, factored by the banded Cholesky of ``linalg`` (vmapped over agents, an m-sized
+  band), shifted by a multiple of its mean diagonal where it is not numerically positive
+  definite (``factor_agents``). Its bands are the exact ones ``agent_systems`` forms for the
+  products (acceleration and velocity windows, start and end, obstacles) plus the diagonal
+  blocks of the agent's pair terms by their Gauss–Newton parts G'' ∇s ∇sᵀ (``own_blocks``:
+  the exact pair blocks, with a repulsive barrier's indefinite G' ∇²s, took 152 iterations
+  against 21 on the 128 dense rings). Against the Gauss–Newton bands of every term
+  (``agent_bands``, still used with a user potential, where there are no ``agent_systems``)
+  the program is ~18 % smaller (the 128 rings: 10,455 -> 8,551 StableHLO ops, 790 -> 649
+  kernels) at about the same iterations. It removes the O(N⁴) conditioning of J_h, leaving
+  CG to resolve the coupling between agents; the Hessian-vector products themselves are exact.
 * Steihaug's truncated PCG measures the trust region in the preconditioner's norm, stops at
   negative curvature or on the boundary, and otherwise at the forcing tolerance
   η = min(0.1, √(‖g‖ / ‖g₀‖)) (superlinear). The radius follows the ratio ρ of actual to
@@ -170,7 +174,8 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, pair_diag=None):
     Gauss–Newton parts G''(s) ∇s ∇sᵀ (``barrier_gauss_newton``: first derivatives of the
     gap only; the pairs' come as ``pair_diag`` (N, n, m, m), nodes 1 … N, from
     ``pair_terms``). Every block is positive semidefinite; ``factor_agents`` still shifts a
-    band that is numerically singular.
+    band that is numerically singular. The preconditioner's bands where a user potential
+    leaves no exact ones (``agent_systems``; otherwise ``own_blocks``).
     """
     M, h = prob.manifold, prob.h
     n, N, m = prob.n_agents, prob.steps, M.dim
@@ -401,6 +406,26 @@ def _used(prob, fr, dtype):
     return tg.used_mask(prob, fr, dtype).reshape(N + 1, n, m)
 
 
+def own_blocks(bands, pair_diag, used):
+    """The preconditioner's bands (diag, sub1, sub2), each (n, K, m, m): each agent's exact
+    bands (``agent_systems``) plus the Gauss–Newton diagonal blocks of its pair terms
+    (``pair_diag`` (N, n, m, m), nodes 1 … N, or None), restricted to the unknowns (identity
+    on the fixed coordinates). Not positive definite in general (the exact kinetic and
+    obstacle curvature away from a minimum): ``factor_agents`` shifts where it is not."""
+    diag, sub1, sub2 = bands  # (n, K, m, m)
+    U = jnp.moveaxis(used, 1, 0)  # (n, K, m)
+    N = diag.shape[1] - 1
+    if pair_diag is not None:
+        diag = diag.at[:, :N].add(jnp.moveaxis(pair_diag, 0, 1))
+
+    def mask(a, lag):
+        prev = jnp.pad(U, [(0, 0), (lag, 0), (0, 0)])[:, : U.shape[1]]
+        return a * U[..., :, None] * prev[..., None, :]
+
+    diag = mask(diag, 0) + jax.vmap(jax.vmap(jnp.diag))(1.0 - U)
+    return diag, mask(sub1, 1), mask(sub2, 2)
+
+
 def factor_agents(bands):
     """Per-agent banded Cholesky, each with the smallest shift (× its mean |diagonal|) in
     ``_SHIFTS`` that makes it positive definite. Returns the factors (L, C) of every agent."""
@@ -612,7 +637,11 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
         if pairs is not None:
             g = g + jnp.concatenate([pairs.grad, jnp.zeros_like(g[N:])]) * used
         gn = tg.node_gradient_norm(prob, g.reshape(K, n * m))
-        factors = factor_agents(agent_bands(prob, it, fr, None if pairs is None else pairs.gauss_newton))
+        pair_gn = None if pairs is None else pairs.gauss_newton
+        if bands is None:  # a user potential: the agents' bands by Gauss–Newton
+            factors = factor_agents(agent_bands(prob, it, fr, pair_gn))
+        else:
+            factors = factor_agents(own_blocks(bands, pair_gn, used))
         return Linear(g, gn, bands, pairs, factors)
 
     def linearised():
