@@ -36,6 +36,7 @@ def sun_angles(path, samples=64):
     return np.concatenate(out)
 
 
+@pytest.mark.study
 def test_a_reorientation_keeps_the_boresight_out_of_the_sun_cone():
     prob = reorientation(16)
     # the free optimum (κ = 0, rest to rest about one axis): the angle a cubic 2(3s² − 2s³)

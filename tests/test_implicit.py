@@ -117,7 +117,11 @@ def sphere_differences():
 
 @pytest.mark.parametrize(
     "build, theta0",
-    [(sphere_problem, SPHERE_THETA), (se2_problem, SE2_THETA), (so3_problem, SO3_THETA)],
+    [
+        pytest.param(sphere_problem, SPHERE_THETA, marks=pytest.mark.study),
+        (se2_problem, SE2_THETA),
+        pytest.param(so3_problem, SO3_THETA, marks=pytest.mark.study),
+    ],
     ids=["S2", "SE2", "SO3"],
 )
 def test_reverse_and_forward_mode_agree_with_finite_differences_of_re_solves(build, theta0):
@@ -159,6 +163,7 @@ def test_reverse_and_forward_mode_agree_with_finite_differences_of_re_solves(bui
     )
 
 
+@pytest.mark.study
 def test_differentiable_through_solve_batch():
     theta0 = jnp.asarray(SPHERE_THETA)
     W = loss_weights(sphere_problem(theta0))

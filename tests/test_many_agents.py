@@ -202,6 +202,7 @@ def test_newton_cg_reaches_the_banded_newton_solution():
         assert float(sol.history[0, 0]) > float(sol.energy)
 
 
+@pytest.mark.study
 def test_newton_cg_keeps_its_system_after_a_rejected_trial_without_changing_an_iterate(monkeypatch):
     # the passing agents from their latitude circles reject a quarter of their trials; the turn after
     # each runs CG on the kept system, which must be the one formed again at the same iterate

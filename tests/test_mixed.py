@@ -29,6 +29,7 @@ def _hermite(t, y0, dy0, yT, dyT):
     return c[0] + c[1] * t + c[2] * t**2 + c[3] * t**3
 
 
+@pytest.mark.study
 def test_a_fixed_end_agent_and_one_ending_on_a_line_converge_at_second_order():
     """ℝ², κ = 0: agent 0 in case 2 (the cubic Hermite to its end and end velocity), agent 1 in
     case 3 on S = {y = 0} (natural conditions ẍ = x⃛ = 0 along S: x keeps its start velocity;

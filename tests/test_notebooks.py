@@ -10,13 +10,20 @@ import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+#: the quick tier runs the first notebook (the paper's sphere example); the others are studies
+#: (``-m study``: 20-50 s each, most of it their kernels' compiles)
+QUICK = {"01_sphere_example"}
 
 
 def test_there_are_notebooks():
     assert len(NOTEBOOKS) >= 4
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path",
+    [p if p.stem in QUICK else pytest.param(p, marks=pytest.mark.study) for p in NOTEBOOKS],
+    ids=lambda p: p.stem,
+)
 def test_notebook_runs(path, tmp_path, monkeypatch):
     # the kernel shares the suite's persistent compilation cache (see conftest.py)
     cache = jax.config.jax_compilation_cache_dir or os.path.join(tempfile.gettempdir(), "rvplan-test-jax-cache")

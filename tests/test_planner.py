@@ -29,7 +29,15 @@ def measured_order(make, steps):
 
 
 @pytest.mark.parametrize(
-    "manifold", [rv.Sphere(2), rv.SO3(), rv.SE2(mass=2.0, inertia=0.3), rv.Hyperbolic(2), rv.Euclidean(3)], ids=repr
+    "manifold",
+    [
+        rv.Sphere(2),
+        pytest.param(rv.SO3(), marks=pytest.mark.study),
+        rv.SE2(mass=2.0, inertia=0.3),
+        pytest.param(rv.Hyperbolic(2), marks=pytest.mark.study),
+        rv.Euclidean(3),
+    ],
+    ids=repr,
 )
 def test_reparametrised_geodesics_converge_at_second_order(manifold):
     # SO(3) at N = 12, 24, 48: the programs test_verify's SO(3) minimiser shares (compile time)
@@ -46,6 +54,7 @@ def test_latitude_circle_converges_at_second_order():
     assert errors[-1] < 1e-5
 
 
+@pytest.mark.study
 def test_latitude_circle_held_by_a_height_potential():
     """Derived exact solution with a potential: any colatitude φ, κ > 0, V = c z."""
     order, errors = measured_order(

@@ -46,6 +46,7 @@ def cubic_problem(N):
     return rv.Problem(M, [agent], horizon=T, steps=N, kappa=0.0)
 
 
+@pytest.mark.study
 def test_se3_converges_at_second_order_to_a_product_of_riemannian_cubics():
     steps, errors, residuals = [16, 32, 64], [], []
     for N in steps:
@@ -101,6 +102,7 @@ def _line_potential(X):
     return 0.2 * jnp.sum(X[0][:, 1] ** 2 * (1.0 + X[1][:, 0]))
 
 
+@pytest.mark.study
 def test_products_under_solve_batch_and_grad():
     def loss(lon):
         sol = rv.solve(sphere_line_problem(lon), tol=1e-12)
@@ -180,6 +182,7 @@ def test_refined_paths_lie_on_the_segments():
     np.testing.assert_allclose(pieces, np.repeat(np.asarray(d)[..., None] / 4, 4, axis=-1), atol=1e-9)
 
 
+@pytest.mark.study
 def test_a_product_agent_ending_anywhere_on_a_level_set_converges_to_the_exact_solution():
     """ℝ² × ℝ (weights 1, 0.5), κ = 0, case 3 on S = {p_y = 0} (a LevelSet of the product's
     tuples): the free coordinates keep their start velocity (natural conditions D_tẋ = D_t²ẋ = 0

@@ -50,6 +50,7 @@ def test_extreme_weights_never_give_nan_or_a_false_convergence(tau, sigma):
     check_honest(sol)
 
 
+@pytest.mark.study
 def test_large_N():
     """N = 2048 converges to the J_h that Richardson extrapolation of N = 64 and 128 predicts
     (J_h = J + O(h²)), within 5 % of the h² term at N = 128."""

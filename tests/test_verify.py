@@ -101,7 +101,9 @@ MINIMISERS = {
 }
 
 
-@pytest.mark.parametrize("name", list(MINIMISERS))
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.study) if n.startswith("SO3") else n for n in MINIMISERS]
+)
 def test_el_residual_of_discrete_minimisers_is_second_order(name):
     make, steps, max_is_asymptotic = MINIMISERS[name]
     study = rv.convergence_study(make, steps)
