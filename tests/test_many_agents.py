@@ -1,5 +1,6 @@
 """Many agents (issue 8): cutoff potentials, neighbour lists, Newton–CG, list-based checks."""
 
+import functools
 import importlib
 
 import jax
@@ -200,6 +201,38 @@ def test_newton_cg_reaches_the_banded_newton_solution():
     for sol in (a, b):
         assert float(sol.history[0, 0]) == pytest.approx(J0, rel=1e-12) and np.isfinite(float(sol.history[0, 1]))
         assert float(sol.history[0, 0]) > float(sol.energy)
+
+
+@pytest.mark.study
+def test_newton_cg_with_a_user_potential_reaches_the_banded_newton_solution():
+    # a user potential couples the agents: no per-agent bands, the products by jax.linearize and
+    # the preconditioner from every term's Gauss–Newton blocks (newton_cg.agent_bands)
+    ring = _cg_ring()
+    agents = [
+        rv.Agent(start=x0, start_velocity=v0, end=x1, end_velocity=v1)
+        for x0, v0, x1, v1 in zip(ring.start, ring.start_velocity, ring.end, ring.end_velocity)
+    ]
+    prob = rv.Problem(
+        ring.manifold,
+        agents,
+        horizon=ring.horizon,
+        steps=ring.steps,
+        kappa=ring.kappa,
+        obstacles=ring.obstacles,
+        collision=ring.collision,
+        potential=lambda X: 0.3 * jnp.sum(X[:, 2]) + 0.1 * jnp.sum(X[:, 0] * X[:, 1]),
+    )
+    a = rv.solve(prob, method="newton-banded")
+    b = rv.solve(prob, method="newton-cg")
+    assert a.converged and b.converged and b.method == "newton-cg", (a.status, b.status)
+    assert abs(float(a.energy) - float(b.energy)) <= 1e-10 * abs(float(a.energy))
+    assert float(jnp.max(jnp.abs(a.path - b.path))) < 1e-6
+    assert float(jnp.max(jnp.abs(b.path - _cg_ring_solution().path))) > 1e-3  # the potential moved it
+
+
+@functools.cache
+def _cg_ring_solution():
+    return rv.solve(_cg_ring(), method="newton-banded")
 
 
 @pytest.mark.study
