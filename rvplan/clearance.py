@@ -180,10 +180,25 @@ def segment_motion(M, col, x, y):
     ends (log_x y, log_y x), on flat spaces the position's displacement, elsewhere the
     segment's length. Computed once per agent and segment, then shared by all its pairs."""
     if isinstance(M, Sphere):
-        return M.log(x, y), M.log(y, x)
+        v = M.log(x, y)
+        return v, _end_log(x, v)
     if M.position_size is not None:
         return position(M, y) - position(M, x)
     return jnp.sqrt(jnp.maximum(nbm.pair_sqdist(M, col, x, y), 0.0))
+
+
+def _velocity(x, v, t):
+    """γ'(t) of the unit sphere's geodesic γ(t) = exp_x(t v): −θ sin(tθ) x + cos(tθ) v, θ = |v|."""
+    theta = jnp.sqrt(jnp.maximum(jnp.sum(v * v, axis=-1, keepdims=True), 0.0))
+    return -theta * jnp.sin(t * theta) * x + jnp.cos(t * theta) * v
+
+
+def _end_log(x, v):
+    """log_y x at the end y = exp_x v of a geodesic segment of the unit sphere, in closed form:
+    −γ'(1) = θ sin θ x − cos θ v, the reversed velocity of the segment the points follow (at the
+    antipode too, where log_y x is a convention). One log per segment instead of two: the
+    segment tests' largest kernels on spheres."""
+    return -_velocity(x, v, 1.0)
 
 
 def motion_rate(M, mi, mj):
@@ -321,10 +336,12 @@ def listed_pair_bounds(prob, path, nb: nbm.Neighbors):
     return jax.lax.map(bound, jnp.arange(path.shape[1] - 1))
 
 
-def _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin):
+def _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin, mx=None, my=None):
     """One pair's segments x0 → x1, y0 → y1 proven clear at ``samples`` points and between them
-    (on spheres the segments' points reuse the logs of their ``segment_motion``)."""
-    mx, my = segment_motion(M, col, x0, x1), segment_motion(M, col, y0, y1)
+    (on spheres the segments' points reuse the logs of their ``segment_motion``; ``mx``, ``my``:
+    those motions where the caller has them)."""
+    mx = segment_motion(M, col, x0, x1) if mx is None else mx
+    my = segment_motion(M, col, y0, y1) if my is None else my
     vx, vy = (mx[0], my[0]) if isinstance(M, Sphere) else (None, None)
     P, Q = segment_points(M, x0, x1, samples, vx), segment_points(M, y0, y1, samples, vy)
     gap = jax.vmap(lambda a, b: pair_gap(M, col, a, b))(P, Q)
@@ -337,6 +354,17 @@ def _sub_arc(M, x, y, v, r):
     lo = (jnp.maximum(r, 1) - 1).astype(x.dtype) / PIECES
     a, b = M.exp(x, lo * v), M.exp(x, (lo + 1.0 / PIECES) * v)
     return jnp.where(r == 0, x, a), jnp.where(r == 0, y, b)
+
+
+def _sphere_sub_arc(M, x, y, v, r):
+    """``_sub_arc`` on a sphere with the piece's ``segment_motion`` (log_a b, log_b a) in closed
+    form from the segment's velocity: w γ'(lo) and −w γ'(lo + w), w its fraction of the segment
+    (no log per piece and round)."""
+    a, b = _sub_arc(M, x, y, v, r)
+    first = r == 0
+    lo = jnp.where(first, 0.0, (jnp.maximum(r, 1) - 1).astype(x.dtype) / PIECES)
+    w = jnp.where(first, 1.0, 1.0 / PIECES).astype(x.dtype)
+    return a, b, (w * _velocity(x, v, lo), -w * _velocity(x, v, lo + w))
 
 
 def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_SAMPLES):
@@ -362,6 +390,11 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
     shape = nb.valid[:-1].shape
     proven = jax.vmap(lambda *e: _pair_segment_proven(M, col, *e, samples, margin))
     sub_arcs = jax.vmap(lambda x, y, v, r: _sub_arc(M, x, y, v, r), in_axes=(0, 0, 0, None))
+    if isinstance(M, Sphere):  # the pieces' motions from the segments' velocities
+        proven = jax.vmap(
+            lambda x0, x1, y0, y1, mx, my: _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin, mx, my)
+        )
+        sub_arcs = jax.vmap(lambda x, y, v, r: _sphere_sub_arc(M, x, y, v, r), in_axes=(0, 0, 0, None))
     logs = jax.vmap(M.log)
 
     def batch(b):
@@ -377,8 +410,8 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
 
         def body(c):
             r, open_, clear = c
-            ends = (*sub_arcs(xi, yi, vi, r), *sub_arcs(xj, yj, vj, r))
-            ok = proven(*ends)
+            arc_i, arc_j = sub_arcs(xi, yi, vi, r), sub_arcs(xj, yj, vj, r)
+            ok = proven(*arc_i[:2], *arc_j[:2], *arc_i[2:], *arc_j[2:])
             # round 0 leaves open what its samples do not prove; later rounds must prove every
             # piece of what is open
             return r + 1, jnp.where(r == 0, open_ & ~ok, open_), clear & ((r == 0) | jnp.all(ok | ~open_))
