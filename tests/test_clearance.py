@@ -1,6 +1,8 @@
 """The certificate and the segment test (``rvplan.clearance``), checked against geometry
 written here: straight segments and slerps in numpy, exact distances of a segment to a disk."""
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -335,3 +337,42 @@ def test_profile_matches_numpy_geometry():
     np.testing.assert_allclose(np.asarray(profile.obstacle), theta, atol=1e-9)
     pair = np.arccos(np.clip(np.sum(pts[0] * pts[1], -1), -1.0, 1.0))
     np.testing.assert_allclose(np.asarray(profile.pair_distance)[0], pair, atol=1e-9)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_sphere_segment_motions_in_closed_form_are_the_logs(dim):
+    # segment_motion's end log and the listed test's pieces' motions come from the segment's
+    # velocity (no log); they must be the logs they stand for: log_y x, and for every piece of
+    # every round (log_a b, log_b a)
+    cl = sys.modules["rvplan.clearance"]  # (rvplan.clearance the function shadows the module)
+    M = rv.Sphere(dim)
+    rng = np.random.default_rng(dim)
+    x = rng.normal(size=(64, dim + 1))
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    u = rng.normal(size=x.shape)
+    u -= np.sum(u * x, -1, keepdims=True) * x
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    theta = np.concatenate([np.geomspace(1e-9, 1.0, 32), np.linspace(1.0, 3.0, 32)])[:, None]
+    y = np.cos(theta) * x + np.sin(theta) * u
+    x, y = jnp.asarray(x), jnp.asarray(y)
+
+    @jax.jit
+    def motions(x, y):
+        v = jax.vmap(M.log)(x, y)
+        end = jax.vmap(lambda a, b: cl.segment_motion(M, None, a, b)[1])(x, y)
+        rounds = []
+        for r in range(cl.PIECES + 1):
+            a, b, (la, lb) = jax.vmap(lambda x_, y_, v_: cl._sphere_sub_arc(M, x_, y_, v_, r))(x, y, v)
+            rounds.append((la, lb, jax.vmap(M.log)(a, b), jax.vmap(M.log)(b, a)))
+        return end, jax.vmap(M.log)(y, x), rounds
+
+    end, log_yx, rounds = motions(x, y)
+    tol = 1e-13 * theta[:, 0] + 1e-15  # relative to the segment's length, above the points' rounding
+
+    def close(a, b):
+        np.testing.assert_array_less(np.max(np.abs(np.asarray(a) - np.asarray(b)), axis=-1), tol)
+
+    close(end, log_yx)
+    for la, lb, log_ab, log_ba in rounds:
+        close(la, log_ab)
+        close(lb, log_ba)
