@@ -336,12 +336,9 @@ def listed_pair_bounds(prob, path, nb: nbm.Neighbors):
     return jax.lax.map(bound, jnp.arange(path.shape[1] - 1))
 
 
-def _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin, mx=None, my=None):
-    """One pair's segments x0 → x1, y0 → y1 proven clear at ``samples`` points and between them
-    (on spheres the segments' points reuse the logs of their ``segment_motion``; ``mx``, ``my``:
-    those motions where the caller has them)."""
-    mx = segment_motion(M, col, x0, x1) if mx is None else mx
-    my = segment_motion(M, col, y0, y1) if my is None else my
+def _pair_segment_proven(M, col, x0, x1, y0, y1, mx, my, samples, margin):
+    """One pair's segments x0 → x1, y0 → y1, with their ``segment_motion``s mx, my, proven clear
+    at ``samples`` points and between them (on spheres the points reuse the motions' logs)."""
     vx, vy = (mx[0], my[0]) if isinstance(M, Sphere) else (None, None)
     P, Q = segment_points(M, x0, x1, samples, vx), segment_points(M, y0, y1, samples, vy)
     gap = jax.vmap(lambda a, b: pair_gap(M, col, a, b))(P, Q)
@@ -356,14 +353,15 @@ def _sub_arc(M, x, y, v, r):
     return jnp.where(r == 0, x, a), jnp.where(r == 0, y, b)
 
 
-def _sphere_sub_arc(M, x, y, v, r):
-    """``_sub_arc`` on a sphere with the piece's ``segment_motion`` (log_a b, log_b a) in closed
-    form from the segment's velocity: w γ'(lo) and −w γ'(lo + w), w its fraction of the segment
-    (no log per piece and round)."""
+def _piece(M, col, x, y, v, r):
+    """``_sub_arc``'s piece a → b with its ``segment_motion``: on spheres (log_a b, log_b a) in
+    closed form from the segment's velocity, w γ'(lo) and −w γ'(lo + w), w the piece's fraction
+    of the segment (no log per piece and round); elsewhere from the piece's ends."""
     a, b = _sub_arc(M, x, y, v, r)
-    first = r == 0
-    lo = jnp.where(first, 0.0, (jnp.maximum(r, 1) - 1).astype(x.dtype) / PIECES)
-    w = jnp.where(first, 1.0, 1.0 / PIECES).astype(x.dtype)
+    if not isinstance(M, Sphere):
+        return a, b, segment_motion(M, col, a, b)
+    lo = (jnp.maximum(r, 1) - 1).astype(x.dtype) / PIECES
+    w = jnp.where(r == 0, 1.0, 1.0 / PIECES).astype(x.dtype)
     return a, b, (w * _velocity(x, v, lo), -w * _velocity(x, v, lo + w))
 
 
@@ -389,12 +387,7 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
     total = rank[-1]
     shape = nb.valid[:-1].shape
     proven = jax.vmap(lambda *e: _pair_segment_proven(M, col, *e, samples, margin))
-    sub_arcs = jax.vmap(lambda x, y, v, r: _sub_arc(M, x, y, v, r), in_axes=(0, 0, 0, None))
-    if isinstance(M, Sphere):  # the pieces' motions from the segments' velocities
-        proven = jax.vmap(
-            lambda x0, x1, y0, y1, mx, my: _pair_segment_proven(M, col, x0, x1, y0, y1, samples, margin, mx, my)
-        )
-        sub_arcs = jax.vmap(lambda x, y, v, r: _sphere_sub_arc(M, x, y, v, r), in_axes=(0, 0, 0, None))
+    pieces = jax.vmap(lambda x, y, v, r: _piece(M, col, x, y, v, r), in_axes=(0, 0, 0, None))
     logs = jax.vmap(M.log)
 
     def batch(b):
@@ -410,8 +403,8 @@ def listed_segments_clear(prob, path, nb: nbm.Neighbors, samples: int = SEGMENT_
 
         def body(c):
             r, open_, clear = c
-            arc_i, arc_j = sub_arcs(xi, yi, vi, r), sub_arcs(xj, yj, vj, r)
-            ok = proven(*arc_i[:2], *arc_j[:2], *arc_i[2:], *arc_j[2:])
+            (ai, bi, mi), (aj, bj, mj) = pieces(xi, yi, vi, r), pieces(xj, yj, vj, r)
+            ok = proven(ai, bi, aj, bj, mi, mj)
             # round 0 leaves open what its samples do not prove; later rounds must prove every
             # piece of what is open
             return r + 1, jnp.where(r == 0, open_ & ~ok, open_), clear & ((r == 0) | jnp.all(ok | ~open_))

@@ -362,7 +362,7 @@ def test_sphere_segment_motions_in_closed_form_are_the_logs(dim):
         end = jax.vmap(lambda a, b: cl.segment_motion(M, None, a, b)[1])(x, y)
         rounds = []
         for r in range(cl.PIECES + 1):
-            a, b, (la, lb) = jax.vmap(lambda x_, y_, v_: cl._sphere_sub_arc(M, x_, y_, v_, r))(x, y, v)
+            a, b, (la, lb) = jax.vmap(lambda x_, y_, v_: cl._piece(M, None, x_, y_, v_, r))(x, y, v)
             rounds.append((la, lb, jax.vmap(M.log)(a, b), jax.vmap(M.log)(b, a)))
         return end, jax.vmap(M.log)(y, x), rounds
 
