@@ -10,7 +10,12 @@ proves it clear:
   covers is ≥ (g(x_k) + g(x_{k+1}) − δ) / 2 along the whole segment
   (``potentials.obstacles_segment_bound``);
 * a pair distance along segments of lengths δ_i, δ_j is ≥ (d_0 + d_1 − δ_i − δ_j) / 2
-  (``pair_segment_bound``; triangle inequality from both ends).
+  (``pair_segment_bound``; triangle inequality from both ends);
+* a standing cap's gap θ − r has its exact minimum along a great-circle segment in closed
+  form (``Cap.segment_minimum``), which is the bound then: where every obstacle is such a
+  cap (``obstacles_exact``) the obstacles are never sampled, a segment whose minimum is not
+  above the rounding margin is not clear (the certificate refines it to say whether it
+  crosses).
 
 The bounds are sufficient, not necessary: a segment they do not settle is sampled, so a
 path the bounds settle passes the sampled test too. Callers:
@@ -41,7 +46,7 @@ import numpy as np
 from . import neighbors as nbm
 from ._programs import program, stacked
 from .manifolds import Sphere
-from .manifolds._numerics import safe_norm
+from .manifolds._numerics import safe_norm, sum_last
 from .potentials import (
     any_moving,
     group_segment_bounds,
@@ -155,11 +160,20 @@ def _obstacles_sampled(prob, path, samples, times=None):
     return ok
 
 
+def obstacles_exact(prob) -> bool:
+    """Whether every obstacle has its exact minimum along a segment (standing caps,
+    ``has_segment_minimum``): then the bound decides, with nothing to sample."""
+    return all(g.has_segment_minimum() for g in obstacle_groups(prob.obstacles))
+
+
 def obstacles_clear(prob, path, samples: int = SEGMENT_SAMPLES):
     """Traceable: every segment proven clear of every obstacle, as ``segments_clear`` proves
     (a NaN is never clear)."""
+    finite = jnp.all(jnp.isfinite(path))
     if not prob.obstacles:
-        return jnp.all(jnp.isfinite(path))
+        return finite
+    if obstacles_exact(prob):
+        return finite & obstacles_settled(*jax.lax.stop_gradient((prob, path)))  # a yes/no answer
     return _unless_settled(_obstacles_sampled, obstacles_settled(prob, path), samples, prob, path)
 
 
@@ -171,7 +185,7 @@ def pair_gap(M, col, x, y):
     (d_ij > 2d): on spheres the chord ‖x − y‖ minus 2 sin d (the chord of the geodesic
     distance 2d), elsewhere d_ij − 2d."""
     if isinstance(M, Sphere):
-        return safe_norm(jnp.sum((x - y) ** 2)) - 2.0 * jnp.sin(col.radius)
+        return safe_norm(sum_last((x - y) ** 2)) - 2.0 * jnp.sin(col.radius)
     return jnp.sqrt(jnp.maximum(nbm.pair_sqdist(M, col, x, y), 0.0)) - 2.0 * col.radius
 
 
@@ -189,7 +203,7 @@ def segment_motion(M, col, x, y):
 
 def _velocity(x, v, t):
     """γ'(t) of the unit sphere's geodesic γ(t) = exp_x(t v): −θ sin(tθ) x + cos(tθ) v, θ = |v|."""
-    theta = jnp.sqrt(jnp.maximum(jnp.sum(v * v, axis=-1, keepdims=True), 0.0))
+    theta = jnp.sqrt(jnp.maximum(sum_last(v * v)[..., None], 0.0))
     return -theta * jnp.sin(t * theta) * x + jnp.cos(t * theta) * v
 
 
@@ -214,10 +228,10 @@ def motion_rate(M, mi, mj):
     """
     if isinstance(M, Sphere):
         (vi, wi), (vj, wj) = mi, mj
-        start, end = safe_norm(jnp.sum((vi - vj) ** 2, -1)), safe_norm(jnp.sum((wi - wj) ** 2, -1))
-        return 0.5 * (start + end + jnp.sum(vi * vi, -1) + jnp.sum(vj * vj, -1))
+        start, end = safe_norm(sum_last((vi - vj) ** 2)), safe_norm(sum_last((wi - wj) ** 2))
+        return 0.5 * (start + end + sum_last(vi * vi) + sum_last(vj * vj))
     if M.position_size is not None:
-        return safe_norm(jnp.sum((mi - mj) ** 2, -1))
+        return safe_norm(sum_last((mi - mj) ** 2))
     return mi + mj
 
 
@@ -257,12 +271,12 @@ def all_pair_bounds(prob, path):
     return pair_segment_bound(d0, d1, motion_rate(M, _take(motions, i), _take(motions, j)), 0.0)
 
 
-def segments_settled(prob, path):
+def segments_settled(prob, path, obstacles: bool = True):
     """Traceable: every segment proven clear of obstacles and of every other agent by the
     Lipschitz bounds from its two ends (no sampling), or None where an obstacle has no
-    such bound."""
+    such bound (``obstacles`` False: of the other agents only)."""
     settled = jnp.asarray(True)
-    if prob.obstacles:
+    if prob.obstacles and obstacles:
         obstacles = obstacles_settled(prob, path)
         if obstacles is None:
             return None
@@ -272,10 +286,11 @@ def segments_settled(prob, path):
     return settled
 
 
-def _all_sampled(prob, path, samples, times=None):
-    """Obstacles as ``_obstacles_sampled``; every pair clear at the samples and proven clear
-    between them (``pair_gap`` with ``pair_rate``)."""
-    ok = _obstacles_sampled(prob, path, samples, times) if prob.obstacles else jnp.all(jnp.isfinite(path))
+def _all_sampled(prob, path, samples, times=None, obstacles=True):
+    """Obstacles as ``_obstacles_sampled`` (``obstacles`` False: none); every pair clear at
+    the samples and proven clear between them (``pair_gap`` with ``pair_rate``)."""
+    with_obstacles = prob.obstacles and obstacles
+    ok = _obstacles_sampled(prob, path, samples, times) if with_obstacles else jnp.all(jnp.isfinite(path))
     if prob.collision is not None and prob.n_agents > 1:
         M, col = prob.manifold, prob.collision
         i, j = np.triu_indices(prob.n_agents, 1)
@@ -297,7 +312,14 @@ def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES):
     sampled). Every pair is tested (O(n²) memory; many agents use ``listed_segments_clear``)."""
     if not prob.obstacles and prob.collision is None:
         return jnp.all(jnp.isfinite(path))
-    return _unless_settled(_all_sampled, segments_settled(prob, path), samples, prob, path)
+    if not (prob.obstacles and obstacles_exact(prob)):
+        return _unless_settled(_all_sampled, segments_settled(prob, path), samples, prob, path)
+    # the obstacles' exact minima decide them; only the pairs are sampled where unsettled
+    clear = obstacles_clear(prob, path, samples)
+    if prob.collision is None or prob.n_agents < 2:
+        return clear
+    pairs = lambda prob, path, samples, times: _all_sampled(prob, path, samples, times, obstacles=False)  # noqa: E731
+    return clear & _unless_settled(pairs, segments_settled(prob, path, obstacles=False), samples, prob, path)
 
 
 # -- listed pairs (many agents) -----------------------------------------------------------
@@ -904,6 +926,7 @@ __all__ = [
     "listed_pair_bounds",
     "listed_segments_clear",
     "obstacles_clear",
+    "obstacles_exact",
     "pair_segment_bound",
     "segment_points",
     "segments_clear",

@@ -25,7 +25,7 @@ from . import _pytree
 from ._pytree import pytree_dataclass, stack, static_field
 from .manifolds import SO3, FlatProduct, Manifold, Sphere
 from .manifolds._numerics import safe_norm as _safe_norm
-from .manifolds._numerics import tiny_threshold
+from .manifolds._numerics import sum_last, tiny_threshold
 from .manifolds.euclidean import quadratic_pair_derivatives
 
 
@@ -112,6 +112,16 @@ class _Obstacle:
         can be proven clear of it (``rvplan.clearance``)."""
         return True
 
+    def has_segment_minimum(self) -> bool:
+        """Whether ``segment_minimum`` gives the exact minimum of the gap along a segment
+        (``Cap`` standing still); the others are bounded from the segment's ends."""
+        return False
+
+    def segment_minimum(self, M, x, y):
+        """The minimum of ``lipschitz_gap`` along the geodesic segment x → y, exactly (only
+        where ``has_segment_minimum``)."""
+        raise TypeError(f"{type(self).__name__} has no closed-form segment minimum")
+
     def check_manifold(self, M):
         pass
 
@@ -197,27 +207,27 @@ class Disk(_Obstacle):
 
     def clearance(self, M, x):
         q = position(M, x) - self.center
-        return jnp.dot(q, q) - (self.agent_radius + self.radius) ** 2
+        return sum_last(q * q) - (self.agent_radius + self.radius) ** 2
 
     def clearance_derivatives(self, M, x, B, D, T):
         # ‖q − c‖² − R² with q the position: ∇ = 2 ⟨D_q, q − c⟩, ∇² = 2 D_q D_qᵀ + 2 ⟨T_q, q − c⟩
         k = jnp.size(self.center)
         u = position(M, x) - self.center
         Dq, Tq = D[..., :k], T[..., :k]
-        grad = 2.0 * jnp.sum(Dq * u, axis=-1)
-        hess = 2.0 * jnp.sum(Dq[:, None, :] * Dq[None], axis=-1) + 2.0 * jnp.sum(Tq * u, axis=-1)
-        return jnp.sum(u * u) - (self.agent_radius + self.radius) ** 2, grad, hess
+        grad = 2.0 * sum_last(Dq * u)
+        hess = 2.0 * sum_last(Dq[:, None, :] * Dq[None]) + 2.0 * sum_last(Tq * u)
+        return sum_last(u * u) - (self.agent_radius + self.radius) ** 2, grad, hess
 
     def lipschitz_gap(self, M, x):
         """‖q − c‖ − (d + r): positive exactly where ``clearance`` is, 1-Lipschitz in q."""
         q = position(M, x) - self.center
-        return _safe_norm(jnp.dot(q, q)) - (self.agent_radius + self.radius)
+        return _safe_norm(sum_last(q * q)) - (self.agent_radius + self.radius)
 
     @staticmethod
     def segment_length(M, x, y):
         """How far q moves along a segment (positions move on straight lines on ℝⁿ and SE(2))."""
         q = position(M, y) - position(M, x)
-        return _safe_norm(jnp.dot(q, q))
+        return _safe_norm(sum_last(q * q))
 
     def check_manifold(self, M):
         if M.position_size != jnp.size(self.center):
@@ -270,20 +280,44 @@ class Cap(_Obstacle):
         # and its antipode θ is not smooth: finite values there (a node at the centre is
         # inside the cap).
         d = self.center - x
-        w = d - jnp.sum(x * d) * x
-        s2 = jnp.sum(w * w)
-        p = jnp.sum(x * self.center)
+        w = d - sum_last(x * d) * x
+        s2 = sum_last(w * w)
+        p = sum_last(x * self.center)
         safe = jnp.where(s2 < tiny_threshold(s2.dtype), jnp.ones_like(s2), s2)
         sin = jnp.sqrt(safe)
         t1, t2 = -1.0 / sin, -p / (safe * sin)
-        gp = jnp.sum(D * d, axis=-1)
-        hp = jnp.sum(T * self.center, axis=-1)
+        gp = sum_last(D * d)
+        hp = sum_last(T * self.center)
         theta = jnp.arctan2(jnp.sqrt(s2), p)
         return theta - self.radius, t1 * gp, t2 * gp[:, None] * gp[None] + t1 * hp
 
     @staticmethod
     def segment_length(M, x, y):
         return M.dist(x, y)
+
+    def has_segment_minimum(self) -> bool:
+        return not self.moving
+
+    def segment_minimum(self, M, x, y):
+        """The least θ − r along the great-circle segment x → y, in closed form: with
+        φ u = log_x y (‖u‖ = 1), γ(s) = cos(sφ) x + sin(sφ) u and ⟨c, γ(s)⟩ = a cos sφ +
+        b sin sφ (a = ⟨c, x⟩, b = ⟨c, u⟩), which on an arc of length φ ≤ π is largest at
+        sφ = ψ = atan2(b, a) where 0 < ψ < φ, else at an end. At ψ the angle to the centre
+        is the centre's angle to the circle's plane, atan2(‖c − a x − b u‖, √(a² + b²)).
+        The arc is the one ``M.exp`` follows (the same log, its antipode convention too)."""
+        c = self.center
+        v = M.log(x, y)
+        phi2 = sum_last(v * v)
+        moves = phi2 > tiny_threshold(phi2.dtype)
+        phi = jnp.sqrt(jnp.where(moves, phi2, 1.0))
+        u = v / phi
+        a, b = sum_last(c * x), sum_last(c * u)
+        psi = jnp.arctan2(b, a)
+        perp = c - a * x - b * u
+        inside = moves & (psi > 0) & (psi < phi)
+        least = jnp.arctan2(_safe_norm(sum_last(perp * perp)), _safe_norm(a * a + b * b))
+        ends = jnp.minimum(self.clearance(M, x), self.clearance(M, y))
+        return jnp.where(inside, jnp.minimum(least - self.radius, ends), ends)
 
     def of_clearance(self, gap):
         return _angular_barrier(self.tau, gap, self.cutoff)
@@ -326,7 +360,7 @@ class Cone(_Obstacle):
         u = _rotation(M, x) @ self.boresight
         cross = jnp.cross(u, self.direction)
         # θ by atan2 of |u × s| and u · s: accurate near 0 and π, a finite gradient at both
-        return jnp.arctan2(_safe_norm(jnp.sum(cross * cross)), jnp.dot(u, self.direction)) - self.half_angle
+        return jnp.arctan2(_safe_norm(sum_last(cross * cross)), sum_last(u * self.direction)) - self.half_angle
 
     def lipschitz_gap(self, M, x):
         return self.clearance(M, x)
@@ -374,7 +408,7 @@ class Collision:
     def sqdist(self, M, x, y):
         if _positions_only(M):
             q = position(M, x) - position(M, y)
-            return jnp.dot(q, q)
+            return sum_last(q * q)
         return M.sqdist(x, y)
 
     def gap(self, M, x, y):
@@ -436,7 +470,12 @@ def group_segment_bounds(M, group, path, times=None):
     inequality from both ends); a positive bound proves the segment clear of that obstacle.
     A moving obstacle's gaps are taken where it stands at the nodes' ``times`` (N + 1,), and
     δ adds the distance its centre moves over the segment (the gap is 1-Lipschitz in it).
+    A group with ``has_segment_minimum`` (standing caps) gives the exact minima instead: the
+    tightest bound there is, so nothing it does not settle is clear.
     """
+    if group.has_segment_minimum():
+        per = lambda ob: jax.vmap(jax.vmap(lambda x, y: ob.segment_minimum(M, x, y)))(path[:, :-1], path[:, 1:])  # noqa: E731
+        return jax.vmap(per)(group)
     moving = group.moving
     at = (lambda ob, k: ob.at(M, times[k])) if moving else (lambda ob, k: ob)  # noqa: E731
     nodes = jnp.arange(path.shape[1])

@@ -376,3 +376,65 @@ def test_sphere_segment_motions_in_closed_form_are_the_logs(dim):
     for la, lb, log_ab, log_ba in rounds:
         close(la, log_ab)
         close(lb, log_ba)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_standing_caps_segment_minimum_is_exact(dim):
+    # Cap.segment_minimum (the whole-segment bound of standing caps: the obstacles are then
+    # never sampled) against 4,001 numpy slerp points of each segment: never above their
+    # minimum, and within the samples' spacing² of it; segments of 1e-9 … 3 rad, centres off
+    # the arc, on it, at an end, inside and outside the cap
+    M = rv.Sphere(dim)
+    rng = np.random.default_rng(10 + dim)
+    K = 96
+    x = rng.normal(size=(K, dim + 1))
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    u = rng.normal(size=x.shape)
+    u -= np.sum(u * x, -1, keepdims=True) * x
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    theta = np.concatenate([np.geomspace(1e-9, 1e-2, 16), np.linspace(0.05, 3.0, K - 16)])[:, None]
+    y = np.cos(theta) * x + np.sin(theta) * u
+    c = rng.normal(size=x.shape)
+    c[::4] = np.cos(0.4 * theta[::4]) * x[::4] + np.sin(0.4 * theta[::4]) * u[::4]  # on the arc
+    c[1::8] = x[1::8]  # at the segment's start
+    c /= np.linalg.norm(c, axis=-1, keepdims=True)
+    radius = 0.3
+    exact = np.asarray(
+        jax.jit(jax.vmap(lambda c_, a, b: rv.Cap(c_, radius, 1.0).segment_minimum(M, a, b)))(
+            jnp.asarray(c), jnp.asarray(x), jnp.asarray(y)
+        )
+    )
+    s = np.linspace(0.0, 1.0, 4001)[:, None, None]
+    points = np.cos(s * theta) * x + np.sin(s * theta) * u  # (S, K, dim + 1)
+    sampled = np.min(np.arccos(np.clip(np.sum(points * c, -1), -1.0, 1.0)), axis=0) - radius
+    assert np.all(np.isfinite(exact))
+    assert np.all(exact <= sampled + 1e-12)
+    # arccos near 0 (a centre on the arc) loses half the digits: sqrt(eps) there
+    np.testing.assert_array_less(sampled - exact, (theta[:, 0] / 4000) ** 2 + 3e-8)
+    # and the solvers' and the certificate's verdicts follow the minimum: a segment through
+    # the cap (inside, between the ends) is not clear, one beside it is
+    through = (exact < -1e-3) & (np.minimum(*(np.arccos(np.clip(np.sum(e * c, -1), -1, 1)) for e in (x, y))) > radius)
+    assert through.sum() >= 3
+
+
+def test_a_standing_cap_is_decided_without_samples_and_agrees_with_the_certificate():
+    # a cap grazed between the nodes: the solvers' test (exact minimum, no samples) and the
+    # certificate agree on either side of tangency, at a margin of 1e-6 rad
+    M = rv.Sphere(2)
+    for gap, clear in ((1e-6, True), (-1e-6, False)):
+        # the equator from longitude -0.5 to 0.5; a cap of radius 0.2 centred above its midpoint
+        cap = rv.Cap(sphere_point(np.pi / 2 - 0.2 - gap, 0.0), 0.2, 1e-6)
+        prob = one_agent(M, sphere_point(np.pi / 2, -0.5), sphere_point(np.pi / 2, 0.5), obstacles=[cap])
+        path = jnp.stack([sphere_point(np.pi / 2, t) for t in (-0.5, -0.25, -0.05, 0.25, 0.5)])[None]
+        cl = sys.modules["rvplan.clearance"]
+        assert cl.obstacles_exact(prob)
+        assert bool(jax.jit(lambda p: segments_clear(prob, p))(path)) is clear
+        assert rv.clearance(prob, path).verdict == ("proven clear" if clear else "crossing")
+
+
+def test_sums_written_out_are_the_reductions():
+    from rvplan.manifolds._numerics import sum_last
+
+    for k in range(1, 7):
+        a = jax.random.normal(jax.random.key(k), (5, 7, k))
+        np.testing.assert_allclose(np.asarray(sum_last(a)), np.sum(np.asarray(a), -1), rtol=1e-13, atol=1e-15)

@@ -101,3 +101,21 @@ def safe_norm(v2):
     """sqrt of a squared norm with a zero (not NaN) gradient at 0."""
     zero = v2 <= 0
     return jnp.where(zero, jnp.zeros_like(v2), jnp.sqrt(jnp.where(zero, jnp.ones_like(v2), v2)))
+
+
+#: last axes up to this long are summed term by term (``sum_last``)
+UNROLLED_SUM = 4
+
+
+def sum_last(a):
+    """``jnp.sum(a, axis=-1)``, written out term by term where the last axis is short
+    (≤ ``UNROLLED_SUM``: points and tangents of S² and S³, positions of ℝ³): elementwise
+    additions fuse with the work around them into one XLA:CPU kernel, where a reduction over
+    3 entries is a kernel of its own (under vmap every inner product of a segment test was
+    one). Summed in the same order as the reduction."""
+    if a.shape[-1] > UNROLLED_SUM or a.shape[-1] == 0:
+        return jnp.sum(a, axis=-1)
+    total = a[..., 0]
+    for i in range(1, a.shape[-1]):
+        total = total + a[..., i]
+    return total

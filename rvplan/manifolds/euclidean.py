@@ -5,21 +5,22 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from . import _numerics as nx
 from .base import Manifold, pair_blocks
 
 
 def _rows(b, u):
     """b (m, d) applied to u (d,): (m,), as products and sums (these fuse; tiny dots do not)."""
-    return jnp.sum(b * u, axis=-1)
+    return nx.sum_last(b * u)
 
 
 def quadratic_pair_derivatives(x, bx, y, by, w):
     """``Manifold.sqdist_derivatives`` of Σ w (x − y)² on a flat space (retraction x + v)."""
     d = w * (x - y)
     wx, wy = bx * w, by * w
-    cxx = 2.0 * jnp.sum(wx[:, None, :] * bx[None], axis=-1)
-    cxy = -2.0 * jnp.sum(wx[:, None, :] * by[None], axis=-1)
-    cyy = 2.0 * jnp.sum(wy[:, None, :] * by[None], axis=-1)
+    cxx = 2.0 * nx.sum_last(wx[:, None, :] * bx[None])
+    cxy = -2.0 * nx.sum_last(wx[:, None, :] * by[None])
+    cyy = 2.0 * nx.sum_last(wy[:, None, :] * by[None])
     return pair_blocks(2.0 * _rows(bx, d), -2.0 * _rows(by, d), cxx, cxy, cyy)
 
 
@@ -69,9 +70,9 @@ class _Flat(Manifold):
         # ‖x₁ − x₀ − h v₀‖²_w / h³ + κ/(2h) ‖x₁ − x₀‖²_w
         w = self._w(x1)
         u = w * ((2.0 / h**3) * (x1 - x0 - h * v0) + (kappa / h) * (x1 - x0))
-        grad = jnp.sum(D * u, axis=-1)
+        grad = nx.sum_last(D * u)
         c = 2.0 / h**3 + kappa / h
-        hess = c * jnp.sum(D[:, None, :] * (w * D)[None], axis=-1) + jnp.sum(T * u, axis=-1)
+        hess = c * nx.sum_last(D[:, None, :] * (w * D)[None]) + nx.sum_last(T * u)
         return grad, hess
 
     def window_derivatives(self, h, kappa, X, D, T):
@@ -85,10 +86,10 @@ class _Flat(Manifold):
         alpha = jnp.asarray([1.0, -2.0, 1.0], X.dtype)
         beta = jnp.asarray([1.0, -1.0, 0.0], X.dtype)
         ambient = w * (alpha[:, None] * a / h**3 + (kappa / h) * beta[:, None] * b)  # (3, d)
-        grad = jnp.sum(D * ambient[:, None, :], axis=-1)
+        grad = nx.sum_last(D * ambient[:, None, :])
         C = alpha[:, None] * alpha[None] / h**3 + (kappa / h) * beta[:, None] * beta[None]
-        DwD = jnp.sum(D[:, :, None, None, :] * (w * D)[None, None], axis=-1)  # (i, m, j, m)
-        curved = jnp.sum(T * ambient[:, None, None, :], axis=-1)  # (i, m, m): a node on a curved end set
+        DwD = nx.sum_last(D[:, :, None, None, :] * (w * D)[None, None])  # (i, m, j, m)
+        curved = nx.sum_last(T * ambient[:, None, None, :])  # (i, m, m): a node on a curved end set
         eye = jnp.eye(3, dtype=X.dtype)
         return grad, C[:, None, :, None] * DwD + eye[:, None, :, None] * curved[:, :, None, :]
 

@@ -11,7 +11,7 @@ from .base import Manifold
 
 def minkowski(u, v):
     """⟨u, v⟩_L = −u₀v₀ + Σ uᵢvᵢ."""
-    return jnp.dot(u, v) - 2.0 * u[0] * v[0]
+    return nx.sum_last(u * v) - 2.0 * u[..., 0] * v[..., 0]
 
 
 class Hyperbolic(Manifold):

@@ -33,7 +33,7 @@ def vee(a):
 
 def rotation_exp(w):
     """Rodrigues' formula Exp(ω̂) = I + (sin t / t) ω̂ + ((1 − cos t) / t²) ω̂²."""
-    t2 = jnp.dot(w, w)
+    t2 = nx.sum_last(w * w)
     k = hat(w)
     return jnp.eye(3, dtype=w.dtype) + nx.sin_over_t(t2) * k + nx.one_minus_cos_over_t2(t2) * (k @ k)
 
@@ -64,7 +64,7 @@ def rotation_to_quaternion(r):
     sel = (jnp.arange(4) == jnp.argmax(diag)).astype(r.dtype)
     row, top = sel @ Q, sel @ diag
     q = row / (2.0 * jnp.sqrt(jnp.where(top > 0, top, jnp.ones_like(top))))
-    q = q / jnp.sqrt(jnp.dot(q, q))
+    q = q / jnp.sqrt(nx.sum_last(q * q))
     return jnp.where(q[0] < 0, -q, q)
 
 
@@ -72,7 +72,7 @@ def rotation_log(r):
     """Rotation vector ω with Exp(ω̂) = r and |ω| ≤ π."""
     q = rotation_to_quaternion(r)
     qw, qv = q[0], q[1:]
-    n2 = jnp.dot(qv, qv)
+    n2 = nx.sum_last(qv * qv)
     # |ω| = 2 atan2(|q_v|, q_w); ω = (|ω| / |q_v|) q_v. Near the identity q_w ≈ 1 and the
     # ratio is (2 / q_w) · atan(z)/z with z = |q_v| / q_w.
     safe_w = jnp.where(qw > 0.5, qw, jnp.ones_like(qw))
@@ -106,7 +106,7 @@ class SO3(Manifold):
 
     def dist(self, x, y):
         w = rotation_log(x.T @ y)
-        return nx.safe_norm(jnp.dot(w, w))
+        return nx.safe_norm(nx.sum_last(w * w))
 
     def inner(self, x, u, v):
         return 0.5 * jnp.sum(u * v)

@@ -18,8 +18,8 @@ def _dot(u, v):
     # An elementwise product and a sum, not ``jnp.dot``: under vmap and autodiff a dot of
     # short vectors becomes a batched dot_general, a separate kernel on CPU; products and
     # sums fuse with the surrounding elementwise work (measured 3× fewer kernels in J_h's
-    # Hessian).
-    return jnp.sum(u * v, axis=-1)
+    # Hessian); the sum written out term by term (``sum_last``) for the same reason.
+    return nx.sum_last(u * v)
 
 
 class Sphere(Manifold):
