@@ -50,10 +50,22 @@ class Sphere(Manifold):
         return y / jnp.sqrt(_dot(y, y))
 
     def _default_direction(self, x):
-        """Unit tangent at x used at the antipode, where every direction is minimising."""
-        k = jnp.argmin(jnp.abs(x))
-        e = (jnp.arange(x.shape[-1]) == k).astype(x.dtype)  # one-hot without a scatter
-        d = e - x[k] * x  # |d|² = 1 − x_k² ≥ n / (n + 1) > 0
+        """Unit tangent at x used at the antipode, where every direction is minimising: the
+        coordinate axis e_k of the smallest |x_k| (the first of equals), projected. Written
+        out entry by entry for S² and S³ (an argmin and an indexed read are kernels of their
+        own, and every log evaluates this fallback)."""
+        if x.shape[-1] > nx.UNROLLED_SUM:
+            k = jnp.argmin(jnp.abs(x))
+            e = (jnp.arange(x.shape[-1]) == k).astype(x.dtype)  # one-hot without a scatter
+            xk = x[k]
+        else:
+            a = [jnp.abs(x[..., i]) for i in range(x.shape[-1])]
+            k, best = jnp.zeros(a[0].shape, jnp.int32), a[0]
+            for i in range(1, len(a)):
+                k, best = jnp.where(a[i] < best, i, k), jnp.minimum(a[i], best)
+            e = jnp.stack([(k == i).astype(x.dtype) for i in range(len(a))], axis=-1)
+            xk = nx.sum_last(e * x)
+        d = e - xk * x  # |d|² = 1 − x_k² ≥ n / (n + 1) > 0
         return d / jnp.sqrt(_dot(d, d))
 
     def log(self, x, y):
