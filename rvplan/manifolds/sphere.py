@@ -63,7 +63,7 @@ class Sphere(Manifold):
             k, best = jnp.zeros(a[0].shape, jnp.int32), a[0]
             for i in range(1, len(a)):
                 k, best = jnp.where(a[i] < best, i, k), jnp.minimum(a[i], best)
-            e = jnp.stack([(k == i).astype(x.dtype) for i in range(len(a))], axis=-1)
+            e = (jnp.arange(x.shape[-1]) == k[..., None]).astype(x.dtype)
             xk = nx.sum_last(e * x)
         d = e - xk * x  # |d|² = 1 − x_k² ≥ n / (n + 1) > 0
         return d / jnp.sqrt(_dot(d, d))
