@@ -327,3 +327,21 @@ def test_se2_collision_gap_derivatives_are_those_of_the_plane_distance():
     z = jnp.zeros((2, 3))
     assert maxabs(g, jax.grad(gap)(z)) <= 1e-14 and maxabs(H, jax.hessian(gap)(z)) <= 1e-14
     assert float(jnp.max(jnp.abs(g[:, 2]))) == 0.0  # the heading does not enter
+
+
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_the_antipodes_fallback_direction_is_the_projected_smallest_axis(n):
+    # written out entry by entry up to S³ (sum_last's lengths), by argmin above: both must be
+    # the unit tangent (e_k − x_k x)/|…| of the first smallest |x_k|, ties included
+    M = rv.Sphere(n)
+    X = np.array(jax.random.normal(jax.random.key(n), (64, n + 1)))
+    X[0] = np.eye(n + 1)[0]  # ties among the zeros: the first one
+    X[1] = 1.0  # all equal
+    X[2, 1] = 0.0
+    X /= np.linalg.norm(X, axis=-1, keepdims=True)
+    got = np.asarray(jax.jit(jax.vmap(M._default_direction))(jnp.asarray(X)))
+    k = np.argmin(np.abs(X), axis=-1)
+    want = np.eye(n + 1)[k] - X[np.arange(len(X)), k][:, None] * X
+    want /= np.linalg.norm(want, axis=-1, keepdims=True)
+    np.testing.assert_allclose(got, want, atol=1e-15)
+    np.testing.assert_allclose(np.sum(got * X, -1), 0.0, atol=1e-15)
