@@ -12,9 +12,10 @@ proves it clear:
 * a pair distance along segments of lengths δ_i, δ_j is ≥ (d_0 + d_1 − δ_i − δ_j) / 2
   (``pair_segment_bound``; triangle inequality from both ends);
 * a standing cap's gap θ − r has its exact minimum along a great-circle segment in closed
-  form (``Cap.segment_minimum``), which is the bound then: where every obstacle is such a
-  cap (``obstacles_exact``) the obstacles are never sampled, a segment whose minimum is not
-  above the rounding margin is not clear (the certificate refines it to say whether it
+  form (``Cap.segment_minimum``), a standing disk's or ball's ‖q − c‖ − (d + r) along a
+  straight one (``Disk.segment_minimum``), which is the bound then: where every obstacle is
+  such a one (``obstacles_exact``) the obstacles are never sampled, a segment whose minimum
+  is not above the rounding margin is not clear (the certificate refines it to say whether it
   crosses).
 
 The bounds are sufficient, not necessary: a segment they do not settle is sampled, so a
@@ -161,8 +162,8 @@ def _obstacles_sampled(prob, path, samples, times=None):
 
 
 def obstacles_exact(prob) -> bool:
-    """Whether every obstacle has its exact minimum along a segment (standing caps,
-    ``has_segment_minimum``): then the bound decides, with nothing to sample."""
+    """Whether every obstacle has its exact minimum along a segment (standing caps, disks and
+    balls: ``has_segment_minimum``): then the bound decides, with nothing to sample."""
     return all(g.has_segment_minimum() for g in obstacle_groups(prob.obstacles))
 
 

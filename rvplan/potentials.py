@@ -114,7 +114,8 @@ class _Obstacle:
 
     def has_segment_minimum(self) -> bool:
         """Whether ``segment_minimum`` gives the exact minimum of the gap along a segment
-        (``Cap`` standing still); the others are bounded from the segment's ends."""
+        (``Cap``, ``Disk`` and ``Ball`` standing still); the others are bounded from the
+        segment's ends."""
         return False
 
     def segment_minimum(self, M, x, y):
@@ -228,6 +229,19 @@ class Disk(_Obstacle):
         """How far q moves along a segment (positions move on straight lines on ℝⁿ and SE(2))."""
         q = position(M, y) - position(M, x)
         return _safe_norm(sum_last(q * q))
+
+    def has_segment_minimum(self) -> bool:
+        return not self.moving
+
+    def segment_minimum(self, M, x, y):
+        """The least ‖q − c‖ − (d + r) along the segment x → y, in closed form: q moves on
+        the straight line q_x + s Δ, closest to c at s = clip(⟨c − q_x, Δ⟩ / ‖Δ‖², 0, 1)."""
+        qx = position(M, x)
+        delta = position(M, y) - qx
+        dd = sum_last(delta * delta)
+        s = jnp.clip(sum_last((self.center - qx) * delta) / jnp.where(dd > 0, dd, 1.0), 0.0, 1.0)
+        w = qx + s * delta - self.center
+        return _safe_norm(sum_last(w * w)) - (self.agent_radius + self.radius)
 
     def check_manifold(self, M):
         if M.position_size != jnp.size(self.center):
@@ -470,8 +484,8 @@ def group_segment_bounds(M, group, path, times=None):
     inequality from both ends); a positive bound proves the segment clear of that obstacle.
     A moving obstacle's gaps are taken where it stands at the nodes' ``times`` (N + 1,), and
     δ adds the distance its centre moves over the segment (the gap is 1-Lipschitz in it).
-    A group with ``has_segment_minimum`` (standing caps) gives the exact minima instead: the
-    tightest bound there is, so nothing it does not settle is clear.
+    A group with ``has_segment_minimum`` (standing caps, disks, balls) gives the exact minima
+    instead: the tightest bound there is, so nothing it does not settle is clear.
     """
     if group.has_segment_minimum():
         per = lambda ob: jax.vmap(jax.vmap(lambda x, y: ob.segment_minimum(M, x, y)))(path[:, :-1], path[:, 1:])  # noqa: E731

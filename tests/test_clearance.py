@@ -25,7 +25,7 @@ def slerp(x, y, s):
 
 
 def plane_segment_distance(p, q, c):
-    """Exact distance from the point c to the straight segment p → q in the plane."""
+    """Exact distance from the point c to the straight segment p → q (the plane, ℝ³)."""
     p, q, c = (np.asarray(a, float) for a in (p, q, c))
     d = q - p
     t = np.clip(np.dot(c - p, d) / max(np.dot(d, d), 1e-300), 0.0, 1.0)
@@ -438,3 +438,25 @@ def test_sums_written_out_are_the_reductions():
     for k in range(1, 7):
         a = jax.random.normal(jax.random.key(k), (5, 7, k))
         np.testing.assert_allclose(np.asarray(sum_last(a)), np.sum(np.asarray(a), -1), rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("M", [rv.Euclidean(2), rv.SE2(mass=2.0, inertia=0.5), rv.Euclidean(3)], ids=repr)
+def test_a_standing_disks_segment_minimum_is_the_exact_distance(M):
+    # Disk.segment_minimum (Ball's in ℝ³) against the exact distance of a point to a straight
+    # segment written here; zero-length segments and centres on the segment included
+    rng = np.random.default_rng(7)
+    k = M.position_size
+    K = 64
+    x, y = rng.normal(size=(K, M.point_shape[0])), rng.normal(size=(K, M.point_shape[0]))
+    y[:4] = x[:4]  # a segment of length 0
+    c = rng.normal(size=(K, k))
+    c[4:12] = x[4:12, :k] + 0.3 * (y[4:12, :k] - x[4:12, :k])  # on the segment
+    kind = rv.Ball if k == 3 else rv.Disk
+    got = np.asarray(
+        jax.jit(jax.vmap(lambda c_, a, b: kind(c_, 0.25, 1.0, agent_radius=0.05).segment_minimum(M, a, b)))(
+            jnp.asarray(c), jnp.asarray(x), jnp.asarray(y)
+        )
+    )
+    want = np.array([plane_segment_distance(x[i, :k], y[i, :k], c[i]) - 0.3 for i in range(K)])
+    np.testing.assert_allclose(got, want, atol=1e-14)
+    assert np.all(got[4:12] < 0)
