@@ -11,6 +11,12 @@ used ones; an evicted program is built again when it is needed again.
 On disk (``_diskcache``): a program built once is stored, and a later process loads it instead
 of tracing, lowering and compiling it again.
 
+In the background (``build(..., background=True)``, ``program(...).prefetch``): a program
+is traced and lowered in the calling thread (JAX's thread-local settings, x64 among them, are
+the caller's) and compiled by one worker thread, while the caller goes on (XLA:CPU releases
+the GIL while it compiles); its first call waits for it. A solve compiles its certificate's
+programs that way while it traces its solver, and the solver while it checks its start.
+
 ``RVPLAN_PROGRAM_LOG=1`` prints one line per program built (where from, trace, lower, compile
 or load seconds, StableHLO ops and XLA:CPU kernels); ``build_log()`` returns them.
 
@@ -29,11 +35,13 @@ kernels too, 128 dense rings' first call 28 -> 30.5 s); it reads it, and where i
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import functools
 import inspect
 import os
 import re
 import sys
+import threading
 import time
 
 import jax
@@ -75,6 +83,9 @@ def small_loop_bytes(environ=os.environ) -> int:
 _CACHE: collections.OrderedDict = collections.OrderedDict()
 _MAX = [24]
 _BUILT = [0]
+#: guards ``_CACHE`` and ``_BUILT`` (the background compiler thread records and stores only)
+_LOCK = threading.RLock()
+_WORKER: list = []
 
 
 def max_programs() -> int:
@@ -117,8 +128,9 @@ def memory_mappings() -> int:
 
 
 def _trim():
-    while len(_CACHE) > _MAX[0]:
-        _CACHE.popitem(last=False)
+    with _LOCK:
+        while len(_CACHE) > _MAX[0]:
+            _CACHE.popitem(last=False)
 
 
 def lookup(key, build):
@@ -126,14 +138,52 @@ def lookup(key, build):
 
     Returns ``(program, built)``.
     """
-    exe = _CACHE.pop(key, None)
+    with _LOCK:
+        exe = _CACHE.pop(key, None)
     built = exe is None
     if built:
         exe = build()
-        _BUILT[0] += 1
-    _CACHE[key] = exe
+        with _LOCK:
+            _BUILT[0] += 1
+    with _LOCK:
+        _CACHE[key] = exe
     _trim()
+    if built and isinstance(exe, Pending):  # a compile that fails is not kept (as a build that raises)
+        exe.future.add_done_callback(lambda f: f.exception() is not None and _forget(key, exe))
     return exe, built
+
+
+def _forget(key, exe):
+    with _LOCK:
+        if _CACHE.get(key) is exe:
+            del _CACHE[key]
+
+
+def _worker():
+    """The one thread that compiles programs in the background (started on first use)."""
+    with _LOCK:
+        if not _WORKER:
+            _WORKER.append(concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="rvplan-compile"))
+        return _WORKER[0]
+
+
+class Pending:
+    """A program compiling in the background: ``wait()`` returns it once compiled (raising
+    what its compile raised); calling it waits, then runs it."""
+
+    def __init__(self, future):
+        self.future = future
+
+    def wait(self):
+        return self.future.result()
+
+    def __call__(self, *args):
+        return self.wait()(*args)
+
+
+def wait(exe):
+    """``exe`` compiled: a ``Pending`` program waited for, any other returned as it is."""
+    return exe.wait() if isinstance(exe, Pending) else exe
 
 
 #: XLA:CPU options for rvplan's programs: the legacy (non-"fusion emitter") kernel emitters
@@ -224,14 +274,15 @@ def sizes(lowered, compiled):
     return {"stablehlo_ops": stablehlo, "kernels": kernels}
 
 
-def build(fun, args, *, name, parts=(), disk=True, once=False, loops=True):
+def build(fun, args, *, name, parts=(), disk=True, once=False, loops=True, background=False):
     """The compiled program of ``fun`` for the structure of ``args`` (a tuple of positional
     pytrees): loaded from the disk cache where it holds one for this function, ``parts``
     (hashable, printable data the program depends on besides its arguments) and the
     arguments' structure; otherwise traced, lowered and compiled, and stored. ``disk``: False
     for a function whose code the cache's fingerprint does not cover (not rvplan's).
     ``once``: a program that runs once per problem (``ONCE_OPTIONS``); ``loops``: False
-    compiles it without ``LOOP_PASSES``."""
+    compiles it without ``LOOP_PASSES``; ``background``: compiled by the worker thread (a
+    ``Pending`` program; traced and lowered here)."""
     leaves, treedef = jax.tree.flatten(args)
     avals = [_disk_leaf(x) for x in leaves]
     key = None
@@ -244,36 +295,45 @@ def build(fun, args, *, name, parts=(), disk=True, once=False, loops=True):
         if loaded is not None:
             _record({"name": name, "source": "disk", "load": time.perf_counter() - t0})
             return _FromDisk(loaded, key, lambda: _compile(fun, args, name, None, once, loops))
-    return _compile(fun, args, name, key, once, loops)
+    return _compile(fun, args, name, key, once, loops, background)
 
 
-def _compile(fun, args, name, key, once=False, loops=True):
-    """Trace, lower and compile ``fun`` for ``args``; store it under ``key`` (unless None)."""
+def _compile(fun, args, name, key, once=False, loops=True, background=False):
+    """Trace, lower and compile ``fun`` for ``args``; store it under ``key`` (unless None).
+    ``background``: the compile is the worker thread's (a ``Pending`` program)."""
     t0 = time.perf_counter()
     traced = jax.jit(fun, keep_unused=True).trace(*args)
     t1 = time.perf_counter()
     lowered = traced.lower()
     t2 = time.perf_counter()
-    compiled, from_jax_cache = _compiled_and_where_from(lowered, once, loops)
-    t3 = time.perf_counter()
-    source = "jax cache" if from_jax_cache else "compiled"
-    entry = {"name": name, "source": source, "trace": t1 - t0, "lower": t2 - t1, "compile": t3 - t2}
-    if _logging():
-        entry.update(sizes(lowered, compiled))
-    # an executable JAX loaded from its own persistent cache serialises without its kernels
-    # (measured: the re-serialised entry fails with "Function ... not found"): not stored
-    if key is not None and not from_jax_cache and _storable(compiled):
-        _diskcache.store(key, compiled, name)
-    _record(entry)
-    return compiled
+
+    def finish():
+        t3 = time.perf_counter()
+        compiled, from_jax_cache = _compiled_and_where_from(lowered, once, loops)
+        t4 = time.perf_counter()
+        source = "jax cache" if from_jax_cache else "compiled"
+        entry = {"name": name, "source": source, "trace": t1 - t0, "lower": t2 - t1, "compile": t4 - t3}
+        if background:
+            entry["background"] = True
+        if _logging():
+            entry.update(sizes(lowered, compiled))
+        # an executable JAX loaded from its own persistent cache serialises without its kernels
+        # (measured: the re-serialised entry fails with "Function ... not found"): not stored
+        if key is not None and not from_jax_cache and _storable(compiled):
+            _diskcache.store(key, compiled, name)
+        _record(entry)
+        return compiled
+
+    return Pending(_worker().submit(finish)) if background else finish()
 
 
 def _compiled_and_where_from(lowered, once=False, loops=True):
     """(compiled program, whether JAX's persistent compilation cache served it)."""
     hits = []
+    me = threading.get_ident()
 
-    def listener(event, **_):
-        if event == "/jax/compilation_cache/cache_hits":
+    def listener(event, **_):  # (events of this thread's compile only)
+        if event == "/jax/compilation_cache/cache_hits" and threading.get_ident() == me:
             hits.append(event)
 
     jax.monitoring.register_event_listener(listener)
@@ -334,31 +394,45 @@ def program(fun=None, *, static_argnames=(), once=False):
     signature = inspect.signature(fun)
     name = f"{fun.__module__}.{fun.__qualname__}"
 
-    @functools.wraps(fun)
-    def call(*args, **kwargs):
+    def bind(args, kwargs):
         bound = signature.bind(*args, **kwargs)
         bound.apply_defaults()
         statics = tuple((k, v) for k, v in bound.arguments.items() if k in static_argnames)
         names = tuple(k for k in bound.arguments if k not in static_argnames)
         dynamic = tuple(bound.arguments[k] for k in names)
         leaves, treedef = jax.tree.flatten(dynamic)
-        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        traced = any(isinstance(x, jax.core.Tracer) for x in leaves)
+        return traced, (fun, names, treedef, tuple(leaf_key(x) for x in leaves), statics), dynamic
+
+    def make(key, dynamic, background=False):
+        _, names, _, _, statics = key
+
+        # a fresh function per build: JAX's caches hold compiled code per traced function
+        # (weakly), so the code is released once this cache drops the program
+        def fresh(*values):
+            return fun(**dict(zip(names, values)), **dict(statics))
+
+        fresh.__name__, fresh.__qualname__ = fun.__name__, fun.__qualname__
+        disk = fun.__module__.startswith("rvplan.")
+        return build(fresh, dynamic, name=name, parts=(names, statics), disk=disk, once=once, background=background)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        traced, key, dynamic = bind(args, kwargs)
+        if traced:
             return jitted(*args, **kwargs)
-        key = (fun, names, treedef, tuple(leaf_key(x) for x in leaves), statics)
-
-        def make():
-            # a fresh function per build: JAX's caches hold compiled code per traced function
-            # (weakly), so the code is released once this cache drops the program
-            def fresh(*values):
-                return fun(**dict(zip(names, values)), **dict(statics))
-
-            fresh.__name__, fresh.__qualname__ = fun.__name__, fun.__qualname__
-            disk = fun.__module__.startswith("rvplan.")
-            return build(fresh, dynamic, name=name, parts=(names, statics), disk=disk, once=once)
-
-        exe, _ = lookup(key, make)
+        exe, _ = lookup(key, lambda: make(key, dynamic))
         return exe(*dynamic)
 
+    def prefetch(*args, **kwargs):
+        """Build the program these (concrete) arguments call, in the background: traced and
+        lowered now, compiled by the worker thread while the caller goes on; the call then
+        waits for it (nothing where the program is cached already)."""
+        traced, key, dynamic = bind(args, kwargs)
+        if not traced:
+            lookup(key, lambda: make(key, dynamic, background=True))
+
+    call.prefetch = prefetch
     return call
 
 

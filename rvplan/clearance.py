@@ -745,6 +745,10 @@ def _listed_pair_minimum(prob, path, capacity, samples):
     return jnp.max(nb.count), gaps[k, i, slot], jnp.stack([i, j, k, q]), listed_pair_bounds(prob, path, nb), nb.nbr[:-1]
 
 
+#: the certificate's lists' first capacity (grown to the next power of two where short)
+FIRST_CAPACITY = 16
+
+
 def _pair_parts(probs, prob_b, path_b, samples, profiles, pair_bounds, margins, batched):
     """For each problem of a stack, (d_min, (i, j, k, s), proof) of the pairs: the sampled
     minimum and the proof by subdivision, over all pairs (few agents; the proofs of all
@@ -762,7 +766,7 @@ def _pair_parts(probs, prob_b, path_b, samples, profiles, pair_bounds, margins, 
                 worst, gap, where, bounds, nbr = _listed_pair_minimum(prob, path_b[b], cap, samples)
                 return (gap, where, bounds, nbr), worst
 
-            gap, where, bounds, nbr = nbm.grow_until_complete(run, 16)
+            gap, where, bounds, nbr = nbm.grow_until_complete(run, FIRST_CAPACITY)
             i, j, k, q = (int(v) for v in np.asarray(where))
             bounds, nbr = np.asarray(bounds), np.asarray(nbr)  # (N, n, capacity)
             kk, ii, slot = np.unravel_index(np.arange(bounds.size), bounds.shape)
@@ -896,6 +900,17 @@ def clearances(probs, paths, samples: int = SEGMENT_SAMPLES, prob_b=None) -> lis
     return out
 
 
+def prefetch(prob, path, samples: int = SEGMENT_SAMPLES):
+    """Build the programs ``clearance(prob, path)`` runs first in the background
+    (``_programs``' ``prefetch``: traced here, compiled by the worker thread), so that a solve
+    checking a user's start with the certificate traces its solver meanwhile. The refinement
+    rounds and grown lists that some paths need are built when they are."""
+    path_b = jax.device_put(np.asarray(check_path(prob, path))[None])
+    _certificate_arrays.prefetch(prob, path_b, samples, not nbm.pairs_listed(prob), False)
+    if prob.n_agents > 1 and nbm.pairs_listed(prob):
+        _listed_pair_minimum.prefetch(prob, path_b[0], FIRST_CAPACITY, samples)
+
+
 def certified(prob, path) -> bool:
     """Whether ``path`` passes the certificate (``clearance(...).feasible``); trivially True
     without obstacles and collisions."""
@@ -929,6 +944,7 @@ __all__ = [
     "obstacles_clear",
     "obstacles_exact",
     "pair_segment_bound",
+    "prefetch",
     "segment_points",
     "segments_clear",
     "segments_settled",

@@ -105,7 +105,8 @@ class Solution(_PerProblem):
         (−∞: an infeasible trial), 1 where CG stopped on the boundary, and why a trial was
         infeasible (1 at a node, 2 an obstacle between nodes, 3 a pair between nodes; 0 not).
       compile_time, solve_time: seconds: building the solver program (tracing and compiling it,
-        or loading it from the disk cache; 0 once a process holds it) and running it.
+        or loading it from the disk cache; 0 once a process holds it; of a compile that ran
+        while a user's start was checked, only the wait after the check) and running it.
       problem: the Problem solved.
       method: the solver that ran ("newton" banded, "newton-cg", "lbfgs").
       alternatives: with ``init="multistart"``, the other distinct local solutions found

@@ -20,6 +20,7 @@ import numpy as np
 from . import _programs
 from . import neighbors as nbm
 from ._pytree import is_concrete, stack
+from .clearance import prefetch
 from .implicit import solve_batch_traced, solve_traced
 from .manifolds import SE2, Euclidean
 from .problem import Problem, batch_times, check_path
@@ -27,7 +28,7 @@ from .solution import BatchSolution, Solution, outcome, outcomes, result_fields
 from .solvers import minimise, newton_cg
 from .solvers.linalg import uses_written_out
 from .solvers.status import OVERFLOW
-from .starts import MULTISTARTS, initial, initials, multistart_inits
+from .starts import MULTISTARTS, check_segments, deferred_check, initial, initials, multistart_inits
 
 METHODS = ("newton", "newton-banded", "newton-cg", "lbfgs")
 #: ``method="newton"`` uses the banded Newton up to this many agents and Newton–CG above
@@ -80,11 +81,13 @@ def _loop_passes(solver, prob) -> bool:
     return not (solver == "newton" and uses_written_out(prob.n_agents * prob.manifold.dim))
 
 
-def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None):
+def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None, background=False):
     """The compiled program of ``solver`` for these arguments' structure (built and timed
     once): ``args`` is ``(prob, it0, tol)``, plus a ``newton_cg.Resume`` for Newton–CG;
     with ``batch_devices`` set, prob and it0 carry a leading batch axis (sharded over that
-    many devices) and the program is vmapped over it. Returns (program, build seconds)."""
+    many devices) and the program is vmapped over it; ``background``: compiled by
+    ``_programs``' worker thread (the program may be a ``Pending`` one, the seconds those of
+    its trace and lowering). Returns (program, build seconds)."""
     leaves, treedef = jax.tree.flatten(args)
     parts = (solver, max_iter, max_step, batch_devices, capacity)
     small = _programs.small_loop_bytes()  # (the factorisation's kind, ``linalg.uses_written_out``)
@@ -101,7 +104,8 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
         if batch_devices is not None:
             run = jax.vmap(run, in_axes=(0, 0, None))
         loops = _loop_passes(solver, args[0])
-        return _programs.build(run, args, name=f"rvplan.solvers.{solver}", parts=parts, loops=loops)
+        name = f"rvplan.solvers.{solver}"
+        return _programs.build(run, args, name=name, parts=parts, loops=loops, background=background)
 
     exe, built = _programs.lookup(key, build)
     return exe, (time.perf_counter() - t0) if built else 0.0
@@ -143,10 +147,13 @@ def solve(prob: Problem, init=None, method="newton", tol=1e-9, max_iter=200, max
         solver = resolve_method(method, prob, "a traced (differentiated) solve")
         return solve_traced(prob, init, solver, tol, max_iter, max_step)
     solver = resolve_method(method, prob)
-    it0 = initial(prob, init)
+    # many agents from a user's path: its check along the segments (the certificate) waits
+    # until the solver is traced, and runs while the solver compiles (``_solve_cg``)
+    deferred = solver == "newton-cg" and deferred_check(prob, init)
+    it0 = initial(prob, init, segments=not deferred)
     tol_arr = jax.device_put(np.asarray(tol, dtype=prob.start.dtype))  # no eager op
     if solver == "newton-cg":
-        out, compile_time, solve_time, extra = _solve_cg(prob, it0, tol_arr, max_iter, max_step)
+        out, compile_time, solve_time, extra = _solve_cg(prob, it0, tol_arr, max_iter, max_step, deferred)
     else:
         exe, compile_time = compiled((prob, it0, tol_arr), solver, int(max_iter), max_step)
         t0 = time.perf_counter()
@@ -175,8 +182,15 @@ def _capacity_for(count: int) -> int:
     return int(max(4, 4 * np.ceil(1.25 * count / 4)))
 
 
-def _solve_cg(prob, it0, tol_arr, max_iter, max_step):
-    """Newton–CG, resumed with a larger neighbour capacity whenever a list overflows."""
+def _solve_cg(prob, it0, tol_arr, max_iter, max_step, check=False):
+    """Newton–CG, resumed with a larger neighbour capacity whenever a list overflows.
+
+    ``check``: the start's segments are still to be checked (``starts.check_segments``, the
+    certificate): its programs are compiled in the background while the solver is traced,
+    the solver's while the start is checked (the 128 dense rings' first call 0.55 s shorter, the
+    median over 14 alternating pairs of fresh processes)."""
+    if check:
+        prefetch(prob, it0.path)
     capacity = None
     if newton_cg.uses_lists(prob):
         capacity = _capacity_for(int(np.max(np.asarray(nbm.solver_lists(prob, it0.path).count))))
@@ -192,8 +206,14 @@ def _solve_cg(prob, it0, tol_arr, max_iter, max_step):
     cg_total, grown = 0, []
     while True:
         args = (prob, it, tol_arr, resume)
-        exe, ct = compiled(args, "newton-cg", int(max_iter), max_step, capacity=capacity)
+        exe, ct = compiled(args, "newton-cg", int(max_iter), max_step, capacity=capacity, background=check)
         compile_time += ct
+        if check:  # while the solver compiles
+            check_segments(prob, it0)
+            check = False
+        t0 = time.perf_counter()
+        exe = _programs.wait(exe)
+        compile_time += time.perf_counter() - t0  # (what of the compile the check did not hide)
         t0 = time.perf_counter()
         out = jax.block_until_ready(exe(*args))
         solve_time += time.perf_counter() - t0

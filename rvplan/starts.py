@@ -363,15 +363,30 @@ def _checked(prob_b, path_b, feasibility=True, batched=True):
     return per_problem(lambda prob, path: _checked_one(prob, path, feasibility), prob_b, path_b, batched)
 
 
-def initial(prob, init) -> Iterate:
+def initial(prob, init, segments: bool = True) -> Iterate:
     """The solver's first iterate: ``feasible_start`` (init None) or the user's ``init``
     (a path shaped like ``sol.path``), checked (finite, on M, starting at the start, feasible
     along its segments; a ``ValueError`` naming what is wrong) and completed: its end node
-    set on the end data (projected onto S where free) and its end velocities guessed."""
+    set on the end data (projected onto S where free) and its end velocities guessed.
+    ``segments`` False: a user's init of many agents (``deferred_check``) is checked but
+    along its segments, which the caller checks later (``check_segments``)."""
     if init is None:
         return feasible_start(prob)
-    path, v_end = _checked_inits([prob], np.asarray(check_path(prob, init, "init"))[None])
+    path, v_end = _checked_inits([prob], np.asarray(check_path(prob, init, "init"))[None], segments=segments)
     return Iterate(jax.device_put(path[0]), jax.device_put(v_end[0]))
+
+
+def deferred_check(prob, init) -> bool:
+    """Whether ``initial(prob, init, segments=False)`` leaves a check to ``check_segments``:
+    a user's init where the segments' check is the certificate (many agents)."""
+    return init is not None and nbm.pairs_listed(prob)
+
+
+def check_segments(prob, it: Iterate):
+    """The segment check ``initial(..., segments=False)`` left out: a ``ValueError`` where
+    the iterate is not feasible along its segments."""
+    if not is_feasible(prob, it.path, it.v_end):
+        raise ValueError(f"init: the path is infeasible ({_INFEASIBLE})")
 
 
 def initials(probs, inits, prob_b=None) -> Iterate:
@@ -397,8 +412,13 @@ def _named(probs, i, message):
     return ValueError(message if len(probs) == 1 else f"probs[{i}]: {message}")
 
 
-def _checked_inits(probs, inits, prob_b=None):
-    """The completed iterates (numpy, stacked) of users' initial paths, checked (``initials``)."""
+#: what an infeasible init is told
+_INFEASIBLE = "a node, or a segment between nodes, is inside an obstacle or in collision"
+
+
+def _checked_inits(probs, inits, prob_b=None, segments=True):
+    """The completed iterates (numpy, stacked) of users' initial paths, checked (``initials``;
+    ``segments`` False: many agents' segment checks left to ``check_segments``)."""
     path_b = np.asarray(inits, dtype=probs[0].start.dtype)
     listed = nbm.pairs_listed(probs[0])
     batched = len(probs) > 1
@@ -413,9 +433,10 @@ def _checked_inits(probs, inits, prob_b=None):
             raise _named(probs, i, f"init: some nodes are not points of {p.manifold!r}")
         if start_gap[i] > 1e-8:
             raise _named(probs, i, "init: the first node of every agent must be its start")
+        if listed and not segments:
+            continue
         if not (is_feasible(p, it.path[i], it.v_end[i]) if listed else feasible[i]):
-            message = "a node, or a segment between nodes, is inside an obstacle or in collision"
-            raise _named(probs, i, f"init: the path is infeasible ({message})")
+            raise _named(probs, i, f"init: the path is infeasible ({_INFEASIBLE})")
     return it.path, it.v_end
 
 
@@ -467,6 +488,8 @@ __all__ = [
     "AMPLITUDES",
     "MULTISTARTS",
     "agent_detours",
+    "check_segments",
+    "deferred_check",
     "detours",
     "end_velocity_guess",
     "feasible_start",

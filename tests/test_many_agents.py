@@ -389,3 +389,38 @@ def test_alternating_start_breaks_the_rings_symmetry():
     assert min(reference.dense_clearance(prob, P)) > 0  # feasible along every segment (numpy)
     with pytest.raises(ValueError, match="alternating_start"):
         alternating_start(ring_example(n_agents=3, steps=8))  # no two rings
+
+
+def test_many_agents_from_a_users_path_are_checked_while_the_solver_compiles():
+    # a user's path of many agents is checked along its segments (the certificate) after the
+    # solver is traced and while it compiles (rvplan.solve._solve_cg): an infeasible one is
+    # still refused with the same ValueError, and the certificate's programs built in the
+    # background are the ones rv.clearance runs (nothing compiled again)
+    from rvplan import _programs
+
+    cl = importlib.import_module("rvplan.clearance")
+    prob = dense_rings_example(36, steps=8)
+    path = np.array(latitude_start(prob))
+    assert nbm.pairs_listed(prob)
+    pole = np.array([0.0, 0.0, 1.0])
+    bad = path.copy()
+    bad[0, 4] = pole  # a node at the cap's centre
+    with pytest.raises(ValueError, match="init: the path is infeasible"):
+        rv.solve(prob, init=bad)
+    bent = path.copy()
+    theta = np.pi / 5 + 0.02  # both nodes just outside the cap, the great circle between them through it
+    bent[0, 3:6] = [[np.sin(theta) * np.cos(a), np.sin(theta) * np.sin(a), np.cos(theta)] for a in (0.0, np.pi, 0.0)]
+    with pytest.raises(ValueError, match="init: the path is infeasible"):
+        rv.solve(prob, init=bent)
+    sol = rv.solve(prob, init=path)
+    assert sol.converged and rv.clearance(prob, sol.path).proven
+    other = np.array(latitude_start(prob.replace(horizon=jnp.asarray(1.5))))  # new values, same structure
+    before = _programs.compiles()
+    cl.prefetch(prob, other)
+    assert _programs.compiles() - before == 0  # cached: this structure's programs exist
+    _programs.clear()
+    cl.prefetch(prob, other)
+    built = _programs.compiles()
+    assert built - before >= 2  # the certificate's arrays and its pair program, in the background
+    assert rv.clearance(prob, other).proven
+    assert _programs.compiles() == built  # rv.clearance ran what the prefetch built
