@@ -852,6 +852,33 @@ def clearances(probs, paths, samples: int = SEGMENT_SAMPLES, prob_b=None) -> lis
     else:
         host = np.stack([np.asarray(check_path(p, x)) for p, x in zip(probs, paths)])
     batched = len(probs) > 1
+    if not batched:
+        last = _last_certificate(probs[0], host, samples)
+        if last is not None:
+            return [last]
+        out = _clearances(probs, host, samples, prob_b, batched)
+        _LAST[:] = [(probs[0], host.copy(), samples, out[0])]
+        return out
+    return _clearances(probs, host, samples, prob_b, batched)
+
+
+#: the last certificate of one path: (problem, its path on the host, samples, Clearance). A
+#: solve certifies its solution; ``rv.clearance(prob, sol.path)`` or ``rv.residual(sol)`` after
+#: it returns that result instead of computing it again (the same problem object, whose arrays
+#: JAX never changes, and an equal path). Held strongly, so the object's id is not reused.
+_LAST: list = []
+
+
+def _last_certificate(prob, host, samples):
+    if not _LAST:
+        return None
+    p, path, s, result = _LAST[0]
+    same = p is prob and s == samples and path.shape == host.shape and path.dtype == host.dtype
+    return result if same and np.array_equal(path, host) else None
+
+
+def _clearances(probs, host, samples, prob_b, batched):
+    """``clearances`` of the checked paths ``host`` (problems, *path)."""
     path_b = jax.device_put(host)
     if not batched:
         prob_b = probs[0]

@@ -460,3 +460,28 @@ def test_a_standing_disks_segment_minimum_is_the_exact_distance(M):
     want = np.array([plane_segment_distance(x[i, :k], y[i, :k], c[i]) - 0.3 for i in range(K)])
     np.testing.assert_allclose(got, want, atol=1e-14)
     assert np.all(got[4:12] < 0)
+
+
+def test_the_certificate_of_a_solution_is_not_computed_twice(monkeypatch):
+    # rv.solve certifies its solution; rv.clearance of the same problem and an equal path returns
+    # that certificate, and computes anew for another path, another samples or another problem
+    cl = sys.modules["rvplan.clearance"]
+    prob = sphere_example(steps=16)
+    sol = rv.solve(prob)
+    calls = []
+    original = cl._clearances
+    monkeypatch.setattr(cl, "_clearances", lambda *a: calls.append(1) or original(*a))
+    first = rv.clearance(prob, np.array(sol.path))
+    assert calls == [] and first.verdict == "proven clear"
+    M, moved = prob.manifold, np.array(sol.path)
+    x = jnp.asarray(moved[0, 5])
+    moved[0, 5] = np.asarray(M.exp(x, 1e-3 * M.proj(x, jnp.array([1.0, 2.0, 3.0]))))  # one node moved
+    other = rv.clearance(prob, moved)
+    assert len(calls) == 1
+    assert rv.clearance(prob, moved) is other and len(calls) == 1  # the last one, again
+    rv.clearance(prob, moved, samples=9)
+    rv.clearance(prob.replace(horizon=jnp.asarray(4.0)), moved)
+    assert len(calls) == 3
+    monkeypatch.setattr(cl, "_LAST", [])
+    fresh = rv.clearance(prob, np.array(sol.path))
+    assert fresh == first
