@@ -857,23 +857,29 @@ def clearances(probs, paths, samples: int = SEGMENT_SAMPLES, prob_b=None) -> lis
         if last is not None:
             return [last]
         out = _clearances(probs, host, samples, prob_b, batched)
-        _LAST[:] = [(probs[0], host.copy(), samples, out[0])]
+        _LAST[:] = [(probs[0], host.copy(), _settings(samples), out[0])]
         return out
     return _clearances(probs, host, samples, prob_b, batched)
 
 
-#: the last certificate of one path: (problem, its path on the host, samples, Clearance). A
-#: solve certifies its solution; ``rv.clearance(prob, sol.path)`` or ``rv.residual(sol)`` after
-#: it returns that result instead of computing it again (the same problem object, whose arrays
-#: JAX never changes, and an equal path). Held strongly, so the object's id is not reused.
+#: the last certificate of one path: (problem, its path on the host, ``_settings``, Clearance).
+#: A solve certifies its solution; ``rv.clearance(prob, sol.path)`` or ``rv.residual(sol)``
+#: after it returns that result instead of computing it again (the same problem object, whose
+#: arrays JAX never changes, an equal path, the same settings). Held strongly, so the object's
+#: id is not reused.
 _LAST: list = []
+
+
+def _settings(samples):
+    """What a certificate depends on besides its problem and path."""
+    return samples, PIECES, MAX_ROUNDS, MAX_PIECES, FIRST_CAPACITY
 
 
 def _last_certificate(prob, host, samples):
     if not _LAST:
         return None
-    p, path, s, result = _LAST[0]
-    same = p is prob and s == samples and path.shape == host.shape and path.dtype == host.dtype
+    p, path, settings, result = _LAST[0]
+    same = p is prob and settings == _settings(samples) and path.shape == host.shape and path.dtype == host.dtype
     return result if same and np.array_equal(path, host) else None
 
 

@@ -482,6 +482,10 @@ def test_the_certificate_of_a_solution_is_not_computed_twice(monkeypatch):
     rv.clearance(prob, moved, samples=9)
     rv.clearance(prob.replace(horizon=jnp.asarray(4.0)), moved)
     assert len(calls) == 3
+    rv.clearance(prob, moved)
+    monkeypatch.setattr(cl, "MAX_ROUNDS", cl.MAX_ROUNDS - 1)  # another setting of the proof
+    rv.clearance(prob, moved)
+    assert len(calls) == 5
     monkeypatch.setattr(cl, "_LAST", [])
     fresh = rv.clearance(prob, np.array(sol.path))
     assert fresh == first
