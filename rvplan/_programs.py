@@ -17,6 +17,13 @@ the caller's) and compiled by one worker thread, while the caller goes on (XLA:C
 the GIL while it compiles); its first call waits for it. A solve compiles its certificate's
 programs that way while it traces its solver, and the solver while it checks its start.
 
+Python's cyclic garbage collector is paused while a program is traced and lowered
+(``tracing``): a trace allocates hundreds of thousands of objects that stay alive until it
+ends, so the collector's full passes, each over every object of the process, ran several
+times per large trace and found nothing to free (128 dense rings' Newton–CG program: 5 full
+passes, ~0.3 s of its ~1.8 s trace). It is resumed afterwards (where it was on), and collects
+then what the trace left. ``RVPLAN_TRACE_GC=1`` leaves it on.
+
 ``RVPLAN_PROGRAM_LOG=1`` prints one line per program built (where from, trace, lower, compile
 or load seconds, StableHLO ops and XLA:CPU kernels); ``build_log()`` returns them.
 
@@ -36,7 +43,9 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import contextlib
 import functools
+import gc
 import inspect
 import os
 import re
@@ -298,14 +307,42 @@ def build(fun, args, *, name, parts=(), disk=True, once=False, loops=True, backg
     return _compile(fun, args, name, key, once, loops, background)
 
 
+_PAUSES = [0]  # traces under way that paused the collector (nested builds: the outermost resumes it)
+
+
+@contextlib.contextmanager
+def tracing():
+    """Python's cyclic garbage collector paused for a trace and its lowering (the module's
+    docstring: why), and resumed after it where it was running; ``RVPLAN_TRACE_GC=1``: not
+    paused."""
+    if os.environ.get("RVPLAN_TRACE_GC", "0") not in ("", "0"):
+        yield
+        return
+    with _LOCK:
+        pause = _PAUSES[0] == 0 and gc.isenabled()
+        if pause or _PAUSES[0]:
+            _PAUSES[0] += 1
+        if pause:
+            gc.disable()
+    try:
+        yield
+    finally:
+        with _LOCK:
+            if _PAUSES[0]:
+                _PAUSES[0] -= 1
+                if _PAUSES[0] == 0:
+                    gc.enable()
+
+
 def _compile(fun, args, name, key, once=False, loops=True, background=False):
     """Trace, lower and compile ``fun`` for ``args``; store it under ``key`` (unless None).
     ``background``: the compile is the worker thread's (a ``Pending`` program)."""
-    t0 = time.perf_counter()
-    traced = jax.jit(fun, keep_unused=True).trace(*args)
-    t1 = time.perf_counter()
-    lowered = traced.lower()
-    t2 = time.perf_counter()
+    with tracing():
+        t0 = time.perf_counter()
+        traced = jax.jit(fun, keep_unused=True).trace(*args)
+        t1 = time.perf_counter()
+        lowered = traced.lower()
+        t2 = time.perf_counter()
 
     def finish():
         t3 = time.perf_counter()
