@@ -20,6 +20,7 @@ derivative (float64: 2e-12; float32: 6e-6). Each dtype gets its own threshold.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -113,9 +114,13 @@ def sum_last(a):
     additions fuse with the work around them into one XLA:CPU kernel, where a reduction over
     3 entries is a kernel of its own (under vmap every inner product of a segment test was
     one). Summed in the same order as the reduction."""
-    if a.shape[-1] > UNROLLED_SUM or a.shape[-1] == 0:
+    k = a.shape[-1]
+    if k > UNROLLED_SUM or k == 0:
         return jnp.sum(a, axis=-1)
-    total = a[..., 0]
-    for i in range(1, a.shape[-1]):
-        total = total + a[..., i]
-    return total
+    # one split and one squeeze rather than a slice and a squeeze per entry: the same kernel,
+    # a shorter trace (every product of S² and S³ points goes through here)
+    parts = jax.lax.split(a, (1,) * k, axis=a.ndim - 1)
+    total = parts[0]
+    for part in parts[1:]:
+        total = total + part
+    return jax.lax.squeeze(total, (a.ndim - 1,))
