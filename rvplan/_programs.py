@@ -13,9 +13,13 @@ of tracing, lowering and compiling it again.
 
 In the background (``build(..., background=True)``, ``program(...).prefetch``): a program
 is traced and lowered in the calling thread (JAX's thread-local settings, x64 among them, are
-the caller's) and compiled by one worker thread, while the caller goes on (XLA:CPU releases
-the GIL while it compiles); its first call waits for it. A solve compiles its certificate's
-programs that way while it traces its solver, and the solver while it checks its start.
+the caller's) and compiled by one of ``WORKERS`` worker threads, while the caller goes on
+(XLA:CPU releases the GIL while it compiles); its first call waits for it. A solve from a
+user's path of many agents traces its solver first and compiles it that way, then traces its
+certificate's programs while the solver compiles and compiles them on the second worker
+beside it: a trace is single-threaded Python, an XLA compile runs its HLO passes on one
+thread, so the two compiles share the cores where a compile beside the solver's trace took a
+core from it (128 dense rings' first call 0.85-1.55 s shorter, 6 of 6 alternating pairs).
 
 Python's cyclic garbage collector is paused while a program is traced and lowered
 (``tracing``): a trace allocates hundreds of thousands of objects that stay alive until it
@@ -168,11 +172,15 @@ def _forget(key, exe):
             del _CACHE[key]
 
 
+#: threads that compile programs in the background (two: a solver and its certificate at once)
+WORKERS = 2
+
+
 def _worker():
-    """The one thread that compiles programs in the background (started on first use)."""
+    """The threads that compile programs in the background (started on first use)."""
     with _LOCK:
         if not _WORKER:
-            _WORKER.append(concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="rvplan-compile"))
+            _WORKER.append(concurrent.futures.ThreadPoolExecutor(WORKERS, thread_name_prefix="rvplan-compile"))
         return _WORKER[0]
 
 
@@ -290,7 +298,7 @@ def build(fun, args, *, name, parts=(), disk=True, once=False, loops=True, backg
     arguments' structure; otherwise traced, lowered and compiled, and stored. ``disk``: False
     for a function whose code the cache's fingerprint does not cover (not rvplan's).
     ``once``: a program that runs once per problem (``ONCE_OPTIONS``); ``loops``: False
-    compiles it without ``LOOP_PASSES``; ``background``: compiled by the worker thread (a
+    compiles it without ``LOOP_PASSES``; ``background``: compiled by a worker thread (a
     ``Pending`` program; traced and lowered here)."""
     leaves, treedef = jax.tree.flatten(args)
     avals = [_disk_leaf(x) for x in leaves]
@@ -336,7 +344,7 @@ def tracing():
 
 def _compile(fun, args, name, key, once=False, loops=True, background=False):
     """Trace, lower and compile ``fun`` for ``args``; store it under ``key`` (unless None).
-    ``background``: the compile is the worker thread's (a ``Pending`` program)."""
+    ``background``: the compile is a worker thread's (a ``Pending`` program)."""
     with tracing():
         t0 = time.perf_counter()
         traced = jax.jit(fun, keep_unused=True).trace(*args)
@@ -463,7 +471,7 @@ def program(fun=None, *, static_argnames=(), once=False):
 
     def prefetch(*args, **kwargs):
         """Build the program these (concrete) arguments call, in the background: traced and
-        lowered now, compiled by the worker thread while the caller goes on; the call then
+        lowered now, compiled by a worker thread while the caller goes on; the call then
         waits for it (nothing where the program is cached already)."""
         traced, key, dynamic = bind(args, kwargs)
         if not traced:

@@ -935,8 +935,8 @@ def _clearances(probs, host, samples, prob_b, batched):
 
 def prefetch(prob, path, samples: int = SEGMENT_SAMPLES):
     """Build the programs ``clearance(prob, path)`` runs first in the background
-    (``_programs``' ``prefetch``: traced here, compiled by the worker thread), so that a solve
-    checking a user's start with the certificate traces its solver meanwhile. The refinement
+    (``_programs``' ``prefetch``: traced here, compiled by a worker thread), so that a solve
+    checking a user's start with the certificate compiles them beside its solver. The refinement
     rounds and grown lists that some paths need are built when they are."""
     path_b = jax.device_put(np.asarray(check_path(prob, path))[None])
     _certificate_arrays.prefetch(prob, path_b, samples, not nbm.pairs_listed(prob), False)

@@ -86,7 +86,7 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
     once): ``args`` is ``(prob, it0, tol)``, plus a ``newton_cg.Resume`` for Newton–CG;
     with ``batch_devices`` set, prob and it0 carry a leading batch axis (sharded over that
     many devices) and the program is vmapped over it; ``background``: compiled by
-    ``_programs``' worker thread (the program may be a ``Pending`` one, the seconds those of
+    a ``_programs`` worker thread (the program may be a ``Pending`` one, the seconds those of
     its trace and lowering). Returns (program, build seconds)."""
     leaves, treedef = jax.tree.flatten(args)
     parts = (solver, max_iter, max_step, batch_devices, capacity)
@@ -186,11 +186,9 @@ def _solve_cg(prob, it0, tol_arr, max_iter, max_step, check=False):
     """Newton–CG, resumed with a larger neighbour capacity whenever a list overflows.
 
     ``check``: the start's segments are still to be checked (``starts.check_segments``, the
-    certificate): its programs are compiled in the background while the solver is traced,
-    the solver's while the start is checked (the 128 dense rings' first call 0.55 s shorter, the
-    median over 14 alternating pairs of fresh processes)."""
-    if check:
-        prefetch(prob, it0.path)
+    certificate): the solver is traced and compiled in the background first, and the
+    certificate's programs traced while it compiles and compiled beside it (``_programs``:
+    why), then the start is checked while the solver still compiles."""
     capacity = None
     if newton_cg.uses_lists(prob):
         capacity = _capacity_for(int(np.max(np.asarray(nbm.solver_lists(prob, it0.path).count))))
@@ -209,6 +207,7 @@ def _solve_cg(prob, it0, tol_arr, max_iter, max_step, check=False):
         exe, ct = compiled(args, "newton-cg", int(max_iter), max_step, capacity=capacity, background=check)
         compile_time += ct
         if check:  # while the solver compiles
+            prefetch(prob, it0.path)
             check_segments(prob, it0)
             check = False
         t0 = time.perf_counter()

@@ -71,6 +71,54 @@ def test_python_numbers_and_jnp_values_of_a_problem_share_one_program():
     assert not any(getattr(x, "weak_type", True) for x in leaves)
 
 
+def test_programs_compiled_side_by_side_in_the_background_are_the_ones_asked_for():
+    # the worker threads compile two programs at once (a solver beside its certificate): each
+    # Pending program is its own, equal to jax.jit's, and waiting twice returns the same one
+    assert _programs.WORKERS >= 2
+    n = 37  # a structure no other test builds
+    xs = [jnp.linspace(0.0, 1.0, n), jnp.linspace(0.0, 2.0, n + 1)]
+    funs = [many_kernels, lambda x: jnp.sum(jnp.cos(many_kernels(x) * x))]
+    pending = [
+        _programs.build(f, (x,), name=f"side-by-side-{k}", disk=False, background=True)
+        for k, (f, x) in enumerate(zip(funs, xs))
+    ]
+    assert all(isinstance(p, _programs.Pending) for p in pending)
+    for p, f, x in zip(pending, funs, xs):
+        assert float(p(x)) == float(jax.jit(f)(x))
+        assert _programs.wait(p) is _programs.wait(p)
+
+
+def test_the_collector_is_paused_for_a_trace_only_and_left_as_the_caller_had_it(monkeypatch):
+    import gc
+
+    seen = []
+
+    def traced(x):
+        seen.append(gc.isenabled())
+        return jnp.sin(x) * 2.0
+
+    assert gc.isenabled()
+    exe = _programs.build(traced, (jnp.arange(5.0),), name="gc-paused", disk=False)
+    assert seen == [False] and gc.isenabled()  # paused while traced, on again after
+    with _programs.tracing():  # nested: the outermost resumes it
+        with _programs.tracing():
+            assert not gc.isenabled()
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    gc.disable()  # a caller that turned it off keeps it off
+    try:
+        with _programs.tracing():
+            pass
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+    monkeypatch.setenv("RVPLAN_TRACE_GC", "1")  # the switch: left on
+    seen.clear()
+    _programs.build(traced, (jnp.arange(6.0),), name="gc-on", disk=False)
+    assert seen == [True]
+    np.testing.assert_allclose(exe(jnp.arange(5.0)), np.sin(np.arange(5.0)) * 2.0)
+
+
 @pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="needs Linux /proc")
 def test_memory_mappings_stay_bounded_over_many_program_structures(small_cache):
     f = _programs.program(many_kernels)
