@@ -440,7 +440,10 @@ class Collision:
 
     def _profile(self, s):
         ok = s > 0
-        return jnp.where(ok, self.sigma / jnp.where(ok, s, 1.0) ** self.power, jnp.inf)
+        # a whole power (the default 1) as an integer power: multiplications, where a real
+        # exponent is exp(p log s) in every kernel it and its derivatives enter
+        p = int(self.power) if float(self.power).is_integer() else self.power
+        return jnp.where(ok, self.sigma / jnp.where(ok, s, 1.0) ** p, jnp.inf)
 
     def of_gap(self, s):
         """V as a function of the gap s = d_ij² − (2d)² (convex and decreasing for s > 0)."""
