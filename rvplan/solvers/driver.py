@@ -54,14 +54,14 @@ def result(state, **stats) -> Result:
     return Result(state.it, state.energy, state.gnorm, state.iteration, state.status, state.history, stats)
 
 
-def at_rounding_floor(p, grad, path, energy):
-    """A step p whose size and decrement ⟨p, g⟩ are at the rounding level of the path and of
-    J_h: the iterate is the minimiser to working precision (the gradient's rounding floor,
+def at_rounding_floor(p, decrement, path, energy):
+    """A step p whose size and ``decrement`` ⟨p, g⟩ are at the rounding level of the path and
+    of J_h: the iterate is the minimiser to working precision (the gradient's rounding floor,
     ~ eps / h⁴ in the stopping measure, may lie above a small tol for large N)."""
     eps = jnp.finfo(path.dtype).eps
     size = jnp.maximum(jnp.abs(energy), 1.0)
     path_scale = 1.0 + jnp.max(jnp.abs(path))
-    return (jnp.max(jnp.abs(p)) <= 1e3 * eps * path_scale) & (jnp.abs(jnp.sum(p * grad)) <= 1e3 * eps * size)
+    return (jnp.max(jnp.abs(p)) <= 1e3 * eps * path_scale) & (jnp.abs(decrement) <= 1e3 * eps * size)
 
 
 class Stop(NamedTuple):

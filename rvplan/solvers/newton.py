@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from . import driver
 from . import tangent as tg
-from .linalg import banded_matvec, banded_solve
+from .linalg import banded_solve
 from .status import NON_FINITE, RUNNING
 
 
@@ -111,7 +111,7 @@ def _linearised(prob, s: State) -> State:
 
 def _candidate(prob, s: State, lam, scale, max_step, start):
     """The step solving (H + λ s I) p = −g, capped, tried and scored (``start``: the first
-    turn, whose trial is the iterate itself)."""
+    turn, whose trial is the iterate itself); with gᵀp and ‖p‖²."""
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     diag, sub1, sub2 = s.hess
     eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
@@ -122,9 +122,12 @@ def _candidate(prob, s: State, lam, scale, max_step, start):
 
     # the first turn solves nothing (a branch; vmapped, a cond runs both sides: see ``_init``)
     p, ok = jax.lax.cond(start, lambda: (jnp.zeros_like(s.grad), jnp.asarray(True)), solve)
-    if max_step is not None:
-        p = p * driver.cap_step(p, max_step, (N + 1, n, m))
-    pred = -(jnp.sum(s.grad * p) + 0.5 * jnp.sum(p * banded_matvec(diag, sub1, sub2, p)))
+    gp, pp = jnp.sum(s.grad * p), jnp.sum(p * p)
+    # p solves (H + λ s I) p = −g, so pᵀHp = −gᵀp − λ s ‖p‖²: the model's decrease at c p
+    # (c ≤ 1 the cap) needs no product with H, and is a sum of two terms ≥ 0 (no cancellation)
+    c = 1.0 if max_step is None else driver.cap_step(p, max_step, (N + 1, n, m))
+    pred = c * (1.0 - 0.5 * c) * -gp + (0.5 * c * c * lam * scale) * pp
+    p, gp, pp = c * p, c * gp, c * c * pp
     trial = driver.select(start, s.it, tg.retract(prob, s.it, s.frame, p.reshape(N + 1, n, m)))
     J_nodes = tg.energy_at(prob, trial)
     clear = jax.lax.cond(start, lambda: jnp.asarray(True), lambda: tg.clear_where_feasible(prob, trial.path, J_nodes))
@@ -132,7 +135,7 @@ def _candidate(prob, s: State, lam, scale, max_step, start):
     between = ok & jnp.isfinite(J_nodes) & ~clear
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
     usable = ok & jnp.isfinite(J_t)
-    return p, ok, trial, J_t, rho, usable, negligible, between
+    return p, gp, pp, ok, trial, J_t, rho, usable, negligible, between
 
 
 def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
@@ -149,10 +152,10 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     newton_try = s.newton_next
     lam = s.damping.lam
     lam_try = jnp.where(newton_try, 0.0, lam)
-    p, ok, trial, J_t, rho, usable, negl, between = _candidate(prob, s, lam_try, scale, max_step, start)
+    p, gp, pp, ok, trial, J_t, rho, usable, negl, between = _candidate(prob, s, lam_try, scale, max_step, start)
     # A pure Newton step at the rounding level with a rounding-level decrement: the minimiser
     # to working precision.
-    floor = ~start & newton_try & ok & driver.at_rounding_floor(p, s.grad, s.it.path, s.energy)
+    floor = ~start & newton_try & ok & driver.at_rounding_floor(p, gp, s.it.path, s.energy)
     stop = driver.stopping(s.gnorm, tol, floor, s.iteration, max_iter)
     take_n = ~start & stop.go & newton_try & usable & ((rho > 0.25) | negl)
     take_d = ~start & stop.go & ~take_n & (~newton_try | (lam == 0)) & usable & ((rho > 1e-4) | negl)
@@ -166,7 +169,7 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     between_iter = between | (~newton_try & s.between_newton)
     blocked = jnp.where(decided, between_iter, s.blocked)
     status = driver.next_status(stop, s.gnorm, damping.lam > 1e12, blocked)
-    step_len = jnp.where(accept, jnp.sqrt(jnp.sum(p * p)), 0.0)
+    step_len = jnp.where(accept, jnp.sqrt(pp), 0.0)
     status = jnp.where(start & ~jnp.isfinite(J_t), NON_FINITE, status)
     hold = start | stop.any | fall_through
     k, history = driver.advance(s.iteration, s.history, hold, jnp.stack([J, jnp.nan, step_len]))

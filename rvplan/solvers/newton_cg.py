@@ -688,7 +688,7 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
             c = driver.cap_step(p, max_step, p.shape)
             p, Hp = c * p, c * Hp
         pP = jnp.sqrt(jnp.maximum(_dot(p, _apply_P(factors, p, used)), 0.0))
-        floor = driver.at_rounding_floor(p, g, it.path, s.energy)
+        floor = driver.at_rounding_floor(p, _dot(g, p), it.path, s.energy)
         return g, gn, p, Hp, k_cg, boundary, pP, delta, g0, floor, (None if prob.potential is not None else L)
 
     def first():
