@@ -238,6 +238,48 @@ def solver_lists(prob, path) -> Neighbors:
     return build_complete(prob.manifold, prob.collision, path, solver_reach(prob, path))
 
 
+#: the most agents whose partner count ``solver_count`` finds on the host (all pairs, O(n²))
+HOST_COUNT_MAX = 1024
+
+
+def solver_count(prob, path) -> int:
+    """The largest partner count of the solvers' lists (``solver_lists``) of a concrete path,
+    or more (a pair at the reach to rounding counts), never less: what a program's slots are
+    sized from. On the sphere (chords) and for flat positions it is counted on the host with
+    NumPy, in float64, the reach a relative 1e-9 wider (float32 paths: 1e3 eps; the matrix
+    distances' rounding, ~1e-15, is far below it): ``solver_lists``' two small programs (the
+    reach, the slots: ~0.35 s to compile, and once more where the count outgrows the first
+    capacity) were on the critical path of a many-agent first call (~6 s for 128 agents),
+    where this takes ~25 ms (all pairs of every node: 1,024 agents ~0.8–1.0 s against
+    0.7–1.6 s; more agents than ``HOST_COUNT_MAX`` are left to the programs), and a list that
+    overflows later is resumed with more slots anyway. Elsewhere: ``solver_lists``' count."""
+    M, col = prob.manifold, prob.collision
+    if not (isinstance(M, Sphere) or M.position_size is not None) or prob.n_agents > HOST_COUNT_MAX:
+        return int(np.max(np.asarray(solver_lists(prob, path).count)))
+    X = np.asarray(path, np.float64)  # (n, K, *ps)
+    if not isinstance(M, Sphere):
+        X = X[..., : M.position_size]
+    n, K = X.shape[:2]
+    margin = max(1e-9, 1e3 * float(np.finfo(np.asarray(path).dtype).eps))
+    seg = np.sqrt(np.sum(np.diff(X, axis=1) ** 2, -1))  # chords or plane lengths
+    if isinstance(M, Sphere):
+        seg = 2.0 * np.arcsin(np.minimum(0.5 * seg, 1.0))
+    cover = 2.0 * float(col.radius) + 2.0 * 1.01 * float(np.max(seg, initial=0.0)) + 1e-9
+    reach = max(np.inf if col.cutoff is None else float(col.cutoff), cover) * (1.0 + margin)
+    if isinstance(M, Sphere):  # θ < ρ ⟺ chord < 2 sin(ρ/2) for ρ < π; ρ ≥ π: every pair
+        reach = 2.0 * np.sin(0.5 * reach) if reach < np.pi else np.inf
+    i, j = np.arange(n)[:, None], np.arange(n)[None, :]
+    own = np.where((i + j) % 2 == 0, j > i, j < i)  # ``owns``
+    nodes = np.moveaxis(X, 1, 0)  # (K, n, d)
+    sq = np.sum(nodes * nodes, -1)
+    worst, step = 0, max(1, 2**22 // (n * n))
+    for k in range(0, K, step):
+        Y, q = nodes[k : k + step], sq[k : k + step]
+        d2 = q[:, :, None] + q[:, None, :] - 2.0 * Y @ np.swapaxes(Y, 1, 2)
+        worst = max(worst, int(np.max(np.sum((d2 < reach**2) & own, axis=2))))
+    return worst
+
+
 @program
 def _node_min(M, col, path):
     """Smallest pair distance at every node (matrix distances): (K,)."""

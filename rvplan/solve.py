@@ -191,7 +191,7 @@ def _solve_cg(prob, it0, tol_arr, max_iter, max_step, check=False):
     why), then the start is checked while the solver still compiles."""
     capacity = None
     if newton_cg.uses_lists(prob):
-        capacity = _capacity_for(int(np.max(np.asarray(nbm.solver_lists(prob, it0.path).count))))
+        capacity = _capacity_for(nbm.solver_count(prob, it0.path))
     dtype = prob.start.dtype
     # host arrays put on the device (jnp constructors would each compile a small program)
     resume = newton_cg.Resume(

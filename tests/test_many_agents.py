@@ -90,6 +90,52 @@ def test_neighbour_lists_hold_exactly_the_pairs_within_reach():
     }
 
 
+def _planar_fleet(n, cutoff, se2=False, seed=0):
+    """n agents from a jittered grid (spacing 0.25) to a shuffled one, and their straight paths."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    grid = 0.25 * np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n]
+    a = grid + rng.uniform(-0.05, 0.05, (n, 2))
+    b = grid[rng.permutation(n)] + rng.uniform(-0.05, 0.05, (n, 2))
+    M = rv.SE2() if se2 else rv.Euclidean(2)
+    pose = (lambda q: np.array([q[0], q[1], 0.3])) if se2 else (lambda q: q)
+    zero = np.zeros(3 if se2 else 2)
+    agents = [rv.Agent(start=pose(p), start_velocity=zero, end=pose(q), end_velocity=zero) for p, q in zip(a, b)]
+    prob = rv.Problem(M, agents, horizon=1.0, steps=6, collision=rv.Collision(0.01, radius=0.01, cutoff=cutoff))
+    s = np.linspace(0.0, 1.0, 7)[None, :, None]
+    ends = np.stack([pose(p) for p in a]), np.stack([pose(q) for q in b])
+    return prob, (1 - s) * ends[0][:, None] + s * ends[1][:, None]
+
+
+def test_host_partner_count_is_the_compiled_lists_count():
+    # ``solver_count`` sizes the solvers' slots without compiling: the count of the lists at
+    # the solvers' reach (never less, where a pair sits at the reach to rounding)
+    rings = dense_rings_example(40, steps=8)
+    flights = flights_example(n_agents=40, steps=12, seed=3, lengths=(0.3, 0.6), radius=0.02, cutoff=0.15)
+    cases = [
+        (rings, latitude_start(rings)),
+        (rings, alternating_start(rings)),
+        (flights, np.asarray(feasible_start(flights).path)),
+        _planar_fleet(60, 0.3),
+        _planar_fleet(60, 0.3, se2=True),
+        _planar_fleet(36, None),  # no cut-off: every pair is listed
+    ]
+    for prob, path in cases:
+        path = np.asarray(path)
+        want = int(np.max(np.asarray(nbm.solver_lists(prob, path).count)))
+        assert want > 0
+        assert nbm.solver_count(prob, path) == want
+        assert nbm.solver_count(prob, path.astype(np.float32)) >= want
+    assert nbm.solver_count(*_planar_fleet(36, None)) == 18  # owns(): 18 of an agent's 35
+    # two agents at rest exactly the reach apart: listed by the host count, not beyond it
+    prob, _ = _planar_fleet(2, 0.3)
+    at = np.zeros((2, 7, 2))
+    at[1, :, 0] = 0.3
+    assert nbm.solver_count(prob, at) == 1
+    at[1, :, 0] = 0.3 * (1 + 1e-6)
+    assert nbm.solver_count(prob, at) == int(np.max(np.asarray(nbm.solver_lists(prob, at).count))) == 0
+
+
 @pytest.mark.parametrize(
     "n, density, capacity",
     [(1024, 0.02, 40), (1000, 0.05, 40), (37, 0.5, 8), (5, 0.9, 8), (64, 0.0, 8), (64, 1.0, 8), (31, 0.3, 16)],
