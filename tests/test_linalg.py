@@ -114,3 +114,36 @@ def test_newton_with_written_out_factors_solves_as_with_lapacks(monkeypatch):
     assert abs(written.iterations - lapack.iterations) <= 1
     np.testing.assert_allclose(float(written.energy), float(lapack.energy), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(written.path), np.asarray(lapack.path), atol=1e-9)
+
+
+def test_put_is_at_set_and_add_without_a_scatter_under_vmap():
+    # static-index updates written as a pad and a select (manifolds._numerics.put): the same
+    # values as .at[].set/.add, one by one and under vmap, where .at[] becomes a scatter
+    import jax
+
+    from rvplan.manifolds._numerics import put
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(5, 4, 3)))
+    cases = [
+        (0, 1.5),
+        (slice(None, 2), 0.0),
+        ((slice(None), 0), rng.normal(size=(5, 3))),
+        ((0, 1), rng.normal(size=3)),
+        (slice(1, None), rng.normal(size=(4, 4, 3))),
+        (slice(None, -1), 2.0),
+        ((-1, slice(None), 2), rng.normal(size=4)),
+        (slice(2, 2), 3.0),  # an empty box
+    ]
+    xs = jnp.stack([x, 2.0 * x])
+    for index, value in cases:
+        for add in (False, True):
+            want = jax.vmap(lambda a: a.at[index].add(value) if add else a.at[index].set(value))(xs)
+            got = jax.vmap(lambda a: put(a, index, value, add))(xs)
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+            jaxpr = str(jax.make_jaxpr(jax.vmap(lambda a: put(a, index, value, add)))(xs))
+            assert "scatter" not in jaxpr
+    with pytest.raises(ValueError, match="step-1"):
+        put(x, slice(None, None, 2), 0.0)
+    with pytest.raises(ValueError, match="out of range"):
+        put(x, 5, 0.0)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def series_threshold(dtype) -> float:
@@ -124,3 +125,40 @@ def sum_last(a):
     for part in parts[1:]:
         total = total + part
     return jax.lax.squeeze(total, (a.ndim - 1,))
+
+
+def put(x, index, value, add=False):
+    """``x.at[index].set(value)`` (``add``: ``.at[index].add(value)``) for a static ``index``
+    of ints and step-1 slices, written as a pad and a select (a sum) against a static box.
+
+    Why: under ``vmap`` an ``.at[]`` update with a static index becomes a scatter
+    (``dynamic_update_slice``'s batching rule), and XLA:CPU's legacy kernel emitters, which
+    rvplan compiles with (``rvplan._programs.CPU_OPTIONS``), expand every scatter into a while
+    loop over its updates: kernels of their own at compile time, a loop at run time. A pad
+    and a select fuse with the work around them. Entries outside the box are ``x``'s (an
+    added −0.0 becomes +0.0)."""
+    shape = x.shape
+    index = index if isinstance(index, tuple) else (index,)
+    index = index + (slice(None),) * (len(shape) - len(index))
+    box, pads, ints = [], [], []
+    for d, (ix, size) in enumerate(zip(index, shape)):
+        if isinstance(ix, slice):
+            start, stop, step = ix.indices(size)
+            if step != 1:
+                raise ValueError(f"put: only step-1 slices, got {ix}")
+            stop = max(start, stop)
+        else:
+            start = int(ix) + (size if int(ix) < 0 else 0)
+            if not 0 <= start < size:
+                raise ValueError(f"put: index {ix} out of range for size {size}")
+            stop = start + 1
+            ints.append(d)
+        box.append(stop - start)
+        pads.append((start, size - stop))
+    v = jnp.broadcast_to(jnp.asarray(value, x.dtype), [b for d, b in enumerate(box) if d not in ints])
+    v = jax.lax.pad(jnp.expand_dims(v, ints) if ints else v, jnp.zeros((), x.dtype), [(lo, hi, 0) for lo, hi in pads])
+    if add:
+        return x + v
+    inside = np.zeros(shape, bool)
+    inside[tuple(slice(lo, size - hi) for (lo, hi), size in zip(pads, shape))] = True
+    return jnp.where(inside, v, x)

@@ -236,7 +236,7 @@ class Sphere(Manifold):
         # The Householder reflection H with H x = ∓e_n; its other rows span x⟂.
         n = self.n
         sign = jnp.where(x[n] >= 0, 1.0, -1.0).astype(x.dtype)
-        u = x.at[n].add(sign)
+        u = nx.put(x, n, sign, add=True)
         h = jnp.eye(n + 1, dtype=x.dtype) - 2.0 * jnp.outer(u, u) / _dot(u, u)
         return h[:n]
 

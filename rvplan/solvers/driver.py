@@ -22,6 +22,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .status import AT_FLOOR, BLOCKED, CONVERGED, MAX_ITER, NON_FINITE, OVERFLOW, RUNNING, STEP_FAILED
 
@@ -111,16 +112,29 @@ def next_status(stop: Stop, gnorm, failing, blocked, overflow=False):
     return jnp.where(((status == STEP_FAILED) | (status == MAX_ITER)) & blocked, BLOCKED, status)
 
 
+def write(history, k, values, columns=None, where=True):
+    """``history`` with row ``k`` set to ``values`` (in ``columns``, a static tuple; None: the
+    whole row) where ``where``: one select over the history against an index mask, not an
+    ``.at[k].set`` (a scatter at a traced row, which XLA:CPU's legacy emitters make a while
+    loop of its own)."""
+    at = (jnp.arange(history.shape[0])[:, None] == k) & where
+    if columns is not None:
+        at = at & np.isin(np.arange(history.shape[1]), columns)[None, :]
+        given = dict(zip(columns, values))
+        values = jnp.stack([jnp.asarray(given.get(c, 0.0), history.dtype) for c in range(history.shape[1])])
+    return jnp.where(at, values, history)
+
+
 def record(history, iteration, energy, gnorm):
     """History row ``iteration`` gets the energy and the gradient measure at the iterate."""
-    return history.at[iteration, 1].set(gnorm).at[iteration, 0].set(energy)
+    return write(history, iteration, (energy, gnorm), columns=(0, 1))
 
 
 def advance(iteration, history, hold, row):
     """The next iteration's counter and history: unchanged where ``hold`` (a stop, or a turn
     that did not end an iteration), else counted and its ``row`` written."""
     k = jnp.where(hold, iteration, iteration + 1)
-    return k, jnp.where(hold, history, history.at[k].set(row))
+    return k, write(history, k, row, where=~hold)
 
 
 def select(pred, new, old):

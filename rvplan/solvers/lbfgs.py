@@ -77,7 +77,7 @@ def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None, memory: int 
     gn0 = tg.node_gradient_norm(prob, g0)
     status0 = jnp.where(jnp.isfinite(J0) & jnp.isfinite(gn0), RUNNING, NON_FINITE)
     status0 = jnp.where((status0 == RUNNING) & (gn0 <= tol), CONVERGED, status0)
-    history = jnp.full((max_iter + 1, 3), jnp.nan, dtype).at[0].set(jnp.array([J0, gn0, 0.0], dtype))
+    history = driver.write(jnp.full((max_iter + 1, 3), jnp.nan, dtype), 0, jnp.stack([J0, gn0, jnp.zeros_like(J0)]))
     zeros = jnp.zeros((memory, K, b), dtype)
     state = State(
         it=it0,
@@ -162,7 +162,7 @@ def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None, memory: int 
         between = jnp.isfinite(tg.energy_at(prob, trial)) & ~segments_clear(prob, trial.path)
         status = jnp.where((status == RUNNING) & ~ok, jnp.where(between, BLOCKED, STEP_FAILED), status)
         status = jnp.where((status == RUNNING) & (k >= max_iter), MAX_ITER, status)
-        history = s.history.at[k].set(jnp.stack([J, gn, jnp.sqrt(jnp.sum(step**2))]))
+        history = driver.write(s.history, k, jnp.stack([J, gn, jnp.sqrt(jnp.sum(step**2))]))
         return State(
             it=it, energy=J, grad=g, gnorm=gn, pairs=Pairs(S, Y, count), iteration=k, status=status, history=history
         )

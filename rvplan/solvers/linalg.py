@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
 from .._programs import SMALL_LOOP_BYTES, small_loop_bytes
+from ..manifolds._numerics import put
 
 #: the largest super-block (2b rows) factorised by written-out arithmetic; larger ones call
 #: LAPACK (the written-out code grows like the block's size squared; at 8 rows, K = 129: 0.21
@@ -132,7 +133,7 @@ def _factor_scan(diag, sub1, sub2, w, r=None):
         return (F, y), (F, C, y)
 
     # The first super-block has no predecessor: an identity factor and zero coupling.
-    T = T.at[0].set(jnp.zeros_like(T[0]))
+    T = put(T, 0, 0.0)
     init = (jnp.eye(b2, dtype=diag.dtype), jnp.zeros(b2, r.dtype))
     _, (F, C, y) = jax.lax.scan(step, init, (S, T, r))
     return F, C, (y if forward else None)
@@ -205,10 +206,10 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None):
 def banded_matvec(diag, sub1, sub2, x):
     """H x for the block-pentadiagonal H (used for model decreases and tests)."""
     out = jnp.einsum("kij,kj->ki", diag, x)
-    out = out.at[1:].add(jnp.einsum("kij,kj->ki", sub1[1:], x[:-1]))
-    out = out.at[:-1].add(jnp.einsum("kji,kj->ki", sub1[1:], x[1:]))
-    out = out.at[2:].add(jnp.einsum("kij,kj->ki", sub2[2:], x[:-2]))
-    out = out.at[:-2].add(jnp.einsum("kji,kj->ki", sub2[2:], x[2:]))
+    out = put(out, slice(1, None), jnp.einsum("kij,kj->ki", sub1[1:], x[:-1]), add=True)
+    out = put(out, slice(None, -1), jnp.einsum("kji,kj->ki", sub1[1:], x[1:]), add=True)
+    out = put(out, slice(2, None), jnp.einsum("kij,kj->ki", sub2[2:], x[:-2]), add=True)
+    out = put(out, slice(None, -2), jnp.einsum("kji,kj->ki", sub2[2:], x[2:]), add=True)
     return out
 
 

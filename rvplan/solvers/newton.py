@@ -173,7 +173,7 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     status = jnp.where(start & ~jnp.isfinite(J_t), NON_FINITE, status)
     hold = start | stop.any | fall_through
     k, history = driver.advance(s.iteration, s.history, hold, jnp.stack([J, jnp.nan, step_len]))
-    history = jnp.where(start, history.at[s.iteration, 0].set(J), history)  # the start's row
+    history = driver.write(history, s.iteration, (J,), columns=(0,), where=start)  # the start's row
     return s._replace(
         it=driver.select(accept, trial, s.it),
         energy=J,

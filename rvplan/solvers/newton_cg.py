@@ -57,6 +57,7 @@ from .. import _pytree
 from .. import neighbors as nbm
 from ..clearance import listed_segments_clear, obstacles_clear
 from ..energy import agent_end_terms, agent_start_terms, agent_window_terms, end_acceleration, energy_of_path
+from ..manifolds._numerics import put
 from ..potentials import obstacle_groups
 from ..problem import flag_axis, interior_times
 from . import driver
@@ -227,7 +228,7 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, pair_diag=None):
         return gauss_newton(M, x0, B0, terms, jnp.zeros(m, dtype))
 
     H_s = jax.vmap(start)(prob.start, fr.nodes[0], prob.start_velocity, nodes[1], fr.nodes[1])
-    H_w[1, 1] = H_w[1, 1].at[:, 0].add(H_s)
+    H_w[1, 1] = put(H_w[1, 1], (slice(None), 0), H_s, add=True)
 
     # window N, each agent's share (its terms are tangent vectors at the moving end node; their
     # coordinates are taken in the basis at the current end node)
@@ -252,12 +253,12 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, pair_diag=None):
     diag = sum(place(H_all[i, i], i, 2 - i) for i in range(3))[:, 1:]
     sub1 = (place(H_all[1, 0], 1, 1) + place(H_all[2, 1], 2, 0))[:, 1:]
     sub2 = place(H_all[2, 0], 2, 0)[:, 1:]
-    sub2 = sub2.at[:, :2].set(0.0)
-    sub1 = sub1.at[:, :1].set(0.0)
+    sub2 = put(sub2, (slice(None), slice(None, 2)), 0.0)
+    sub1 = put(sub1, (slice(None), slice(None, 1)), 0.0)
     used = _used(prob, fr, dtype)  # (K, n, m)
     if pair_diag is not None:  # (N, n, m, m): nodes 1 … N, blocks 0 … N − 1
         mask = used[:N, :, :, None] * used[:N, :, None, :]
-        diag = diag.at[:, :N].add(jnp.moveaxis(pair_diag * mask, 0, 1))
+        diag = put(diag, (slice(None), slice(None, N)), jnp.moveaxis(pair_diag * mask, 0, 1), add=True)
     diag = diag + jax.vmap(jax.vmap(jnp.diag))(jnp.moveaxis(1.0 - used, 1, 0))
     return diag, sub1, sub2
 
@@ -416,7 +417,7 @@ def own_blocks(bands, pair_diag, used):
     U = jnp.moveaxis(used, 1, 0)  # (n, K, m)
     N = diag.shape[1] - 1
     if pair_diag is not None:
-        diag = diag.at[:, :N].add(jnp.moveaxis(pair_diag, 0, 1))
+        diag = put(diag, (slice(None), slice(None, N)), jnp.moveaxis(pair_diag, 0, 1), add=True)
 
     def mask(a, lag):
         prev = jnp.pad(U, [(0, 0), (lag, 0), (0, 0)])[:, : U.shape[1]]
@@ -785,9 +786,9 @@ def _matvec_factors(L, C, p):
 
     def one(L_a, C_a, x_a):
         y = jnp.einsum("sji,sj->si", L_a, x_a)  # Lᵀ x: (Lᵀ)_s = L_sᵀ, plus C_{s+1}ᵀ x_{s+1}
-        y = y.at[:-1].add(jnp.einsum("sji,sj->si", C_a[1:], x_a[1:]))
+        y = put(y, slice(None, -1), jnp.einsum("sji,sj->si", C_a[1:], x_a[1:]), add=True)
         z = jnp.einsum("sij,sj->si", L_a, y)
-        z = z.at[1:].add(jnp.einsum("sij,sj->si", C_a[1:], y[:-1]))
+        z = put(z, slice(1, None), jnp.einsum("sij,sj->si", C_a[1:], y[:-1]), add=True)
         return z
 
     z = jax.vmap(one)(L, C, x).reshape(n, -1, m)[:, :K]

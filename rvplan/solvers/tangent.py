@@ -35,6 +35,7 @@ from ..energy import (
     has_potential,
     node_potential,
 )
+from ..manifolds._numerics import put
 from ..potentials import obstacle_groups
 from ..problem import flag_array, flag_axis, interior_times, pick
 from ..sets import Mixed
@@ -148,14 +149,14 @@ def window_data(prob, it: Iterate, fr: Frame):
     bs = jnp.stack([fr.nodes[c - 1], fr.nodes[c], fr.nodes[c + 1]], axis=1)
     fixed_end, on_end = prob.agents_in(1, 2), prob.agents_in(3, 4)
     if prob.case is None:
-        free = jnp.ones((N - 1, 3, n), it.path.dtype).at[0, 0].set(0.0)
-        free = free.at[N - 2, 2].set(1.0 - flag_array(fixed_end, n, it.path.dtype))
-        on_set = jnp.zeros((N - 1, n), bool).at[N - 2].set(flag_array(on_end, n, bool))
+        free = put(jnp.ones((N - 1, 3, n), it.path.dtype), (0, 0), 0.0)
+        free = put(free, (N - 2, 2), 1.0 - flag_array(fixed_end, n, it.path.dtype))
+        on_set = put(jnp.zeros((N - 1, n), bool), N - 2, flag_array(on_end, n, bool))
         return xs, bs, free, on_set
-    free = jnp.ones((N - 1, 3), it.path.dtype).at[0, 0].set(0.0)
+    free = put(jnp.ones((N - 1, 3), it.path.dtype), (0, 0), 0.0)
     if fixed_end:
-        free = free.at[N - 2, 2].set(0.0)
-    on_set = jnp.zeros(N - 1, bool).at[N - 2].set(on_end)
+        free = put(free, (N - 2, 2), 0.0)
+    on_set = put(jnp.zeros(N - 1, bool), N - 2, on_end)
     return xs, bs, free, on_set
 
 
@@ -304,8 +305,8 @@ def _fixed_end_closed_form(prob, x, B):
     end node has no derivative)."""
     g, H = _one_node_terms(prob, prob.end, -prob.end_velocity, x, B, prob.kappa)
     n, m = g.shape
-    G = jnp.zeros((3, n, m), g.dtype).at[0].set(g)
-    return G, jnp.zeros((3, n, m, 3, n, m), H.dtype).at[0, :, :, 0].set(H)
+    G = put(jnp.zeros((3, n, m), g.dtype), 0, g)
+    return G, put(jnp.zeros((3, n, m, 3, n, m), H.dtype), (0, slice(None), slice(None), 0), H)
 
 
 def grad_and_hessian(f, z, *args):
@@ -362,21 +363,21 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     times = interior_times(prob, dtype)
     if has_potential(prob) and closed_form and prob.potential is None:
         g_p, H_p = jax.vmap(lambda x, B, t: _potential_derivatives(prob, x, B, t))(nodes[1:N], fr.nodes[1:N], times)
-        g_w = g_w.at[:, 1].add(g_p.reshape(N - 1, b))
+        g_w = put(g_w, (slice(None), 1), g_p.reshape(N - 1, b), add=True)
         H_w[1, 1] = H_w[1, 1] + H_p.reshape(N - 1, b, b)
     elif has_potential(prob):
         g_p, H_p = jax.vmap(
             lambda x, B, t: grad_and_hessian(lambda z: _node_potential_z(prob, z, x, B, t), jnp.zeros((n, m), dtype))
         )(nodes[1:N], fr.nodes[1:N], times)
-        g_w = g_w.at[:, 1].add(g_p.reshape(N - 1, b))
+        g_w = put(g_w, (slice(None), 1), g_p.reshape(N - 1, b), add=True)
         H_w[1, 1] = H_w[1, 1] + H_p.reshape(N - 1, b, b)
 
     if closed_form and prob.manifold.closed_form_windows:
         g_s, H_s = _start_closed_form(prob, nodes[1], fr.nodes[1])
     else:
         g_s, H_s = grad_and_hessian(lambda z: _start_z(prob, z, nodes[1], fr.nodes[1]), jnp.zeros((n, m), dtype))
-    g_w = g_w.at[0, 1].add(g_s.reshape(b))
-    H_w[1, 1] = H_w[1, 1].at[0].add(H_s.reshape(b, b))
+    g_w = put(g_w, (0, 1), g_s.reshape(b), add=True)
+    H_w[1, 1] = put(H_w[1, 1], 0, H_s.reshape(b, b), add=True)
 
     if closed_form and prob.manifold.closed_form_windows and prob.agents_in(2) is True:
         g_e, H_e = _fixed_end_closed_form(prob, nodes[N - 1], fr.nodes[N - 1])
@@ -393,8 +394,8 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     diag = sum(_place(H_all[i, i], i, 2 - i) for i in range(3))[1:]
     sub1 = (_place(H_all[1, 0], 1, 1) + _place(H_all[2, 1], 2, 0))[1:]
     sub2 = _place(H_all[2, 0], 2, 0)[1:]
-    sub2 = sub2.at[:2].set(0.0)
-    sub1 = sub1.at[:1].set(0.0)
+    sub2 = put(sub2, slice(None, 2), 0.0)
+    sub1 = put(sub1, slice(None, 1), 0.0)
 
     used = used_mask(prob, fr, dtype)
     diag = diag + jax.vmap(jnp.diag)(1.0 - used)
