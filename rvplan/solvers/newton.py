@@ -8,9 +8,13 @@ non-finite energy or a segment that crosses an obstacle or another agent between
 (``tangent.trial_energy``) is rejected and λ raised; accepted iterates therefore stay
 feasible along their segments, not only at their nodes.
 λ starts at 0 and is updated from the ratio ρ of actual to predicted decrease (Nielsen's
-rule). Every iteration first tries the pure Newton step (taken when ρ > 1/4) and only then,
-in the next turn of the loop and only if λ > 0, the damped one: one linear solve and one trial
-per turn. The tail is quadratic however large λ grew far from the solution. When
+rule). At every new iterate the pure Newton step is tried first (taken when ρ > 1/4) and only
+then, in the next turn of the loop and only if λ > 0, the damped one; at the same iterate again
+only damped steps (its Newton step would be the same). One trial per turn, and one linear
+solve, two where H is not positive definite: the damped step is then solved in the same turn,
+since the failed Newton step has no trial to judge (the paper's example at N = 128: 16 turns
+for its 11 iterations before, 13 after; the passing one 22 → 21; the same iterates). The tail
+is quadratic however large λ grew far from the solution. When
 the Newton step and its decrement are at the rounding level the iterate is the minimiser
 to working precision and the loop stops (status AT_FLOOR). The gradient and Hessian are
 formed at one place in the program, after accepted steps only. The whole loop is one
@@ -60,8 +64,8 @@ class State(NamedTuple):
     fresh: jax.Array  # the iterate changed: frame, gradient and Hessian must be formed again
     frame: tg.Frame  # tangent bases at ``it``
     blocked: jax.Array  # the last trials were feasible at the nodes but crossed a barrier between them
-    newton_next: jax.Array  # the next turn tries the pure Newton step (else the damped one, same iteration)
-    between_newton: jax.Array  # this iteration's Newton trial crossed a barrier between nodes
+    newton_next: jax.Array  # the next turn is at a new iterate: it tries the pure Newton step first
+    between_newton: jax.Array  # the Newton trial at this iterate crossed a barrier between nodes
     first: jax.Array  # before the first turn (which evaluates the start: ``_step``)
 
 
@@ -109,19 +113,37 @@ def _linearised(prob, s: State) -> State:
     return s._replace(frame=fr, grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
 
 
-def _candidate(prob, s: State, lam, scale, max_step, start):
+def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
     """The step solving (H + λ s I) p = −g, capped, tried and scored (``start``: the first
-    turn, whose trial is the iterate itself); with gᵀp and ‖p‖²."""
+    turn, whose trial is the iterate itself; ``newton_try``: the pure Newton step, λ = 0, and
+    where H is not positive definite and λ > 0 the damped one instead, in the same turn:
+    ``fell``); with gᵀp and ‖p‖²."""
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     diag, sub1, sub2 = s.hess
     eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
 
     def solve():
-        p, ok = banded_solve(diag + (lam * scale) * eye, sub1, sub2, -s.grad)
-        return jnp.where(ok, p, 0.0), ok
+        # at most two factorisations, one copy of the code: the pure Newton step's (λ = 0),
+        # then, where H is not positive definite and λ > 0, the damped step's (there is no
+        # Newton trial to judge, and the damped step would be the next turn's anyway)
+        lam0 = jnp.where(newton_try, 0.0, lam)
+
+        def again(c):
+            tries, _, ok = c
+            return (tries == 0) | ((tries == 1) & ~ok & newton_try & (lam > 0))
+
+        def attempt(c):
+            tries, _, _ = c
+            p, ok = banded_solve(diag + (jnp.where(tries == 0, lam0, lam) * scale) * eye, sub1, sub2, -s.grad)
+            return tries + 1, jnp.where(ok, p, 0.0), ok
+
+        tries, p, ok = jax.lax.while_loop(again, attempt, (jnp.asarray(0), jnp.zeros_like(s.grad), jnp.asarray(False)))
+        return p, ok, tries == 2
 
     # the first turn solves nothing (a branch; vmapped, a cond runs both sides: see ``_init``)
-    p, ok = jax.lax.cond(start, lambda: (jnp.zeros_like(s.grad), jnp.asarray(True)), solve)
+    no = jnp.asarray(False)
+    p, ok, fell = jax.lax.cond(start, lambda: (jnp.zeros_like(s.grad), jnp.asarray(True), no), solve)
+    lam = jnp.where(newton_try & ~fell, 0.0, lam)  # the λ of the step solved
     gp, pp = jnp.sum(s.grad * p), jnp.sum(p * p)
     # p solves (H + λ s I) p = −g, so pᵀHp = −gᵀp − λ s ‖p‖²: the model's decrease at c p
     # (c ≤ 1 the cap) needs no product with H, and is a sum of two terms ≥ 0 (no cancellation)
@@ -135,7 +157,7 @@ def _candidate(prob, s: State, lam, scale, max_step, start):
     between = ok & jnp.isfinite(J_nodes) & ~clear
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
     usable = ok & jnp.isfinite(J_t)
-    return p, gp, pp, ok, trial, J_t, rho, usable, negligible, between
+    return p, gp, pp, ok, fell, trial, J_t, rho, usable, negligible, between
 
 
 def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
@@ -145,14 +167,17 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     start = s.first
     s = _linearised(prob, s)
     scale = jnp.mean(jnp.abs(jnp.diagonal(s.hess[0], axis1=1, axis2=2)))
-    # One candidate per turn: the pure Newton step (λ = 0), taken whenever it is good
-    # (ρ > 1/4), which makes convergence quadratic however large λ became; when it is
-    # not and λ > 0, the damped step at the same iterate in the next turn (same
-    # iteration). At λ = 0 the two coincide and the Newton step is judged as the damped.
-    newton_try = s.newton_next
+    # One trial per turn. At a new iterate the pure Newton step (λ = 0), taken whenever it
+    # is good (ρ > 1/4), which makes convergence quadratic however large λ became; when it
+    # is not and λ > 0, the damped step at the same iterate in the next turn (same
+    # iteration), or in this turn where H is not positive definite (``fell``). At λ = 0 the
+    # two coincide and the Newton step is judged as the damped. At an iterate whose Newton
+    # step was already judged, only damped steps (the Newton step would be the same again).
     lam = s.damping.lam
-    lam_try = jnp.where(newton_try, 0.0, lam)
-    p, gp, pp, ok, trial, J_t, rho, usable, negl, between = _candidate(prob, s, lam_try, scale, max_step, start)
+    p, gp, pp, ok, fell, trial, J_t, rho, usable, negl, between = _candidate(
+        prob, s, s.newton_next, lam, scale, max_step, start
+    )
+    newton_try = s.newton_next & ~fell  # this turn's trial is the pure Newton step
     # A pure Newton step at the rounding level with a rounding-level decrement: the minimiser
     # to working precision.
     floor = ~start & newton_try & ok & driver.at_rounding_floor(p, gp, s.it.path, s.energy)
@@ -183,8 +208,9 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
         history=history,
         fresh=accept,
         blocked=blocked,
-        newton_next=~fall_through,
-        between_newton=fall_through & between,
+        newton_next=accept | start,
+        # the Newton trial's at this iterate (a failed factorisation has none)
+        between_newton=~accept & jnp.where(s.newton_next, newton_try & between, s.between_newton),
         first=jnp.asarray(False),
     )
 
