@@ -293,10 +293,11 @@ def test_newton_cg_keeps_its_system_after_a_rejected_trial_without_changing_an_i
     init = latitude_start(prob)
     kept = rv.solve(prob, init=init, method="newton-cg")
     hk = np.asarray(kept.history)
-    # the turns before the end game (gradient measure above 1e-2), where two programs' rounding
+    # the turns before the end game (gradient measure above 1), where two programs' rounding
     # (the same arithmetic in other kernels: 1e-13 apart at LLVM level 0) cannot yet decide the
-    # path; a wrong kept system changes the turn after a rejection at O(1)
-    early = int(np.flatnonzero(hk[1:, 1] < 1e-2)[0]) + 1
+    # path (it grows as the gradient falls: 1e-10 at a measure of 15, 5e-9 at 0.24, 3e-7 at 5e-4);
+    # a wrong kept system changes the turn after a rejection at O(1)
+    early = int(np.flatnonzero(hk[1:, 1] < 1.0)[0]) + 1
     assert kept.converged and int(np.sum(hk[1:early, 2] == 0)) >= 3
     monkeypatch.setattr(ncg, "KEEP_SYSTEM", False)
     monkeypatch.setenv("RVPLAN_CACHE", "0")  # neither read nor store the program traced without it

@@ -152,7 +152,14 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
     p, gp, pp = c * p, c * gp, c * c * pp
     trial = driver.select(start, s.it, tg.retract(prob, s.it, s.frame, p.reshape(N + 1, n, m)))
     J_nodes = tg.energy_at(prob, trial)
-    clear = jax.lax.cond(start, lambda: jnp.asarray(True), lambda: tg.clear_where_feasible(prob, trial.path, J_nodes))
+    # The segment test only for a trial that could be taken: one whose node energy fails the
+    # weakest acceptance test (ρ > 1e-4, or a negligible step) is rejected whatever its
+    # segments, and a failed factorisation has no trial (the verdicts are the same; what a
+    # stall is blamed on, ``blocked``, then concerns only trials that would have been taken).
+    rho_nodes, negligible_nodes = driver.model_ratio(s.energy, J_nodes, pred)
+    takeable = ~start & ok & jnp.isfinite(J_nodes) & ((rho_nodes > 1e-4) | negligible_nodes)
+    yes = jnp.asarray(True)
+    clear = jax.lax.cond(takeable, lambda: tg.clear_where_feasible(prob, trial.path, J_nodes), lambda: yes)
     J_t = jnp.where(clear, J_nodes, jnp.inf)
     between = ok & jnp.isfinite(J_nodes) & ~clear
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
