@@ -99,8 +99,9 @@ def _row_chunks(n):
 
 
 def owns(i, j):
-    """Whether the pair {i, j} (i ≠ j) is listed under i: exactly one of owns(i, j), owns(j, i)."""
-    return jnp.where((i + j) % 2 == 0, j > i, j < i)
+    """Whether the pair {i, j} (i ≠ j) is listed under i: exactly one of owns(i, j), owns(j, i).
+    Operators only: the same on NumPy's index arrays (``solver_count``) as on JAX's."""
+    return ((i + j) % 2 == 0) == (j > i)  # even: under the smaller index, odd: the larger
 
 
 #: bits per word of ``first_true``'s packed rows
@@ -195,9 +196,14 @@ def solver_reach(prob, path):
     compiled (no op-by-op dispatch, each op of which would compile on its first use)."""
     col = prob.collision
     lengths = segment_lengths(prob.manifold, col, path)
-    cover = 2.0 * col.radius + 2.0 * 1.01 * jnp.max(lengths) + 1e-9
     cut = jnp.inf if col.cutoff is None else jnp.asarray(col.cutoff, path.dtype)
-    return jnp.maximum(cut, cover)
+    return jnp.maximum(cut, _cover(col.radius, jnp.max(lengths)))
+
+
+def _cover(radius, longest):
+    """2d plus both agents' segment lengths (1 % wider), the least reach of the solvers' lists
+    (``solver_reach``, ``solver_count``: arrays or floats)."""
+    return 2.0 * radius + 2.0 * 1.01 * longest + 1e-9
 
 
 def pair_potential(M, col, X, nbr_k, valid_k):
@@ -264,12 +270,11 @@ def solver_count(prob, path) -> int:
     seg = np.sqrt(np.sum(np.diff(X, axis=1) ** 2, -1))  # chords or plane lengths
     if isinstance(M, Sphere):
         seg = 2.0 * np.arcsin(np.minimum(0.5 * seg, 1.0))
-    cover = 2.0 * float(col.radius) + 2.0 * 1.01 * float(np.max(seg, initial=0.0)) + 1e-9
+    cover = _cover(float(col.radius), float(np.max(seg, initial=0.0)))
     reach = max(np.inf if col.cutoff is None else float(col.cutoff), cover) * (1.0 + margin)
     if isinstance(M, Sphere):  # θ < ρ ⟺ chord < 2 sin(ρ/2) for ρ < π; ρ ≥ π: every pair
         reach = 2.0 * np.sin(0.5 * reach) if reach < np.pi else np.inf
-    i, j = np.arange(n)[:, None], np.arange(n)[None, :]
-    own = np.where((i + j) % 2 == 0, j > i, j < i)  # ``owns``
+    own = owns(np.arange(n)[:, None], np.arange(n)[None, :])
     nodes = np.moveaxis(X, 1, 0)  # (K, n, d)
     sq = np.sum(nodes * nodes, -1)
     worst, step = 0, max(1, 2**22 // (n * n))

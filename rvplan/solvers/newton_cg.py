@@ -646,7 +646,7 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
         return Linear(g, gn, bands, pairs, factors)
 
     def linearised():
-        """(g, ‖g‖ measure, p, Hp, CG steps, on boundary, ‖p‖_P, radius, g0, rounding floor, system)."""
+        """(g, ‖g‖ measure, p, Hp, gᵀp, CG steps, on boundary, ‖p‖_P, radius, g0, rounding floor, system)."""
         if prob.potential is None:
             # J_h but the pair terms is a sum over agents: every agent's gradient and banded
             # Hessian as the banded Newton forms them (written-out derivatives), one linear map
@@ -689,17 +689,19 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
             c = driver.cap_step(p, max_step, p.shape)
             p, Hp = c * p, c * Hp
         pP = jnp.sqrt(jnp.maximum(_dot(p, _apply_P(factors, p, used)), 0.0))
-        floor = driver.at_rounding_floor(p, _dot(g, p), it.path, s.energy)
-        return g, gn, p, Hp, k_cg, boundary, pP, delta, g0, floor, (None if prob.potential is not None else L)
+        gp = _dot(g, p)
+        floor = driver.at_rounding_floor(p, gp, it.path, s.energy)
+        return g, gn, p, Hp, gp, k_cg, boundary, pP, delta, g0, floor, (None if prob.potential is not None else L)
 
     def first():
         zero, no = jnp.zeros_like(Z0), jnp.asarray(False)
         inf = jnp.asarray(jnp.inf, dtype)
-        return zero, inf, zero, zero, jnp.asarray(0), no, jnp.zeros((), dtype), s.delta, s.g0, no, s.lin
+        nil = jnp.zeros((), dtype)
+        return zero, inf, zero, zero, nil, jnp.asarray(0), no, nil, s.delta, s.g0, no, s.lin
 
-    g, gn, p, Hp, k_cg, boundary, pP, delta, g0, floor, lin_now = jax.lax.cond(fresh, first, linearised)
+    g, gn, p, Hp, gp, k_cg, boundary, pP, delta, g0, floor, lin_now = jax.lax.cond(fresh, first, linearised)
     history = jnp.where(fresh, s.history, driver.record(s.history, s.iteration, s.energy, gn))
-    pred = -(_dot(g, p) + 0.5 * _dot(p, Hp))
+    pred = -(gp + 0.5 * _dot(p, Hp))
     stop = driver.stopping(gn, tol, ~boundary & floor, s.iteration, max_iter)
     stop = driver.Stop(stop.done & ~fresh, stop.floor & ~fresh, stop.limit & ~fresh, stop.go | fresh)
 
