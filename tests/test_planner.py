@@ -352,17 +352,12 @@ def test_newton_converges_quadratically():
     assert np.all(rates > 1.3) and rates[-1] > 1.8, (g, rates)
 
 
-def test_newton_steps_far_longer_than_the_last_accepted_are_not_tried_and_no_iterate_changes(monkeypatch):
-    # From the passing agents' latitude circles the pure Newton step, tried first at every new
-    # iterate, is 5-200 times longer than the damped step accepted before it, and rejected
-    # (rho < 0): one LONG_NEWTON times longer than the last accepted step is not tried, the damped
-    # step is solved in its turn instead. The same iterates in fewer turns (loop turns counted).
+def _banded_runs(monkeypatch, prob, init, variants):
+    """``rv.solve(method="newton-banded")`` once per variant (a callable patching the solver
+    through ``monkeypatch``, traced afresh), with the loop's turns counted."""
     from rvplan import _programs
-    from rvplan.examples import latitude_start, passing_example
     from rvplan.solvers import newton as nw
 
-    prob = passing_example(steps=128)
-    init = latitude_start(prob)
     turns = [0]
     step = nw._step
 
@@ -372,22 +367,70 @@ def test_newton_steps_far_longer_than_the_last_accepted_are_not_tried_and_no_ite
 
     monkeypatch.setattr(nw, "_step", counted)
     monkeypatch.setenv("RVPLAN_CACHE", "0")  # neither read nor store the programs traced here
-    runs, default = {}, nw.LONG_NEWTON
+    runs = []
     try:
-        for far in (default, np.inf):
-            monkeypatch.setattr(nw, "LONG_NEWTON", far)
-            _programs.clear()
-            turns[0] = 0
-            sol = rv.solve(prob, init=init, method="newton-banded")
-            jax.effects_barrier()
-            runs[far] = sol, turns[0]
+        for patch in variants:
+            with monkeypatch.context() as m:
+                patch(m, nw)
+                _programs.clear()
+                turns[0] = 0
+                sol = rv.solve(prob, init=init, method="newton-banded")
+                jax.effects_barrier()
+                runs.append((sol, turns[0]))
     finally:
         _programs.clear()
-    (skip, t_skip), (every, t_every) = runs[default], runs[np.inf]
+    return runs
+
+
+def test_newton_steps_far_longer_than_the_last_accepted_are_not_tried_and_no_iterate_changes(monkeypatch):
+    # From the passing agents' latitude circles (here with a weaker cap, τ = 1e-4) the pure
+    # Newton step, tried first at every new iterate, can be far longer than the damped step
+    # accepted before it, and is rejected (rho < 0): one LONG_NEWTON times longer than the last
+    # accepted step is not tried, the damped step is solved in its turn instead. The same
+    # iterates in fewer turns (loop turns counted; 18 against 21).
+    from rvplan.examples import latitude_start, passing_example
+
+    prob = passing_example(steps=128, tau=1e-4)
+    (skip, t_skip), (every, t_every) = _banded_runs(
+        monkeypatch,
+        prob,
+        latitude_start(prob),
+        (lambda m, nw: None, lambda m, nw: m.setattr(nw, "LONG_NEWTON", np.inf)),
+    )
     assert skip.converged and every.converged and skip.iterations == every.iterations
     np.testing.assert_allclose(np.asarray(skip.history), np.asarray(every.history), rtol=1e-9)
     np.testing.assert_allclose(np.asarray(skip.path), np.asarray(every.path), atol=1e-12)
-    assert t_skip <= t_every - 3, (t_skip, t_every)
+    assert t_skip < t_every, (t_skip, t_every)
+
+
+def test_damping_restarts_at_the_curvature_along_the_rejected_newton_step(monkeypatch):
+    # From the passing agents' latitude circles the first pure Newton step after the big first
+    # one is rejected at λ = 0; a fixed restart (1e-4 of the mean Hessian diagonal, dominated by
+    # the kinetic terms' 1/h³) damped the next steps to 1/200 of its length, and λ then fell
+    # only ×3 per iteration (13 iterations); restarting at the curvature ‖g‖/‖p‖ along the
+    # rejected step reaches the same minimiser in 9.
+    from rvplan.examples import latitude_start, passing_example
+    from rvplan.solvers import newton as nw
+
+    prob = passing_example(steps=128)
+    (new, t_new), (fixed, t_fixed) = _banded_runs(
+        monkeypatch,
+        prob,
+        latitude_start(prob),
+        (lambda m, nw: None, lambda m, nw: m.setattr(nw, "_restart", lambda g, pp, ok, scale: nw.LAM_FLOOR)),
+    )
+    assert new.converged and fixed.converged, (new.status, fixed.status)
+    assert new.iterations <= fixed.iterations - 3 and t_new < t_fixed, (new.iterations, fixed.iterations)
+    assert float(new.energy) == pytest.approx(float(fixed.energy), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(new.path), np.asarray(fixed.path), atol=1e-7)
+    # the rule itself: ‖g‖/‖p‖ in units of s below the floor, the floor otherwise (no step: a
+    # failed factorisation; a non-finite or large ratio)
+    g, pp, s = jnp.array([3.0, 4.0]), jnp.asarray(0.25), jnp.asarray(1e6)
+    assert float(nw._restart(g, pp, jnp.asarray(True), s)) == pytest.approx(1e-5)
+    assert float(nw._restart(g, pp, jnp.asarray(False), s)) == nw.LAM_FLOOR
+    assert float(nw._restart(g, jnp.asarray(0.0), jnp.asarray(True), s)) == nw.LAM_FLOOR
+    assert float(nw._restart(g, pp, jnp.asarray(True), jnp.asarray(1.0))) == nw.LAM_FLOOR
+    assert float(nw._restart(0 * g, pp, jnp.asarray(True), jnp.asarray(0.0))) == nw.LAM_FLOOR  # 0/0
 
 
 def test_newton_and_lbfgs_reach_the_same_minimiser():

@@ -16,7 +16,9 @@ since the failed Newton step has no trial to judge (the paper's example at N = 1
 for its 11 iterations before, 13 after; the passing one 22 → 21; the same iterates); likewise
 where the Newton step is ``LONG_NEWTON`` (30) times longer than the last accepted step: it is
 not tried (the passing one at N = 128: 20 → 17 turns, the start's included; the same
-iterates). The tail
+iterates). Where the pure Newton step is rejected at λ = 0, λ restarts at the curvature along
+it (``_restart``), not at a fixed 1e-4 (the passing one: 13 → 9 iterations, 17 → 12 turns).
+The tail
 is quadratic however large λ grew far from the solution. When
 the Newton step and its decrement are at the rounding level the iterate is the minimiser
 to working precision and the loop stops (status AT_FLOOR). The gradient and Hessian are
@@ -46,6 +48,9 @@ from .status import NON_FINITE, RUNNING
 #: iterations instead of 69, at 4 83.
 LONG_NEWTON = 30.0
 
+#: the least λ after a rejected damped step, and the λ after a failed factorisation at λ = 0
+LAM_FLOOR = 1e-4
+
 
 class Damping(NamedTuple):
     """The Levenberg–Marquardt damping of (H + λ s I) p = −g."""
@@ -54,14 +59,28 @@ class Damping(NamedTuple):
     nu: jax.Array  # its growth factor after a rejected step (Nielsen)
 
 
-def _damped(d: Damping, rho, accept, decided) -> Damping:
+def _damped(d: Damping, rho, accept, decided, restart) -> Damping:
     """Nielsen's update from the ratio ρ of actual to predicted decrease: down after an
     accepted step (to 0 once negligible), up after a rejected one (``decided``: the turn
-    ended an iteration), unchanged otherwise."""
-    lam_up = jnp.maximum(d.lam * d.nu, 1e-4)
+    ended an iteration), unchanged otherwise; from λ = 0 up to ``restart``
+    (``_restart``)."""
+    lam_up = jnp.where(d.lam == 0, restart, jnp.maximum(d.lam * d.nu, LAM_FLOOR))
     lam_down = d.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
     lam = jnp.where(accept, jnp.where(lam_down < 1e-12, 0.0, lam_down), jnp.where(decided, lam_up, d.lam))
     return Damping(lam, jnp.where(accept, 2.0, jnp.where(decided, d.nu * 2.0, d.nu)))
+
+
+def _restart(g, pp, ok, scale):
+    """The λ after a rejected pure Newton step p (λ = 0; ``pp`` = ‖p‖², capped): the
+    curvature along it, ‖g‖ / ‖p‖ (= ‖Hp‖ / ‖p‖ uncapped) in units of s, where that is below
+    ``LAM_FLOOR`` (which a failed factorisation, with no step, gets): along an eigenvector of H
+    the damped step is then half the rejected one. The floor alone, in units of the mean
+    diagonal that the kinetic terms' 1/h³ dominate, was 80 times that on the passing example's
+    latitude start (N = 128: λ s 1.2e3 against 15; the damped steps 0.0065 long against 0.17,
+    the rejected one 1.3, accepted with ρ ≈ 1 while λ fell ×3 per iteration): 13 → 9
+    iterations, at N = 1024 21 → 9."""
+    curvature = jnp.sqrt(jnp.sum(g * g) / jnp.where(pp > 0, pp, 1.0)) / scale
+    return jnp.where(ok & (pp > 0) & (curvature < LAM_FLOOR), curvature, LAM_FLOOR)
 
 
 class State(NamedTuple):
@@ -216,7 +235,7 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     accept = take_n | take_d
     fall_through = ~start & stop.go & ~accept & newton_try & (lam > 0)  # the damped step next turn
     decided = ~start & stop.go & ~fall_through
-    damping = _damped(s.damping, rho, accept, decided)
+    damping = _damped(s.damping, rho, accept, decided, _restart(s.grad, pp, ok, scale))
     J = jnp.where(accept | start, J_t, s.energy)
     # Either trial of this iteration was feasible at the nodes but crossed a barrier between
     # them: when the solve then stalls (λ runs away, or max_iter), that is the reason.
