@@ -433,6 +433,21 @@ def test_damping_restarts_at_the_curvature_along_the_rejected_newton_step(monkey
     assert float(nw._restart(0 * g, pp, jnp.asarray(True), jnp.asarray(0.0))) == nw.LAM_FLOOR  # 0/0
 
 
+def test_damping_near_an_indefinite_hessian_rises_by_nielsens_factor_not_to_the_floor():
+    # The paper's example with T = 2: its Hessian turns indefinite along the way, and each damped
+    # factorisation that failed there threw λ s from just below the definiteness bound (~1e-2) to
+    # the floor's 1.6e2; ten accepted steps of ×3 decrease later it failed again: 200 iterations
+    # (max_iter) at J_h 28.2148 with the gradient measure 1.4e-3. Raised by Nielsen's factor, the
+    # solve converges (the last Newton step's factorisation succeeds: a strict local minimum).
+    from rvplan.examples import sphere_example
+
+    prob = sphere_example(steps=128, horizon=2.0)
+    sol = rv.solve(prob, init=feasible_start(prob).path, method="newton-banded")
+    assert sol.converged, (sol.status, sol.iterations, float(sol.grad_norm))
+    assert sol.iterations < 120 and float(sol.energy) < 28.2147, (sol.iterations, float(sol.energy))
+    assert float(sol.grad_norm) < 1e-6
+
+
 def test_newton_and_lbfgs_reach_the_same_minimiser():
     prob, _ = latitude_problem(16, phi=1.0, with_potential=True)
     newton = rv.solve(prob)

@@ -17,7 +17,8 @@ for its 11 iterations before, 13 after; the passing one 22 → 21; the same iter
 where the Newton step is ``LONG_NEWTON`` (30) times longer than the last accepted step: it is
 not tried (the passing one at N = 128: 20 → 17 turns, the start's included; the same
 iterates). Where the pure Newton step is rejected at λ = 0, λ restarts at the curvature along
-it (``_restart``), not at a fixed 1e-4 (the passing one: 13 → 9 iterations, 17 → 12 turns).
+it (``_restart``), not at a fixed 1e-4 (the passing one: 13 → 9 iterations, 17 → 12 turns),
+and a failed damped factorisation raises λ by Nielsen's factor, not to that floor (``_damped``).
 The tail
 is quadratic however large λ grew far from the solution. When
 the Newton step and its decrement are at the rounding level the iterate is the minimiser
@@ -59,12 +60,17 @@ class Damping(NamedTuple):
     nu: jax.Array  # its growth factor after a rejected step (Nielsen)
 
 
-def _damped(d: Damping, rho, accept, decided, restart) -> Damping:
+def _damped(d: Damping, rho, accept, decided, restart, factored) -> Damping:
     """Nielsen's update from the ratio ρ of actual to predicted decrease: down after an
     accepted step (to 0 once negligible), up after a rejected one (``decided``: the turn
-    ended an iteration), unchanged otherwise; from λ = 0 up to ``restart``
-    (``_restart``)."""
-    lam_up = jnp.where(d.lam == 0, restart, jnp.maximum(d.lam * d.nu, LAM_FLOOR))
+    ended an iteration), unchanged otherwise; from λ = 0 up to ``restart`` (``_restart``).
+    After a rejected trial λ is raised to ``LAM_FLOOR`` at least, after a failed damped
+    factorisation (not ``factored``: H + λ s I not positive definite) by Nielsen's factor
+    alone: near an indefinite H the floor threw λ s from just below the definiteness bound
+    to 2·10⁴ times it (the paper's example with T = 2, N = 128: ten iterations of ×3 decrease
+    back each time, 200 iterations without converging; now 78, converged)."""
+    up = d.lam * d.nu
+    lam_up = jnp.where(d.lam == 0, restart, jnp.where(factored, jnp.maximum(up, LAM_FLOOR), up))
     lam_down = d.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
     lam = jnp.where(accept, jnp.where(lam_down < 1e-12, 0.0, lam_down), jnp.where(decided, lam_up, d.lam))
     return Damping(lam, jnp.where(accept, 2.0, jnp.where(decided, d.nu * 2.0, d.nu)))
@@ -235,7 +241,7 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     accept = take_n | take_d
     fall_through = ~start & stop.go & ~accept & newton_try & (lam > 0)  # the damped step next turn
     decided = ~start & stop.go & ~fall_through
-    damping = _damped(s.damping, rho, accept, decided, _restart(s.grad, pp, ok, scale))
+    damping = _damped(s.damping, rho, accept, decided, _restart(s.grad, pp, ok, scale), ok)
     J = jnp.where(accept | start, J_t, s.energy)
     # Either trial of this iteration was feasible at the nodes but crossed a barrier between
     # them: when the solve then stalls (λ runs away, or max_iter), that is the reason.
