@@ -407,12 +407,12 @@ def test_damping_restarts_at_the_curvature_along_the_rejected_newton_step(monkey
     # From the passing agents' latitude circles the first pure Newton step after the big first
     # one is rejected at λ = 0; a fixed restart (1e-4 of the mean Hessian diagonal, dominated by
     # the kinetic terms' 1/h³) damped the next steps to 1/200 of its length, and λ then fell
-    # only ×3 per iteration (13 iterations); restarting at the curvature ‖g‖/‖p‖ along the
-    # rejected step reaches the same minimiser in 9.
+    # only ×3 per iteration (N = 64: 11 iterations; 13 at N = 128); restarting at the curvature
+    # ‖g‖/‖p‖ along the rejected step reaches the same minimiser in 9.
     from rvplan.examples import latitude_start, passing_example
     from rvplan.solvers import newton as nw
 
-    prob = passing_example(steps=128)
+    prob = passing_example(steps=64)
     (new, t_new), (fixed, t_fixed) = _banded_runs(
         monkeypatch,
         prob,
@@ -420,7 +420,7 @@ def test_damping_restarts_at_the_curvature_along_the_rejected_newton_step(monkey
         (lambda m, nw: None, lambda m, nw: m.setattr(nw, "_restart", lambda g, pp, ok, scale: nw.LAM_FLOOR)),
     )
     assert new.converged and fixed.converged, (new.status, fixed.status)
-    assert new.iterations <= fixed.iterations - 3 and t_new < t_fixed, (new.iterations, fixed.iterations)
+    assert new.iterations <= fixed.iterations - 2 and t_new < t_fixed, (new.iterations, fixed.iterations)
     assert float(new.energy) == pytest.approx(float(fixed.energy), rel=1e-12)
     np.testing.assert_allclose(np.asarray(new.path), np.asarray(fixed.path), atol=1e-7)
     # the rule itself: ‖g‖/‖p‖ in units of s below the floor, the floor otherwise (no step: a
@@ -431,6 +431,21 @@ def test_damping_restarts_at_the_curvature_along_the_rejected_newton_step(monkey
     assert float(nw._restart(g, jnp.asarray(0.0), jnp.asarray(True), s)) == nw.LAM_FLOOR
     assert float(nw._restart(g, pp, jnp.asarray(True), jnp.asarray(1.0))) == nw.LAM_FLOOR
     assert float(nw._restart(0 * g, pp, jnp.asarray(True), jnp.asarray(0.0))) == nw.LAM_FLOOR  # 0/0
+
+
+def test_a_failed_newton_factorisation_at_zero_damping_is_followed_by_the_damped_step_in_its_turn():
+    # The paper's example's detour start has an indefinite Hessian: the pure Newton step's
+    # factorisation fails at λ = 0. That turn used to end as a rejected iteration (a zero step
+    # in the history) that only set λ to the floor; the damped step at the floor is now solved and
+    # tried in the same turn: every recorded iteration moves, and the start's energy falls at once.
+    from rvplan.examples import sphere_example
+
+    prob = sphere_example(steps=64)
+    sol = rv.solve(prob, init=feasible_start(prob).path, method="newton-banded")
+    assert sol.converged, sol.status
+    h = np.asarray(sol.history)[: sol.iterations + 1]
+    assert np.all(h[1:, 2] > 0), h[:, 2]  # no iteration without a step
+    assert h[1, 0] < 0.5 * h[0, 0], h[:2, 0]
 
 
 def test_damping_near_an_indefinite_hessian_rises_by_nielsens_factor_not_to_the_floor():

@@ -11,9 +11,10 @@ feasible along their segments, not only at their nodes.
 rule). At every new iterate the pure Newton step is tried first (taken when ρ > 1/4) and only
 then, in the next turn of the loop and only if λ > 0, the damped one; at the same iterate again
 only damped steps (its Newton step would be the same). One trial per turn, and one linear
-solve, two where H is not positive definite: the damped step is then solved in the same turn,
-since the failed Newton step has no trial to judge (the paper's example at N = 128: 16 turns
-for its 11 iterations before, 13 after; the passing one 22 → 21; the same iterates); likewise
+solve, two where H is not positive definite: the damped step is then solved in the same turn
+(at λ = 0 with λ = ``LAM_FLOOR``), since the failed Newton step has no trial to judge (the
+paper's example at N = 128: 16 turns for its 11 iterations before, 13 after, and 12 for 10 since
+the same holds at λ = 0; the passing one 22 → 21; the same iterates); likewise
 where the Newton step is ``LONG_NEWTON`` (30) times longer than the last accepted step: it is
 not tried (the passing one at N = 128: 20 → 17 turns, the start's included; the same
 iterates). Where the pure Newton step is rejected at λ = 0, λ restarts at the curvature along
@@ -157,27 +158,28 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
     """The step solving (H + λ s I) p = −g, capped, tried and scored (``start``: the first
     turn, whose trial is the iterate itself; ``newton_try``: the pure Newton step, λ = 0, and
     where H is not positive definite, or the step is ``LONG_NEWTON`` times longer than the
-    last accepted one, and λ > 0 the damped one instead, in the same turn: ``fell``); with gᵀp
-    and ‖p‖²."""
+    last accepted one and λ > 0, the damped one instead, in the same turn: ``fell``; at λ = 0
+    with ``LAM_FLOOR``, the λ the failed turn used to set for the next); with gᵀp and ‖p‖²."""
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     diag, sub1, sub2 = s.hess
     eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
+    lam_fell = jnp.where(lam > 0, lam, LAM_FLOOR)
 
     def solve():
         # at most two factorisations, one copy of the code: the pure Newton step's (λ = 0),
-        # then, where H is not positive definite or the step is far longer than the last
-        # accepted one, and λ > 0, the damped step's (there is no Newton trial to judge, and
+        # then, where H is not positive definite, or the step is far longer than the last
+        # accepted one and λ > 0, the damped step's (there is no Newton trial to judge, and
         # the damped step would be the next turn's anyway)
         lam0 = jnp.where(newton_try, 0.0, lam)
 
         def again(carry):
             tries, _, ok, c, pp = carry
             far = c * c * pp > (LONG_NEWTON * s.last_step) ** 2  # the capped step's length
-            return (tries == 0) | ((tries == 1) & (~ok | far) & newton_try & (lam > 0))
+            return (tries == 0) | ((tries == 1) & newton_try & (~ok | (far & (lam > 0))))
 
         def attempt(carry):
             tries = carry[0]
-            p, ok = banded_solve(diag + (jnp.where(tries == 0, lam0, lam) * scale) * eye, sub1, sub2, -s.grad)
+            p, ok = banded_solve(diag + (jnp.where(tries == 0, lam0, lam_fell) * scale) * eye, sub1, sub2, -s.grad)
             p = jnp.where(ok, p, 0.0)
             # the step's cap c ≤ 1 and ‖p‖², once per solve (the test above and the model below)
             c = one if max_step is None else driver.cap_step(p, max_step, (N + 1, n, m))
@@ -191,7 +193,7 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
     no, one = jnp.asarray(False), jnp.ones((), s.grad.dtype)
     nothing = (jnp.zeros_like(s.grad), jnp.asarray(True), no, one, jnp.zeros_like(one))
     p, ok, fell, c, pp = jax.lax.cond(start, lambda: nothing, solve)
-    lam = jnp.where(newton_try & ~fell, 0.0, lam)  # the λ of the step solved
+    lam = jnp.where(newton_try & ~fell, 0.0, lam_fell)  # the λ of the step solved
     gp = jnp.sum(s.grad * p)
     # p solves (H + λ s I) p = −g, so pᵀHp = −gᵀp − λ s ‖p‖²: the model's decrease at c p
     # (c ≤ 1 the cap) needs no product with H, and is a sum of two terms ≥ 0 (no cancellation)
@@ -231,6 +233,9 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     p, gp, pp, ok, fell, trial, J_t, rho, usable, negl, between = _candidate(
         prob, s, s.newton_next, lam, scale, max_step, start
     )
+    # a Newton factorisation that failed at λ = 0 was followed by the damped one at LAM_FLOOR in
+    # its turn: the damping as the failed turn left it before (λ at the floor, ν doubled)
+    before = driver.select(fell & (lam == 0), Damping(jnp.full_like(lam, LAM_FLOOR), 2.0 * s.damping.nu), s.damping)
     newton_try = s.newton_next & ~fell  # this turn's trial is the pure Newton step
     # A pure Newton step at the rounding level with a rounding-level decrement: the minimiser
     # to working precision.
@@ -241,7 +246,7 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     accept = take_n | take_d
     fall_through = ~start & stop.go & ~accept & newton_try & (lam > 0)  # the damped step next turn
     decided = ~start & stop.go & ~fall_through
-    damping = _damped(s.damping, rho, accept, decided, _restart(s.grad, pp, ok, scale), ok)
+    damping = _damped(before, rho, accept, decided, _restart(s.grad, pp, ok, scale), ok)
     J = jnp.where(accept | start, J_t, s.energy)
     # Either trial of this iteration was feasible at the nodes but crossed a barrier between
     # them: when the solve then stalls (λ runs away, or max_iter), that is the reason.
