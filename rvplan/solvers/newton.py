@@ -50,7 +50,8 @@ from .status import NON_FINITE, RUNNING
 #: iterations instead of 69, at 4 83.
 LONG_NEWTON = 30.0
 
-#: the least λ after a rejected damped step, and the λ after a failed factorisation at λ = 0
+#: the least λ after a rejected trial, and the λ of the damped step where the Newton factorisation
+#: fails at λ = 0 (in units of s)
 LAM_FLOOR = 1e-4
 
 
@@ -80,7 +81,7 @@ def _damped(d: Damping, rho, accept, decided, restart, factored) -> Damping:
 def _restart(g, pp, ok, scale):
     """The λ after a rejected pure Newton step p (λ = 0; ``pp`` = ‖p‖², capped): the
     curvature along it, ‖g‖ / ‖p‖ (= ‖Hp‖ / ‖p‖ uncapped) in units of s, where that is below
-    ``LAM_FLOOR`` (which a failed factorisation, with no step, gets): along an eigenvector of H
+    ``LAM_FLOOR`` (the floor where there is no step or no finite ratio): along an eigenvector of H
     the damped step is then half the rejected one. The floor alone, in units of the mean
     diagonal that the kinetic terms' 1/h³ dominate, was 80 times that on the passing example's
     latitude start (N = 128: λ s 1.2e3 against 15; the damped steps 0.0065 long against 0.17,
