@@ -448,6 +448,23 @@ def test_a_failed_newton_factorisation_at_zero_damping_is_followed_by_the_damped
     assert h[1, 0] < 0.5 * h[0, 0], h[:2, 0]
 
 
+def test_where_the_newton_factorisation_fails_at_zero_damping_the_least_rung_that_factorises_is_taken(monkeypatch):
+    # The paper's example's detour start: H's least eigenvalue is −1.3e-7 of the mean diagonal s at
+    # N = 256, the floor 1e-4 (which the damped step there used to get) overshoots it 800 times,
+    # and λ then falls ×3 per iteration from there. The ladder 1e-7 … 1e-4 takes the least rung that
+    # factorises: the same minimiser in fewer iterations (9 against 12).
+    from rvplan.examples import sphere_example
+
+    prob = sphere_example(steps=256)
+    (ladder, t_ladder), (floor, t_floor) = _banded_runs(
+        monkeypatch, prob, feasible_start(prob).path, (lambda m, nw: None, lambda m, nw: m.setattr(nw, "RUNGS", 1))
+    )
+    assert ladder.converged and floor.converged, (ladder.status, floor.status)
+    assert ladder.iterations <= floor.iterations - 2 and t_ladder < t_floor, (ladder.iterations, floor.iterations)
+    assert float(ladder.energy) == pytest.approx(float(floor.energy), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(ladder.path), np.asarray(floor.path), atol=1e-7)
+
+
 def test_damping_near_an_indefinite_hessian_rises_by_nielsens_factor_not_to_the_floor():
     # The paper's example with T = 2: its Hessian turns indefinite along the way, and each damped
     # factorisation that failed there threw λ s from just below the definiteness bound (~1e-2) to

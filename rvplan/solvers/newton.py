@@ -12,9 +12,9 @@ rule). At every new iterate the pure Newton step is tried first (taken when ρ >
 then, in the next turn of the loop and only if λ > 0, the damped one; at the same iterate again
 only damped steps (its Newton step would be the same). One trial per turn, and one linear
 solve, two where H is not positive definite: the damped step is then solved in the same turn
-(at λ = 0 with λ = ``LAM_FLOOR``), since the failed Newton step has no trial to judge (the
-paper's example at N = 128: 16 turns for its 11 iterations before, 13 after, and 12 for 10 since
-the same holds at λ = 0; the passing one 22 → 21; the same iterates); likewise
+(at λ = 0 the least of ``RUNGS`` values up to ``LAM_FLOOR`` that factorises), since the failed
+Newton step has no trial to judge (the paper's example at N = 128: 16 turns for its 11
+iterations before, 13 after; with the same at λ = 0, 11 for 9; the passing one 22 → 21); likewise
 where the Newton step is ``LONG_NEWTON`` (30) times longer than the last accepted step: it is
 not tried (the passing one at N = 128: 20 → 17 turns, the start's included; the same
 iterates). Where the pure Newton step is rejected at λ = 0, λ restarts at the curvature along
@@ -50,9 +50,13 @@ from .status import NON_FINITE, RUNNING
 #: iterations instead of 69, at 4 83.
 LONG_NEWTON = 30.0
 
-#: the least λ after a rejected trial, and the λ of the damped step where the Newton factorisation
-#: fails at λ = 0 (in units of s)
+#: the least λ after a rejected trial, and the top rung of the ladder below (in units of s)
 LAM_FLOOR = 1e-4
+#: where the Newton factorisation fails at λ = 0, the damped one is tried in its turn at λ =
+#: LAM_FLOOR · 10^-(RUNGS-1) … LAM_FLOOR, ascending, and the first that factorises is the step's:
+#: the least eigenvalue of H at the paper's example's detour start is −2.1e-6, −1.3e-7, −3.5e-7
+#: of s at N = 128, 256, 512 (SE(2): −1.2e-4), where the floor alone overshot it 50–800 times
+RUNGS = 4
 
 
 class Damping(NamedTuple):
@@ -160,27 +164,32 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
     turn, whose trial is the iterate itself; ``newton_try``: the pure Newton step, λ = 0, and
     where H is not positive definite, or the step is ``LONG_NEWTON`` times longer than the
     last accepted one and λ > 0, the damped one instead, in the same turn: ``fell``; at λ = 0
-    with ``LAM_FLOOR``, the λ the failed turn used to set for the next); with gᵀp and ‖p‖²."""
+    on the ladder of ``RUNGS``); with the λ of the step solved, gᵀp and ‖p‖²."""
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     diag, sub1, sub2 = s.hess
     eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
-    lam_fell = jnp.where(lam > 0, lam, LAM_FLOOR)
+
+    def rung(tries):  # the λ of attempt ``tries`` ≥ 1 where λ = 0: LAM_FLOOR · 10^(tries − RUNGS)
+        return LAM_FLOOR * 10.0 ** (tries - RUNGS).astype(s.grad.dtype)
 
     def solve():
-        # at most two factorisations, one copy of the code: the pure Newton step's (λ = 0),
-        # then, where H is not positive definite, or the step is far longer than the last
-        # accepted one and λ > 0, the damped step's (there is no Newton trial to judge, and
-        # the damped step would be the next turn's anyway)
+        # one copy of the code for every factorisation: the pure Newton step's (λ = 0), then,
+        # where H is not positive definite, or the step is far longer than the last accepted
+        # one and λ > 0, the damped step's (there is no Newton trial to judge, and the damped
+        # step would be the next turn's anyway); at λ = 0 up the ladder until one factorises
         lam0 = jnp.where(newton_try, 0.0, lam)
 
         def again(carry):
             tries, _, ok, c, pp = carry
             far = c * c * pp > (LONG_NEWTON * s.last_step) ** 2  # the capped step's length
-            return (tries == 0) | ((tries == 1) & newton_try & (~ok | (far & (lam > 0))))
+            damped = (tries == 1) & (lam > 0) & (~ok | far)
+            ladder = (tries >= 1) & (tries <= RUNGS) & (lam == 0) & ~ok
+            return (tries == 0) | (newton_try & (damped | ladder))
 
         def attempt(carry):
             tries = carry[0]
-            p, ok = banded_solve(diag + (jnp.where(tries == 0, lam0, lam_fell) * scale) * eye, sub1, sub2, -s.grad)
+            lam_t = jnp.where(tries == 0, lam0, jnp.where(lam > 0, lam, rung(tries)))
+            p, ok = banded_solve(diag + (lam_t * scale) * eye, sub1, sub2, -s.grad)
             p = jnp.where(ok, p, 0.0)
             # the step's cap c ≤ 1 and ‖p‖², once per solve (the test above and the model below)
             c = one if max_step is None else driver.cap_step(p, max_step, (N + 1, n, m))
@@ -188,13 +197,14 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
 
         init = (jnp.asarray(0), jnp.zeros_like(s.grad), jnp.asarray(False), one, jnp.zeros_like(one))
         tries, p, ok, c, pp = jax.lax.while_loop(again, attempt, init)
-        return p, ok, tries == 2, c, pp
+        return p, ok, tries, c, pp
 
     # the first turn solves nothing (a branch; vmapped, a cond runs both sides: see ``_init``)
-    no, one = jnp.asarray(False), jnp.ones((), s.grad.dtype)
-    nothing = (jnp.zeros_like(s.grad), jnp.asarray(True), no, one, jnp.zeros_like(one))
-    p, ok, fell, c, pp = jax.lax.cond(start, lambda: nothing, solve)
-    lam = jnp.where(newton_try & ~fell, 0.0, lam_fell)  # the λ of the step solved
+    one = jnp.ones((), s.grad.dtype)
+    nothing = (jnp.zeros_like(s.grad), jnp.asarray(True), jnp.asarray(1), one, jnp.zeros_like(one))
+    p, ok, tries, c, pp = jax.lax.cond(start, lambda: nothing, solve)
+    fell = tries >= 2
+    lam = jnp.where(newton_try & ~fell, 0.0, jnp.where(lam > 0, lam, rung(tries - 1)))  # the λ of the step solved
     gp = jnp.sum(s.grad * p)
     # p solves (H + λ s I) p = −g, so pᵀHp = −gᵀp − λ s ‖p‖²: the model's decrease at c p
     # (c ≤ 1 the cap) needs no product with H, and is a sum of two terms ≥ 0 (no cancellation)
@@ -214,7 +224,7 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
     between = ok & jnp.isfinite(J_nodes) & ~clear
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
     usable = ok & jnp.isfinite(J_t)
-    return p, gp, pp, ok, fell, trial, J_t, rho, usable, negligible, between
+    return p, gp, pp, ok, fell, lam, trial, J_t, rho, usable, negligible, between
 
 
 def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
@@ -231,12 +241,13 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     # two coincide and the Newton step is judged as the damped. At an iterate whose Newton
     # step was already judged, only damped steps (the Newton step would be the same again).
     lam = s.damping.lam
-    p, gp, pp, ok, fell, trial, J_t, rho, usable, negl, between = _candidate(
+    p, gp, pp, ok, fell, lam_solved, trial, J_t, rho, usable, negl, between = _candidate(
         prob, s, s.newton_next, lam, scale, max_step, start
     )
-    # a Newton factorisation that failed at λ = 0 was followed by the damped one at LAM_FLOOR in
-    # its turn: the damping as the failed turn left it before (λ at the floor, ν doubled)
-    before = driver.select(fell & (lam == 0), Damping(jnp.full_like(lam, LAM_FLOOR), 2.0 * s.damping.nu), s.damping)
+    # a Newton factorisation that failed at λ = 0 was followed in its turn by the damped one on
+    # the first rung of the ladder that factorised: the damping as if that λ had been set by a
+    # rejected turn before (ν doubled)
+    before = driver.select(fell & (lam == 0), Damping(lam_solved, 2.0 * s.damping.nu), s.damping)
     newton_try = s.newton_next & ~fell  # this turn's trial is the pure Newton step
     # A pure Newton step at the rounding level with a rounding-level decrement: the minimiser
     # to working precision.
