@@ -436,8 +436,9 @@ def test_damping_restarts_at_the_curvature_along_the_rejected_newton_step(monkey
 def test_a_failed_newton_factorisation_at_zero_damping_is_followed_by_the_damped_step_in_its_turn():
     # The paper's example's detour start has an indefinite Hessian: the pure Newton step's
     # factorisation fails at λ = 0. That turn used to end as a rejected iteration (a zero step
-    # in the history) that only set λ to the floor; the damped step at the floor is now solved and
-    # tried in the same turn: every recorded iteration moves, and the start's energy falls at once.
+    # in the history) that only set λ to the floor; the damped step (on the ladder of RUNGS up to
+    # the floor) is now solved and tried in the same turn: every recorded iteration moves, and the
+    # start's energy falls at once.
     from rvplan.examples import sphere_example
 
     prob = sphere_example(steps=64)
