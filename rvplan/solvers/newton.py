@@ -283,7 +283,7 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
         # the Newton trial's at this iterate (a failed factorisation has none)
         between_newton=~accept & jnp.where(s.newton_next, newton_try & between, s.between_newton),
         first=jnp.asarray(False),
-        last_step=jnp.where(accept, jnp.sqrt(pp), s.last_step),
+        last_step=jnp.where(accept, step_len, s.last_step),
     )
 
 
