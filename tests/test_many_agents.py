@@ -310,6 +310,36 @@ def test_newton_cg_keeps_its_system_after_a_rejected_trial_without_changing_an_i
     np.testing.assert_allclose(np.asarray(formed.history)[:early], hk[:early], rtol=1e-9, atol=0)
 
 
+@pytest.mark.parametrize("written_out", [True, False])
+def test_newton_cg_preconditioner_solves_each_agents_shifted_band(written_out, monkeypatch):
+    # factor_agents factorises every agent's band (by written-out arithmetic, W = L⁻¹ with the
+    # products written out, or by LAPACK), shifted where it is not positive definite; the
+    # preconditioner then solves with exactly the bands it returns, and _apply_P multiplies by them
+    from rvplan.solvers import newton_cg as ncg
+    from rvplan.solvers.linalg import banded_to_dense
+
+    monkeypatch.setattr(ncg, "_WRITTEN_OUT", written_out)
+    rng = np.random.default_rng(4)
+    n, K, m = 3, 9, 2
+    diag = rng.normal(size=(n, K, m, m))
+    diag = diag + np.swapaxes(diag, -1, -2) + 8.0 * np.eye(m)
+    sub1, sub2 = rng.normal(size=(n, K, m, m)), rng.normal(size=(n, K, m, m))
+    sub1[:, 0], sub2[:, :2] = 0.0, 0.0
+    diag[1, 5] = -diag[1, 5]  # agent 1 indefinite: it takes a shift
+    factors, shifted = jax.jit(ncg.factor_agents)(tuple(jnp.asarray(a) for a in (diag, sub1, sub2)))
+    r = rng.normal(size=(K, n, m))
+    x = np.asarray(jax.jit(ncg.precondition)((factors, shifted), jnp.asarray(r)))
+    for a in range(n):
+        P = np.asarray(banded_to_dense(*(s[a] for s in shifted)))
+        assert np.all(np.linalg.eigvalsh(P) > 0)
+        exact = np.linalg.solve(P, r[:, a].ravel()).reshape(K, m)
+        np.testing.assert_allclose(x[:, a], exact, rtol=1e-11, atol=1e-11)
+        shift = (np.asarray(shifted[0][a]) - diag[a])[..., 0, 0]
+        assert (np.max(np.abs(shift)) > 0) == (a == 1)  # only the indefinite agent was shifted
+    back = ncg._apply_P((factors, shifted), jnp.asarray(x), jnp.ones((K, n, m)))
+    np.testing.assert_allclose(np.asarray(back), r, rtol=1e-11, atol=1e-11)
+
+
 def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):
     import importlib
 

@@ -72,6 +72,20 @@ def uses_written_out(b, written_out=None) -> bool:
     return bool(written_out) and 2 * b <= WRITTEN_OUT
 
 
+def _mm(A, B, w):
+    """A @ B in the factorisation's loop; where ``w`` (written-out super-blocks) as products
+    and sums written out term by term, which fuse with the arithmetic around them: under
+    ``vmap`` (Newton–CG's per-agent preconditioner) ``@`` is a batched dot, which XLA:CPU
+    runs as a loop of tiny matrix products (128 agents, 65 nodes of S²: the factorisation
+    2.3 -> 0.8 ms; in the substitutions, matrix-vector products, it gains nothing)."""
+    if not w:
+        return A @ B
+    out = A[..., :, 0, None] * B[..., None, 0, :]
+    for k in range(1, A.shape[-1]):
+        out = out + A[..., :, k, None] * B[..., None, k, :]
+    return out
+
+
 def _factor(A, w):
     """The factor F of an SPD super-block: W = L⁻¹ where ``w`` (written out), else L."""
     return _inverse_cholesky(A) if w else jnp.linalg.cholesky(A)
@@ -127,8 +141,8 @@ def _factor_scan(diag, sub1, sub2, w, r=None):
     def step(carry, inp):
         F_prev, y_prev = carry
         S_s, T_s, r_s = inp
-        C = _inv(F_prev, T_s.T, w).T  # T_s L_prev^{-T}
-        F = _factor(S_s - C @ C.T, w)
+        C = (_mm(F_prev, T_s.T, w) if w else _inv(F_prev, T_s.T, w)).T  # T_s L_prev^{-T} (F = L⁻¹ where w)
+        F = _factor(S_s - _mm(C, C.T, w), w)
         y = _inv(F, r_s - C @ y_prev, w) if forward else y_prev
         return (F, y), (F, C, y)
 
@@ -203,13 +217,27 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None):
     return x, jnp.all(jnp.isfinite(F)) & jnp.all(jnp.isfinite(x))
 
 
+def _mv(A, x):
+    """A x over the last axes of (K, b, b) and (K, b): written out term by term up to
+    ``WRITTEN_OUT`` columns (under ``vmap`` an einsum is a batched dot of tiny blocks, which
+    XLA:CPU runs as a loop of them: Newton–CG's Hessian product, 128 agents, 65 nodes of S²,
+    0.26 -> 0.08 ms), else an einsum."""
+    if A.shape[-1] > WRITTEN_OUT:
+        return jnp.einsum("kij,kj->ki", A, x)
+    out = A[..., 0] * x[:, None, 0]
+    for k in range(1, A.shape[-1]):
+        out = out + A[..., k] * x[:, None, k]
+    return out
+
+
 def banded_matvec(diag, sub1, sub2, x):
-    """H x for the block-pentadiagonal H (used for model decreases and tests)."""
-    out = jnp.einsum("kij,kj->ki", diag, x)
-    out = put(out, slice(1, None), jnp.einsum("kij,kj->ki", sub1[1:], x[:-1]), add=True)
-    out = put(out, slice(None, -1), jnp.einsum("kji,kj->ki", sub1[1:], x[1:]), add=True)
-    out = put(out, slice(2, None), jnp.einsum("kij,kj->ki", sub2[2:], x[:-2]), add=True)
-    out = put(out, slice(None, -2), jnp.einsum("kji,kj->ki", sub2[2:], x[2:]), add=True)
+    """H x for the block-pentadiagonal H (Newton–CG's Hessian products, model decreases, tests)."""
+    T = lambda a: jnp.swapaxes(a, 1, 2)  # noqa: E731
+    out = _mv(diag, x)
+    out = put(out, slice(1, None), _mv(sub1[1:], x[:-1]), add=True)
+    out = put(out, slice(None, -1), _mv(T(sub1[1:]), x[1:]), add=True)
+    out = put(out, slice(2, None), _mv(sub2[2:], x[:-2]), add=True)
+    out = put(out, slice(None, -2), _mv(T(sub2[2:]), x[2:]), add=True)
     return out
 
 

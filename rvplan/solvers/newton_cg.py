@@ -68,6 +68,8 @@ from .status import NON_FINITE, OVERFLOW, RUNNING
 #: consecutive rejected trials after which the solve reports "step failed"
 MAX_REJECTS = 40
 _SHIFTS = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+#: the preconditioner's factors by written-out arithmetic (``factor_agents``); False: LAPACK's
+_WRITTEN_OUT = True
 #: a Newton–CG history row: the energy after the trial, the gradient measure before it, the
 #: accepted step's length (0: rejected), CG steps, the radius it ran in, the ratio ρ of actual
 #: to predicted decrease (−∞: the trial was infeasible), whether CG stopped on the boundary
@@ -429,7 +431,12 @@ def own_blocks(bands, pair_diag, used):
 
 def factor_agents(bands):
     """Per-agent banded Cholesky, each with the smallest shift (× its mean |diagonal|) in
-    ``_SHIFTS`` that makes it positive definite. Returns the factors (L, C) of every agent."""
+    ``_SHIFTS`` that makes it positive definite, by written-out arithmetic (``linalg``'s
+    ``written_out``: the inverse factors W = L⁻¹ of the super-blocks, products written out;
+    128 agents, 65 nodes of S²: factorisation 2.2 -> 0.8 ms, a solve 1.17 -> 0.26 ms against
+    LAPACK's factors and triangular solves, batched over the agents). Returns
+    ``((F, C), bands)``: the factors of every agent and the shifted bands they factorise (P,
+    for ``_apply_P``)."""
     diag, sub1, sub2 = bands
     m = diag.shape[-1]
 
@@ -439,7 +446,7 @@ def factor_agents(bands):
         shifts = jnp.asarray(_SHIFTS, d.dtype) * scale
 
         def attempt(k):
-            return banded_factor(d + shifts[k] * eye, s1, s2, written_out=False)
+            return banded_factor(d + shifts[k] * eye, s1, s2, written_out=_WRITTEN_OUT)
 
         # one traced factorisation: the loop starts before the first shift
         L0, C0, _ = jax.eval_shape(attempt, 0)
@@ -453,16 +460,16 @@ def factor_agents(bands):
             L, C, ok = attempt(k)
             return k, L, C, ok
 
-        _, L, C, _ = jax.lax.while_loop(cond, body, init)
-        return L, C
+        k, L, C, _ = jax.lax.while_loop(cond, body, init)
+        return (L, C), (d + shifts[k] * eye, s1, s2)
 
     return jax.vmap(one)(diag, sub1, sub2)
 
 
 def precondition(factors, r):
     """P⁻¹ r for r (K, n, m): one banded solve per agent."""
-    L, C = factors
-    x = jax.vmap(lambda f, c, rr: banded_factor_solve(f, c, rr, written_out=False))(L, C, jnp.moveaxis(r, 1, 0))
+    (L, C), _ = factors
+    x = jax.vmap(lambda f, c, rr: banded_factor_solve(f, c, rr, written_out=_WRITTEN_OUT))(L, C, jnp.moveaxis(r, 1, 0))
     return jnp.moveaxis(x, 0, 1)
 
 
@@ -772,26 +779,6 @@ def newton_cg(prob, it0: tg.Iterate, tol, max_iter: int, max_step, capacity: int
 
 
 def _apply_P(factors, p, used):
-    """P p from the factors (P = L Lᵀ per agent), for the step's preconditioner norm."""
-    L, C = factors
-    return _matvec_factors(L, C, p) * used
-
-
-def _matvec_factors(L, C, p):
-    # P = L Lᵀ in the block-bidiagonal factor (L_s on the diagonal, C_s below it)
-    K, n, m = p.shape
-    x = jnp.moveaxis(p, 1, 0)  # (n, K, m)
-    pad = K % 2
-    if pad:
-        x = jnp.concatenate([x, jnp.zeros((n, 1, m), p.dtype)], axis=1)
-    x = x.reshape(n, -1, 2 * m)
-
-    def one(L_a, C_a, x_a):
-        y = jnp.einsum("sji,sj->si", L_a, x_a)  # Lᵀ x: (Lᵀ)_s = L_sᵀ, plus C_{s+1}ᵀ x_{s+1}
-        y = put(y, slice(None, -1), jnp.einsum("sji,sj->si", C_a[1:], x_a[1:]), add=True)
-        z = jnp.einsum("sij,sj->si", L_a, y)
-        z = put(z, slice(1, None), jnp.einsum("sij,sj->si", C_a[1:], y[:-1]), add=True)
-        return z
-
-    z = jax.vmap(one)(L, C, x).reshape(n, -1, m)[:, :K]
-    return jnp.moveaxis(z, 0, 1)
+    """P p (P the shifted bands ``factor_agents`` factorised), for the step's preconditioner norm."""
+    _, bands = factors
+    return jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*bands, p), 0, 1) * used
