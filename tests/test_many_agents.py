@@ -360,6 +360,45 @@ def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):
     assert sol.converged and abs(float(sol.energy) - float(ref.energy)) <= 1e-10 * abs(float(ref.energy))
 
 
+def test_newton_cg_rejects_an_overflowing_trial_before_it_grows_the_capacity(monkeypatch):
+    # A trial whose lists overflow is rejected (the radius shrunk) up to OVERFLOW_REJECTS times
+    # since the last accepted step before the capacity grows. Here the lists are made to overflow
+    # wherever a trial is farther from the start than twice the solution is: the solve must reach
+    # the same minimum without a second program; with no rejections allowed it grows, as before.
+    from rvplan import _programs
+    from rvplan.solvers import newton_cg as ncg
+
+    prob = _cg_ring()
+    ref = rv.solve(prob, method="newton-cg")
+    start = np.asarray(feasible_start(prob).path)
+    reach = 2.0 * float(np.max(np.abs(np.asarray(ref.path) - start)))
+    real = ncg.neighbour_lists
+
+    def lists(prob_, path, capacity):
+        nb = real(prob_, path, capacity)
+        far = jnp.max(jnp.abs(path - start)) > reach
+        return nb._replace(count=jnp.where(far, capacity + 1, nb.count))
+
+    monkeypatch.setattr(ncg, "neighbour_lists", lists)
+    monkeypatch.setenv("RVPLAN_CACHE", "0")  # neither read nor store these programs
+    out, allowed = {}, ncg.OVERFLOW_REJECTS
+    assert allowed > 0
+    try:
+        for rejects in (allowed, 0):
+            monkeypatch.setattr(ncg, "OVERFLOW_REJECTS", rejects)
+            _programs.clear()
+            out[rejects] = rv.solve(prob, method="newton-cg")
+    finally:
+        _programs.clear()
+    kept, grown = out[allowed], out[0]
+    assert grown.capacity_grown  # the forced overflow happens on this path
+    assert kept.capacity_grown == () and kept.capacity == ref.capacity
+    h = np.asarray(kept.history)[1 : kept.iterations + 1]
+    assert np.any((h[:, 2] == 0) & np.isneginf(h[:, 5]))  # the rejected trial (ρ = −∞)
+    for sol in (kept, grown):
+        assert sol.converged and abs(float(sol.energy) - float(ref.energy)) <= 1e-10 * abs(float(ref.energy))
+
+
 def test_flights_converge_certified_through_the_automatic_choice():
     prob = flights_example(n_agents=40, steps=12, seed=3, lengths=(0.3, 0.6), radius=0.02, cutoff=0.15)
     assert prob.n_agents > importlib.import_module("rvplan.solve").CG_ABOVE_AGENTS

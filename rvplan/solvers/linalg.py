@@ -17,7 +17,16 @@ factorised by written-out arithmetic into the inverse W = L⁻¹ of their Choles
 the substitutions become products with W: a loop without library calls is then one kernel,
 while each LAPACK call on an 8 × 8 block costs microseconds of call overhead (K = 129 blocks
 of b = 4, one solve 0.62 -> 0.21 ms on a 2-core AMD EPYC; issue 19). Otherwise, and for
-larger super-blocks, LAPACK factorises (L, triangular solves).
+larger super-blocks, LAPACK factorises (L, triangular solves). Batched over many small systems
+(Newton–CG's per-agent preconditioner, ``vmap``), the written-out factors are faster without
+that setting too: each LAPACK call and each batched dot of tiny blocks is then a loop over the
+batch, while written-out products are elementwise arithmetic over it.
+
+Tried and not kept: block cyclic reduction (odd-even elimination of the super-blocks, ⌈log₂ M⌉
+levels of batched arithmetic instead of a loop over them): the preconditioner's factorisation
+0.4 against the scan's 0.7 ms and a solve 0.27 against 0.28 ms (128 agents, 65 nodes of S²,
+written-out scan), but its unrolled levels took Newton–CG's program from 8,176 to 13,613 StableHLO
+ops and its compile from 5.3 to 8.4 s.
 """
 
 from __future__ import annotations
@@ -174,7 +183,7 @@ def banded_factor(diag, sub1, sub2, written_out=None):
     and whether H was numerically positive definite (no NaN in the factors).
     ``banded_factor_solve`` solves with them (for many right-hand sides; one solve is
     ``banded_solve``), given the same ``written_out`` (``uses_written_out``); Newton–CG's
-    per-agent preconditioner keeps LAPACK's.
+    per-agent preconditioner asks for written-out factors whatever the loops' setting.
     """
     F, C, _ = _factor_scan(diag, sub1, sub2, uses_written_out(diag.shape[-1], written_out))
     return F, C, jnp.all(jnp.isfinite(F))

@@ -67,6 +67,10 @@ from .status import NON_FINITE, OVERFLOW, RUNNING
 
 #: consecutive rejected trials after which the solve reports "step failed"
 MAX_REJECTS = 40
+#: trials whose neighbour lists overflow that are rejected (the radius shrunk, as for an
+#: infeasible trial) since the last accepted step before the solve resumes with more capacity
+#: (``_step``: why)
+OVERFLOW_REJECTS = 2
 _SHIFTS = (0.0, 1e-8, 1e-6, 1e-4, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 #: the preconditioner's factors by written-out arithmetic (``factor_agents``); False: LAPACK's
 _WRITTEN_OUT = True
@@ -546,6 +550,7 @@ class State(NamedTuple):
     rejects: jax.Array
     cg_total: jax.Array
     need: jax.Array  # the largest partner count seen (for growing the capacity)
+    overflows: jax.Array  # trials rejected for overflowing lists since the last accepted step
     g0: jax.Array  # ‖g‖_{P⁻¹} at the first iteration (forcing sequence)
     first: jax.Array  # before the first turn (which evaluates the start: ``_step``)
     lin: object  # the Newton system at ``it`` (``Linear``; None with a user potential)
@@ -597,6 +602,7 @@ def _init(prob, it0: tg.Iterate, capacity, resume: Resume) -> State:
         rejects=jnp.asarray(0),
         cg_total=jnp.asarray(0),
         need=jnp.asarray(0) if nb0 is None else jnp.max(nb0.count),  # (the loop's dtype: no retrace)
+        overflows=jnp.asarray(0),
         g0=jnp.asarray(-1.0, dtype),
         first=jnp.asarray(True),
         lin=_no_linear(prob, dtype, capacity),
@@ -715,6 +721,15 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     trial = driver.select(fresh, it, tg.retract(prob, it, fr, p))
     nb_t = neighbour_lists(prob, trial.path, capacity)
     over = jnp.asarray(False) if nb_t is None else nb_t.overflow()
+    # A trial whose lists overflow has an incomplete J_h. Growing the capacity means a second
+    # program (its compile) and every later iteration's pair work over the larger slots, for
+    # what is often a long trial step that would be rejected anyway (the 1,024 rings: a trial
+    # with 61 partners for one agent where the path needs ~30, capacity 36 -> 80 and a second
+    # compile). So such a trial is rejected like an infeasible one, the radius shrunk, up to
+    # OVERFLOW_REJECTS since the last accepted step; an overflow after them, or at the start,
+    # resumes the solve with more capacity.
+    retry = over & ~fresh & (s.overflows < OVERFLOW_REJECTS)
+    grow_lists = over & ~retry
     J_t, why = trial_energy(prob, trial, nb_t, segments=~fresh)
     between = why >= 2
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
@@ -732,7 +747,7 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     # the radius at the rounding level of the path: no step can change anything any more
     tiny = delta_new <= 1e3 * eps * (1.0 + jnp.max(jnp.abs(it.path)))
     failing = ~fresh & ((rejects >= MAX_REJECTS) | (stop.go & tiny & ~real))
-    status = driver.next_status(stop, jnp.where(fresh, 0.0, gn), failing, blocked, overflow=over)
+    status = driver.next_status(stop, jnp.where(fresh, 0.0, gn), failing, blocked, overflow=grow_lists)
     status = jnp.where(fresh & ~over & ~jnp.isfinite(J_t), NON_FINITE, status)
     # an overflowing trial is not an iteration: it is redone with more capacity
     step_len = jnp.where(accept, jnp.sqrt(_dot(p, p)), 0.0)
@@ -762,7 +777,8 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
         blocked=blocked,
         rejects=rejects,
         cg_total=s.cg_total + jnp.where(stop.go, k_cg, 0),
-        need=s.need if nb_t is None else jnp.maximum(s.need, jnp.max(nb_t.count)),
+        need=s.need if nb_t is None else jnp.where(retry, s.need, jnp.maximum(s.need, jnp.max(nb_t.count))),
+        overflows=jnp.where(accept, 0, s.overflows + retry.astype(s.overflows.dtype)),
         g0=g0,
         first=jnp.asarray(False),
         lin=lin_now,
