@@ -20,17 +20,18 @@ inexactly by conjugate gradients (Steihaug–Toint) inside a trust region:
   a linear pass through the pair potential's autodiff graph was 7× the work (measured on
   128 dense agents with 32 slots: 44 ms per product against 6.3 ms).
 * The preconditioner is block-diagonal over agents: each agent's own block-banded part of
-  the Hessian, factored by the banded Cholesky of ``linalg`` (vmapped over agents, an m-sized
-  band), shifted by a multiple of its mean diagonal where it is not numerically positive
-  definite (``factor_agents``). Its bands are the exact ones ``agent_systems`` forms for the
-  products (acceleration and velocity windows, start and end, obstacles) plus the diagonal
-  blocks of the agent's pair terms by their Gauss–Newton parts G'' ∇s ∇sᵀ (``own_blocks``:
-  the exact pair blocks, with a repulsive barrier's indefinite G' ∇²s, took 152 iterations
-  against 21 on the 128 dense rings). Against the Gauss–Newton bands of every term
-  (``agent_bands``, still used with a user potential, where there are no ``agent_systems``)
-  the program is ~18 % smaller (the 128 rings: 10,455 -> 8,551 StableHLO ops, 790 -> 649
-  kernels) at about the same iterations. It removes the O(N⁴) conditioning of J_h, leaving
-  CG to resolve the coupling between agents; the Hessian-vector products themselves are exact.
+  the Hessian, factored by the banded Cholesky of ``linalg`` (vmapped over agents, an
+  m-sized band; written-out factors, ``_WRITTEN_OUT``), shifted by a multiple of its mean
+  diagonal where it is not numerically positive definite (``factor_agents``). Its bands are
+  the exact ones ``agent_systems`` forms for the products (acceleration and velocity
+  windows, start and end, obstacles) plus the diagonal blocks of the agent's pair terms by
+  their Gauss–Newton parts G'' ∇s ∇sᵀ (``own_blocks``: the exact pair blocks, with a
+  repulsive barrier's indefinite G' ∇²s, took 152 iterations against 21 on the 128 dense
+  rings). Against the Gauss–Newton bands of every term (``agent_bands``, still used with a
+  user potential, where there are no ``agent_systems``) the program is ~18 % smaller (the
+  128 rings: 10,455 -> 8,551 StableHLO ops, 790 -> 649 kernels) at about the same
+  iterations. It removes the O(N⁴) conditioning of J_h, leaving CG to resolve the coupling
+  between agents; the Hessian-vector products themselves are exact.
 * Steihaug's truncated PCG measures the trust region in the preconditioner's norm, stops at
   negative curvature or on the boundary, and otherwise at the forcing tolerance
   η = min(0.1, √(‖g‖ / ‖g₀‖)) (superlinear). The radius follows the ratio ρ of actual to
@@ -38,9 +39,11 @@ inexactly by conjugate gradients (Steihaug–Toint) inside a trust region:
   dense points: obstacles, and listed pairs, ``clearance.listed_segments_clear``) has J = +∞ and
   is rejected.
 * Neighbour lists are built at every trial (so its J_h is exact) with the solver's reach
-  (``neighbors.solver_reach``); when an agent has more partners than slots the loop stops
+  (``neighbors.solver_reach``); a trial where an agent has more partners than slots is
+  rejected (its J_h would be incomplete) and the radius shrunk, up to ``OVERFLOW_REJECTS``
+  such trials since the last accepted step; after those, or at the start, the loop stops
   with status OVERFLOW and the driver (``rvplan.solve``) grows the capacity and resumes from
-  the last accepted iterate with the same radius: no pair is ever dropped.
+  the last accepted iterate, the radius shrunk as for a rejection: no pair is ever dropped.
 
 The loop is ``driver.run``'s (one ``lax.while_loop``); status codes are ``status.py``'s.
 """
@@ -749,7 +752,8 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     failing = ~fresh & ((rejects >= MAX_REJECTS) | (stop.go & tiny & ~real))
     status = driver.next_status(stop, jnp.where(fresh, 0.0, gn), failing, blocked, overflow=grow_lists)
     status = jnp.where(fresh & ~over & ~jnp.isfinite(J_t), NON_FINITE, status)
-    # an overflowing trial is not an iteration: it is redone with more capacity
+    # an overflow that grows the lists is not an iteration: the trial is redone with more capacity
+    # (a ``retry`` is one: a rejected trial)
     step_len = jnp.where(accept, jnp.sqrt(_dot(p, p)), 0.0)
     row = jnp.stack(
         [
