@@ -21,7 +21,6 @@ from rvplan.examples import (
     ring_example,
     sphere_point,
 )
-from rvplan.solvers.linalg import banded_matvec
 from rvplan.starts import feasible_start
 
 S2 = rv.Sphere(2)
@@ -456,7 +455,7 @@ def test_newton_cg_pair_terms_are_the_hessian_of_the_listed_energy(which):
         Hv = Hv_rest + ncg.pair_product(pt, v * used) * used
         # the solver's own form of the rest: every agent's banded system (written-out derivatives)
         g_sys, bands = ncg.agent_systems(prob, it, fr)
-        Hv_sys = jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*bands, v * used), 0, 1) * used
+        Hv_sys = ncg.agent_products(bands, v * used) * used
         return g_ref, Hv_ref, g, Hv, g_ref - g_rest, (g_rest, Hv_rest, g_sys * used, Hv_sys)
 
     v = jax.random.normal(jax.random.PRNGKey(2), (K, n, m))

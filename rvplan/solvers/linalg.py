@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
 from .._programs import SMALL_LOOP_BYTES, small_loop_bytes
-from ..manifolds._numerics import put
+from ..manifolds._numerics import UNROLLED_SUM, put, sum_last
 
 #: the largest super-block (2b rows) factorised by written-out arithmetic; larger ones call
 #: LAPACK (the written-out code grows like the block's size squared; at 8 rows, K = 129: 0.21
@@ -86,8 +86,8 @@ def _mm(A, B, w):
     and sums written out term by term, which fuse with the arithmetic around them: under
     ``vmap`` (Newton–CG's per-agent preconditioner) ``@`` is a batched dot, which XLA:CPU
     runs as a loop of tiny matrix products (128 agents, 65 nodes of S²: the factorisation
-    2.3 -> 0.8 ms; in the substitutions, matrix-vector products, it gains nothing)."""
-    if not w:
+    2.3 -> 0.8 ms; in the substitutions, matrix-vector products, it gains nothing: those stay ``@``)."""
+    if not w or B.ndim == 1:
         return A @ B
     out = A[..., :, 0, None] * B[..., None, 0, :]
     for k in range(1, A.shape[-1]):
@@ -102,7 +102,7 @@ def _factor(A, w):
 
 def _inv(F, B, w):
     """L⁻¹ B for the factor F of ``_factor``."""
-    return F @ B if w else solve_triangular(F, B, lower=True)
+    return _mm(F, B, w) if w else solve_triangular(F, B, lower=True)
 
 
 def _inv_t(F, B, w):
@@ -150,7 +150,7 @@ def _factor_scan(diag, sub1, sub2, w, r=None):
     def step(carry, inp):
         F_prev, y_prev = carry
         S_s, T_s, r_s = inp
-        C = (_mm(F_prev, T_s.T, w) if w else _inv(F_prev, T_s.T, w)).T  # T_s L_prev^{-T} (F = L⁻¹ where w)
+        C = _inv(F_prev, T_s.T, w).T  # T_s L_prev^{-T}
         F = _factor(S_s - _mm(C, C.T, w), w)
         y = _inv(F, r_s - C @ y_prev, w) if forward else y_prev
         return (F, y), (F, C, y)
@@ -227,16 +227,13 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None):
 
 
 def _mv(A, x):
-    """A x over the last axes of (K, b, b) and (K, b): written out term by term up to
-    ``WRITTEN_OUT`` columns (under ``vmap`` an einsum is a batched dot of tiny blocks, which
-    XLA:CPU runs as a loop of them: Newton–CG's Hessian product, 128 agents, 65 nodes of S²,
-    0.26 -> 0.08 ms), else an einsum."""
-    if A.shape[-1] > WRITTEN_OUT:
+    """A x over the last axes of (K, b, b) and (K, b): products summed term by term
+    (``sum_last``) up to ``UNROLLED_SUM`` columns (under ``vmap`` an einsum is a batched dot of
+    tiny blocks, which XLA:CPU runs as a loop of them: Newton–CG's Hessian product, 128 agents,
+    65 nodes of S², 0.26 -> 0.08 ms), else an einsum."""
+    if A.shape[-1] > UNROLLED_SUM:
         return jnp.einsum("kij,kj->ki", A, x)
-    out = A[..., 0] * x[:, None, 0]
-    for k in range(1, A.shape[-1]):
-        out = out + A[..., k] * x[:, None, k]
-    return out
+    return sum_last(A * x[:, None, :])
 
 
 def banded_matvec(diag, sub1, sub2, x):

@@ -169,9 +169,6 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
     diag, sub1, sub2 = s.hess
     eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
 
-    def rung(tries):  # the λ of attempt ``tries`` ≥ 1 where λ = 0: LAM_FLOOR · 10^(tries − RUNGS)
-        return LAM_FLOOR * 10.0 ** (tries - RUNGS).astype(s.grad.dtype)
-
     def solve():
         # one copy of the code for every factorisation: the pure Newton step's (λ = 0), then,
         # where H is not positive definite, or the step is far longer than the last accepted
@@ -180,7 +177,7 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
         lam0 = jnp.where(newton_try, 0.0, lam)
 
         def again(carry):
-            tries, _, ok, c, pp = carry
+            tries, _, ok, c, pp, _ = carry
             far = c * c * pp > (LONG_NEWTON * s.last_step) ** 2  # the capped step's length
             damped = (tries == 1) & (lam > 0) & (~ok | far)
             ladder = (tries >= 1) & (tries <= RUNGS) & (lam == 0) & ~ok
@@ -188,23 +185,30 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
 
         def attempt(carry):
             tries = carry[0]
-            lam_t = jnp.where(tries == 0, lam0, jnp.where(lam > 0, lam, rung(tries)))
+            rung = LAM_FLOOR * 10.0 ** (tries - RUNGS).astype(s.grad.dtype)  # at λ = 0, attempt ≥ 1
+            lam_t = jnp.where(tries == 0, lam0, jnp.where(lam > 0, lam, rung))
             p, ok = banded_solve(diag + (lam_t * scale) * eye, sub1, sub2, -s.grad)
             p = jnp.where(ok, p, 0.0)
             # the step's cap c ≤ 1 and ‖p‖², once per solve (the test above and the model below)
             c = one if max_step is None else driver.cap_step(p, max_step, (N + 1, n, m))
-            return tries + 1, p, ok, c, jnp.sum(p * p)
+            return tries + 1, p, ok, c, jnp.sum(p * p), lam_t
 
-        init = (jnp.asarray(0), jnp.zeros_like(s.grad), jnp.asarray(False), one, jnp.zeros_like(one))
-        tries, p, ok, c, pp = jax.lax.while_loop(again, attempt, init)
-        return p, ok, tries, c, pp
+        init = (jnp.asarray(0), jnp.zeros_like(s.grad), jnp.asarray(False), one, jnp.zeros_like(one), lam0)
+        tries, p, ok, c, pp, lam_t = jax.lax.while_loop(again, attempt, init)
+        return p, ok, tries, c, pp, lam_t  # lam_t: the λ of the step solved
 
     # the first turn solves nothing (a branch; vmapped, a cond runs both sides: see ``_init``)
     one = jnp.ones((), s.grad.dtype)
-    nothing = (jnp.zeros_like(s.grad), jnp.asarray(True), jnp.asarray(1), one, jnp.zeros_like(one))
-    p, ok, tries, c, pp = jax.lax.cond(start, lambda: nothing, solve)
+    nothing = (
+        jnp.zeros_like(s.grad),
+        jnp.asarray(True),
+        jnp.asarray(1),
+        one,
+        jnp.zeros_like(one),
+        jnp.where(newton_try, 0.0, lam),
+    )
+    p, ok, tries, c, pp, lam = jax.lax.cond(start, lambda: nothing, solve)  # lam: the λ of the step solved
     fell = tries >= 2
-    lam = jnp.where(newton_try & ~fell, 0.0, jnp.where(lam > 0, lam, rung(tries - 1)))  # the λ of the step solved
     gp = jnp.sum(s.grad * p)
     # p solves (H + λ s I) p = −g, so pᵀHp = −gᵀp − λ s ‖p‖²: the model's decrease at c p
     # (c ≤ 1 the cap) needs no product with H, and is a sum of two terms ≥ 0 (no cancellation)

@@ -674,7 +674,7 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
             L = jax.lax.cond(s.lin_ok, lambda: s.lin, formed) if KEEP_SYSTEM else formed()
 
             def lin(v):
-                return jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*L.bands, v), 0, 1)
+                return agent_products(L.bands, v)
 
         else:  # a user potential couples the agents: autodiff of J_h but the pair terms
 
@@ -798,7 +798,12 @@ def newton_cg(prob, it0: tg.Iterate, tol, max_iter: int, max_step, capacity: int
     return driver.result(state, delta=state.delta, need=state.need, cg_steps=state.cg_total)
 
 
+def agent_products(bands, v):
+    """Every agent's banded matrix (bands (n, K, m, m) each) times its part of v (K, n, m)."""
+    return jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*bands, v), 0, 1)
+
+
 def _apply_P(factors, p, used):
     """P p (P the shifted bands ``factor_agents`` factorised), for the step's preconditioner norm."""
     _, bands = factors
-    return jnp.moveaxis(jax.vmap(banded_matvec, in_axes=(0, 0, 0, 1))(*bands, p), 0, 1) * used
+    return agent_products(bands, p) * used
