@@ -127,6 +127,24 @@ def sum_last(a):
     return jax.lax.squeeze(total, (a.ndim - 1,))
 
 
+def once(tree):
+    """``tree`` as it is, computed once where it is used many times: an optimisation barrier.
+
+    XLA:CPU fuses an elementwise producer into each of its consumers and evaluates it again
+    for every element the consumer writes: values that many entries of a small Hessian share
+    (a window's derivatives in its inner products, whose chains hold the guarded ratios and
+    their series) are then recomputed entry by entry. ``jax.lax.optimization_barrier`` keeps
+    them a fused kernel's output, read by the consumers (XLA turns the barrier into control
+    dependencies, which fusion does not cross). The values, and autodiff and vmap through
+    them, are unchanged; the rounding may differ in the last bit (another fusion, another
+    order of LLVM's contractions). Measured on the sphere windows' (F1, F2): warm Newton
+    solves of the paper's example and the passing one at N = 128, whole-loop kernel, 15-28 %
+    faster in one process against the code without it (``Sphere.window_derivatives``);
+    barriers on the windows' gradient vectors, on the inner products' gradients, on the
+    potentials' derivatives and before the bands' assembly measured nothing."""
+    return jax.lax.optimization_barrier(tree)
+
+
 def put(x, index, value, add=False):
     """``x.at[index].set(value)`` (``add``: ``.at[index].add(value)``) for a static ``index``
     of ints and step-1 slices, written as a pad and a select (a sum) against a static box.

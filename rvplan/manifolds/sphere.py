@@ -144,6 +144,10 @@ class Sphere(Manifold):
             jnp.stack([f02, f22, f2e]),
             jnp.stack([f0e, f2e, jnp.zeros_like(f0e)]),
         ])  # fmt: skip
+        # F's derivatives computed once per window: without the barrier XLA:CPU fuses their
+        # whole chain (the guarded ratios, their series) into the Hessian's contraction and
+        # evaluates it again for each of its 36 entries (``_numerics.once``)
+        F1, F2 = nx.once((F1, F2))
         _, H = gram_window_derivatives(F1, F2, X, D, T, _dot)
         # The gradient from the vectors: a = log_{x₁} x₀ + log_{x₁} x₂ = r₀ w₀ + r₂ w₂ first
         # (accurate: O(θ²) to eps θ), then ⟨a, ∂a/∂z⟩ / h³ with ∂L_j/∂z = r' ∇c_j w_j + r ∂x_j
