@@ -10,6 +10,14 @@ carries one dispatch per part that the fused iteration does not; "iteration" is 
 ``solve_time / iterations`` (median over repeats, after a warm-up). Per part: median time, the
 StableHLO ops of its lowered program and its XLA:CPU kernels (fusions and library calls).
 
+"in kernel": the same part run ``IN_KERNEL`` times inside one ``lax.while_loop`` (one kernel with
+the whole setting, ``RVPLAN_SMALL_LOOPS=whole``), every floating input shifted by a zero the loop
+carries so that nothing is hoisted out of it: its cost inside a fused iteration, without the
+dispatch of a separate program; and the whole Newton solve likewise (its iterations from the
+start, ``IN_KERNEL_SOLVES`` solves in one kernel), per iteration. Times the parts' counts in a
+solve (the paper's example at N = 128: 10 Hessians, 14 factorisations, 11 trials for 9
+iterations) and they account for the whole.
+
 Problems (N = 128 unless ``--steps``): the paper's S² example (``sphere_example``) and two agents
 passing beside a polar cap (``passing_example``: κ = 0.1, σ = 0.5, τ = 1e-3), the issue's two.
 
@@ -20,8 +28,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import platform
+import sys
 import time
 
 from rvplan._programs import request_small_loops
@@ -37,8 +47,12 @@ import rvplan as rv  # noqa: E402
 from rvplan._programs import compile_lowered, sizes  # noqa: E402
 from rvplan.clearance import segments_clear  # noqa: E402
 from rvplan.examples import latitude_start, passing_example, sphere_example  # noqa: E402
+from rvplan.solvers import minimise  # noqa: E402
 from rvplan.solvers import tangent as tg  # noqa: E402
 from rvplan.solvers.linalg import banded_solve  # noqa: E402
+from rvplan.starts import initial  # noqa: E402
+
+solve_module = sys.modules["rvplan.solve"]  # the module (``rv.solve`` is the function)
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -59,6 +73,33 @@ def _median_ms(f, args, repeats):
         jax.block_until_ready(f(*args))
         times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times))
+
+
+#: repetitions of a part inside one kernel ("in kernel"), and of the whole solve
+IN_KERNEL = 300
+IN_KERNEL_SOLVES = 20
+
+
+def _shifted(tree, eps):
+    return jax.tree.map(lambda a: a + eps.astype(a.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+def _in_kernel_ms(f, args, count, repeats):
+    """f(*args) run ``count`` times in one while loop: median ms per run (``f``'s floating
+    inputs shifted by a carried zero, its outputs summed into the carry, so that none is dead)."""
+
+    def body(c):
+        i, eps, acc = c
+        out = f(*_shifted(args, eps))
+        total = sum(jnp.sum(o.astype(eps.dtype)) for o in jax.tree.leaves(out))  # a verdict too
+        return i + 1, 0.0 * total * eps, acc + total
+
+    def run(eps):
+        return jax.lax.while_loop(lambda c: c[0] < count, body, (0, eps, jnp.zeros_like(eps)))[2]
+
+    zero = jnp.zeros((), jnp.float64)
+    exe = compile_lowered(jax.jit(run).trace(zero).lower())
+    return _median_ms(exe, (zero,), max(5, repeats // 5)) / count
 
 
 def profile(name, prob, init, repeats):
@@ -83,14 +124,28 @@ def profile(name, prob, init, repeats):
     rows = {}
     for part, (f, args) in parts.items():
         exe, ops, kernels = _compiled(f, *args)
-        rows[part] = dict(ms=_median_ms(exe, args, repeats), stablehlo_ops=ops, kernels=kernels)
+        in_kernel = _in_kernel_ms(f, args, IN_KERNEL, repeats)
+        rows[part] = dict(ms=_median_ms(exe, args, repeats), in_kernel_ms=in_kernel, stablehlo_ops=ops, kernels=kernels)
+    it0 = initial(prob, init)
+    max_step = solve_module._max_step(prob, "auto")
+    solve = lambda p, i: minimise("newton", p, i, jnp.asarray(1e-9, i.path.dtype), 200, max_step).energy  # noqa: E731
+    solve_in_kernel = _in_kernel_ms(solve, (prob, it0), IN_KERNEL_SOLVES, repeats)
     total = sum(r["ms"] for r in rows.values())
     print(f"\n{name}: {sol.status}, {sol.iterations} iterations, {per_iteration:.3f} ms per iteration (the solver's)")
-    print(f"  {'part':<26} {'ms':>8} {'share':>7} {'ops':>7} {'kernels':>8}")
+    per_it = solve_in_kernel / max(sol.iterations, 1)
+    print(f"  the whole solve in one kernel: {solve_in_kernel:.3f} ms, {per_it:.3f} ms per iteration")
+    print(f"  {'part':<26} {'ms':>8} {'share':>7} {'in kernel':>10} {'ops':>7} {'kernels':>8}")
     for part, r in rows.items():
-        print(f"  {part:<26} {r['ms']:8.3f} {r['ms'] / total:7.0%} {r['stablehlo_ops']:7d} {r['kernels']:8d}")
-    print(f"  {'sum of the parts':<26} {total:8.3f}")
-    return dict(iterations=sol.iterations, status=sol.status, ms_per_iteration=per_iteration, parts=rows)
+        ms, ik = r["ms"], r["in_kernel_ms"]
+        print(f"  {part:<26} {ms:8.3f} {ms / total:7.0%} {ik:10.4f} {r['stablehlo_ops']:7d} {r['kernels']:8d}")
+    print(f"  {'sum of the parts':<26} {total:8.3f} {'':>7} {sum(r['in_kernel_ms'] for r in rows.values()):10.4f}")
+    return dict(
+        iterations=sol.iterations,
+        status=sol.status,
+        ms_per_iteration=per_iteration,
+        solve_in_kernel_ms=solve_in_kernel,
+        parts=rows,
+    )
 
 
 def main():
@@ -101,7 +156,13 @@ def main():
     sphere = sphere_example(steps=args.steps)
     passing = passing_example(steps=args.steps)
     out = dict(
-        meta=dict(machine=platform.machine(), jax=jax.__version__, steps=args.steps, repeats=args.repeats),
+        meta=dict(
+            machine=platform.machine(),
+            jax=jax.__version__,
+            steps=args.steps,
+            repeats=args.repeats,
+            small_loops=os.environ.get("RVPLAN_SMALL_LOOPS", "1"),
+        ),
         sphere_example=profile("sphere example (feasible detour start)", sphere, None, args.repeats),
         passing_example=profile("passing a cap (latitude start)", passing, latitude_start(passing), args.repeats),
     )
