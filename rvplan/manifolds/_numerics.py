@@ -133,15 +133,18 @@ def once(tree):
     XLA:CPU fuses an elementwise producer into each of its consumers and evaluates it again
     for every element the consumer writes: values that many entries of a small Hessian share
     (a window's derivatives in its inner products, whose chains hold the guarded ratios and
-    their series) are then recomputed entry by entry. ``jax.lax.optimization_barrier`` keeps
-    them a fused kernel's output, read by the consumers (XLA turns the barrier into control
-    dependencies, which fusion does not cross). The values, and autodiff and vmap through
-    them, are unchanged; the rounding may differ in the last bit (another fusion, another
-    order of LLVM's contractions). Measured on the sphere windows' (F1, F2): warm Newton
-    solves of the paper's example and the passing one at N = 128, whole-loop kernel, 15-28 %
-    faster in one process against the code without it (``Sphere.window_derivatives``);
-    barriers on the windows' gradient vectors, on the inner products' gradients, on the
-    potentials' derivatives and before the bands' assembly measured nothing."""
+    their series) are then recomputed entry by entry. Behind ``jax.lax.optimization_barrier``
+    they stay a kernel's output that the consumers read (the compiled program holds no
+    barrier: XLA expands it before fusion, and the boundary remains). The values, and
+    autodiff and vmap through them, are unchanged; the rounding may differ in the last bit
+    (another fusion, another order of LLVM's contractions). Measured on the sphere windows'
+    (F1, F2) (``Sphere.window_derivatives``): the Hessian contraction's kernel 278 -> 155
+    instructions per entry, warm Newton solves of the paper's example and the passing one at
+    N = 128 (whole-loop kernel) 15-28 % faster in one process against the code without it.
+    Barriers on the windows' shared scalars, their gradient vectors, the inner products'
+    gradients, the potentials' derivatives, the start and end terms, before the bands'
+    assembly, and in the written-out factorisation measured nothing (several left the
+    compiled program as it was)."""
     return jax.lax.optimization_barrier(tree)
 
 
