@@ -168,13 +168,13 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     diag, sub1, sub2 = s.hess
     eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
+    lam0 = jnp.where(newton_try, 0.0, lam)  # the first attempt's λ (and the λ of a turn that solves nothing)
 
     def solve():
         # one copy of the code for every factorisation: the pure Newton step's (λ = 0), then,
         # where H is not positive definite, or the step is far longer than the last accepted
         # one and λ > 0, the damped step's (there is no Newton trial to judge, and the damped
         # step would be the next turn's anyway); at λ = 0 up the ladder until one factorises
-        lam0 = jnp.where(newton_try, 0.0, lam)
 
         def again(carry):
             tries, _, ok, c, pp, _ = carry
@@ -199,14 +199,7 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
 
     # the first turn solves nothing (a branch; vmapped, a cond runs both sides: see ``_init``)
     one = jnp.ones((), s.grad.dtype)
-    nothing = (
-        jnp.zeros_like(s.grad),
-        jnp.asarray(True),
-        jnp.asarray(1),
-        one,
-        jnp.zeros_like(one),
-        jnp.where(newton_try, 0.0, lam),
-    )
+    nothing = (jnp.zeros_like(s.grad), jnp.asarray(True), jnp.asarray(1), one, jnp.zeros_like(one), lam0)
     p, ok, tries, c, pp, lam = jax.lax.cond(start, lambda: nothing, solve)  # lam: the λ of the step solved
     fell = tries >= 2
     gp = jnp.sum(s.grad * p)
