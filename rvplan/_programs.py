@@ -40,7 +40,7 @@ change every JAX program of the process: with it, Newton–CG's expanded scatter
 kernels too, 128 dense rings' first call 28 -> 30.5 s); it reads it, and where it is at least
 ``SMALL_LOOP_BYTES`` the banded Newton factorises small super-blocks by written-out arithmetic
 (``solvers/linalg.py``). The command line and the benchmarks set it:
-``XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=32768``.
+``XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=65536``.
 
 A whole solve as one kernel (``RVPLAN_SMALL_LOOPS=whole``, ``WHOLE_LOOP_BYTES``): with a
 threshold above any body's bytes, every while loop without a library call is one kernel, the
@@ -73,8 +73,11 @@ import jax.numpy as jnp
 from . import _diskcache
 
 #: the small-loop threshold under which the banded factorisation's loops of super-blocks up to 8
-#: rows are one kernel each (their bodies access 10-30 KB)
-SMALL_LOOP_BYTES = 32_768
+#: rows are one kernel each: the loop of the factors with the forward substitution needs between
+#: 32 and 48 KB (any number of blocks, 33 to 1,025 measured), the back substitution less. At
+#: 32,768 (its earlier value) the first ran op by op, 1,789 calls per banded solve at
+#: K = 129 against 34 (``tests/test_linalg.py`` holds both loops to one kernel each)
+SMALL_LOOP_BYTES = 65_536
 #: XLA:CPU's backend option of the threshold (read once, from ``XLA_FLAGS``)
 SMALL_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 

@@ -140,6 +140,47 @@ def test_the_small_loop_switch_asks_for_what_it_names_and_refuses_the_rest():
     assert not request_small_loops(environ) and "XLA_FLAGS" not in environ
 
 
+SMALL_LOOPS_SCRIPT = """
+import json, re
+from rvplan import _programs
+assert _programs.request_small_loops()  # the default switch, as the command line and benchmarks ask
+import jax
+import jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+from rvplan.solvers.linalg import banded_solve, uses_written_out
+out = {}
+for K in (33, 129, 1025):
+    z, r = jnp.zeros((K, 4, 4)), jnp.zeros((K, 4))
+    text = _programs.compile_lowered(jax.jit(banded_solve).trace(z, z, z, r).lower()).as_text()
+    lines = [l for l in text.splitlines() if 'op_name="jit(banded_solve)/while"' in l]
+    whiles = [l for l in lines if re.search(r" while[(]", l)]
+    small = [l for l in lines if re.search(r" call[(]", l) and 'xla_cpu_small_call="true"' in l]
+    out[K] = [len(whiles), len(small)]
+print(json.dumps({"written_out": uses_written_out(4), "loops": out}))
+"""
+
+
+def test_the_default_small_loop_switch_makes_each_loop_of_the_banded_solve_one_kernel():
+    # RVPLAN_SMALL_LOOPS unset: SMALL_LOOP_BYTES must cover the bodies of the written-out
+    # factorisation of the largest super-blocks (8 rows, 2 agents on S²), with its forward
+    # substitution in the same loop, and of the back substitution, at any length: otherwise
+    # XLA:CPU runs each of their ops as its own call (at 32,768 bytes the first loop did)
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, RVPLAN_CACHE="0")
+    env.pop("RVPLAN_SMALL_LOOPS", None)
+    env.pop("XLA_FLAGS", None)
+    command = [sys.executable, "-c", SMALL_LOOPS_SCRIPT]
+    out = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["written_out"]
+    for K, loops in result["loops"].items():
+        assert loops == [2, 2], (K, loops)  # two loops, each a small call (one kernel)
+
+
 WHOLE_SCRIPT = """
 import json, os
 from rvplan import _programs
