@@ -8,6 +8,9 @@ Prints two tables and writes benchmarks/results/newton_scaling.json and .png. So
 medians over repeats after a warm-up run (the warm-up also pays the compile, reported apart).
 
     python benchmarks/newton_scaling.py [--steps 32 64 ... 4096] [--agents 2 4 8 16] [--repeats 5]
+
+XLA:CPU's small loops as the command line asks for them (``RVPLAN_SMALL_LOOPS``, ``rvplan._programs``;
+the setting is recorded in the JSON's meta).
 """
 
 from __future__ import annotations
@@ -18,7 +21,10 @@ import pathlib
 import platform
 import time
 
-import jax
+from rvplan._programs import request_small_loops, small_loop_bytes
+
+request_small_loops()  # XLA:CPU's small loops as kernels (rvplan._programs; RVPLAN_SMALL_LOOPS=0: not)
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
@@ -82,6 +88,7 @@ def main():
         cpus=__import__("os").cpu_count(),
         jax=jax.__version__,
         backend=jax.default_backend(),
+        small_loop_bytes=small_loop_bytes(),
     )
     (out / "newton_scaling.json").write_text(json.dumps(dict(meta=meta, steps=by_n, agents=by_agents), indent=2))
     plot(by_n, by_agents, out)

@@ -65,6 +65,43 @@ def test_large_N():
     assert abs(float(sol.energy) - limit) <= 0.05 * abs(limit - J128), (float(sol.energy), limit, J128)
 
 
+def test_the_rounding_floor_test_takes_a_newton_step_that_stopped_contracting():
+    # driver.at_rounding_floor: a step at the fixed rounding level (1e3 eps), or, given the
+    # lengths, a small step that is not far below the last accepted one; always with a
+    # decrement at J_h's rounding level
+    from rvplan.solvers.driver import at_rounding_floor
+
+    path, J = jnp.ones((2, 9, 3)), jnp.asarray(15.6)
+    p = lambda size: jnp.full((9, 4), size)  # noqa: E731
+    length = lambda size: jnp.sqrt(jnp.sum(p(size) ** 2))  # noqa: E731
+    assert bool(at_rounding_floor(p(1e-14), 1e-25, path, J))  # the fixed test alone
+    assert not bool(at_rounding_floor(p(2e-12), 1e-20, path, J))  # N = 4096's noise: above it
+    # the same step after a noise step of its size (stalled), and after a real one (contracting)
+    assert bool(at_rounding_floor(p(2e-12), 1e-20, path, J, length(2e-12), length(3e-12)))
+    assert not bool(at_rounding_floor(p(2e-12), 1e-20, path, J, length(2e-12), length(3.5e-9)))
+    assert not bool(at_rounding_floor(p(2e-12), 1e-20, path, J, length(2e-12), jnp.inf))  # the first step
+    assert not bool(at_rounding_floor(p(1e-6), 1e-20, path, J, length(1e-6), length(1e-6)))  # not small
+    assert not bool(at_rounding_floor(p(2e-12), 1e-6, path, J, length(2e-12), length(2e-12)))  # J still falls
+    assert not bool(at_rounding_floor(p(2e-12), jnp.nan, path, J, length(2e-12), length(2e-12)))
+
+
+@pytest.mark.study
+def test_N_4096_stops_at_the_rounding_floor_once_newton_steps_stop_contracting():
+    """At N = 4,096 the Newton step that rounding noise makes (max |p| ~ 2e-12) lies above the
+    fixed 1e3 eps test of ``driver.at_rounding_floor``; the banded Newton stops there once its
+    steps stop contracting (measured: 19 iterations; before, 200 at max_iter or 137 by chance,
+    with the minimiser reached in 18), at the J_h of the same solve run on to max_iter."""
+    prob = sphere_example(steps=4096)
+    sol = rv.solve(prob)
+    check_honest(sol)
+    assert sol.status == "converged: rounding floor" and sol.iterations <= 30, (sol.status, sol.iterations)
+    steps = np.asarray(sol.history)[1 : sol.iterations + 1, 2]
+    assert steps[-1] <= 1e-8 and np.all(np.isfinite(steps))
+    on = rv.solve(prob, init=sol.path, max_iter=10)  # more Newton steps from there: noise only
+    np.testing.assert_allclose(float(on.energy), float(sol.energy), rtol=1e-13)
+    assert float(jnp.max(jnp.abs(on.path - sol.path))) <= 1e-7
+
+
 def test_agents_that_start_a_millimetre_apart():
     agents = [
         rv.Agent(sphere_point(1.2, 0.0), jnp.zeros(3), end=sphere_point(1.2, 1.0), end_velocity=jnp.zeros(3)),

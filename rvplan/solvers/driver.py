@@ -55,14 +55,34 @@ def result(state, **stats) -> Result:
     return Result(state.it, state.energy, state.gnorm, state.iteration, state.status, state.history, stats)
 
 
-def at_rounding_floor(p, decrement, path, energy):
-    """A step p whose size and ``decrement`` ⟨p, g⟩ are at the rounding level of the path and
-    of J_h: the iterate is the minimiser to working precision (the gradient's rounding floor,
-    ~ eps / h⁴ in the stopping measure, may lie above a small tol for large N)."""
+#: at the rounding floor a Newton step no longer contracts: the step from rounding noise is
+#: at least this fraction of the last accepted one (``at_rounding_floor``)
+STALL = 0.25
+
+
+def at_rounding_floor(p, decrement, path, energy, length=None, last_length=None):
+    """A step p whose ``decrement`` ⟨p, g⟩ is at the rounding level of J_h and whose size is at
+    the rounding level of the path: the iterate is the minimiser to working precision (the
+    gradient's rounding floor, ~ eps / h⁴ in the stopping measure, may lie above a small tol
+    for large N).
+
+    The size of the Newton step that rounding noise makes grows with N (its noise is amplified
+    by H⁻¹, whose conditioning grows like N⁴): at the sphere example's floor max |p| was
+    2.7e-14, 4.1e-13, 7.1e-13, 2.1e-12 at N = 256, 1,024, 2,048, 4,096, against the fixed test
+    1e3 eps (1 + max |x|) = 4.4e-13, so from N ≈ 2,048 that test held only by chance (N = 4,096:
+    200 iterations at max_iter, or 137, where the minimiser was reached in 18). With ``length``
+    (‖p‖) and ``last_length`` (the last accepted step's) a step also counts as rounding where
+    both are below √eps (1 + max |x|) and it has stopped contracting: ‖p‖ ≥ ``STALL`` × the
+    last accepted step's (in Newton's quadratic phase each step is far below the last one's:
+    0.09 → 1.2e-4 → 3.5e-8 there, then 6.1e-11, 6.2e-11, 9.1e-11, … from noise)."""
     eps = jnp.finfo(path.dtype).eps
     size = jnp.maximum(jnp.abs(energy), 1.0)
     path_scale = 1.0 + jnp.max(jnp.abs(path))
-    return (jnp.max(jnp.abs(p)) <= 1e3 * eps * path_scale) & (jnp.abs(decrement) <= 1e3 * eps * size)
+    small = jnp.max(jnp.abs(p)) <= 1e3 * eps * path_scale
+    if length is not None:
+        tiny = jnp.sqrt(eps) * path_scale
+        small = small | ((length <= tiny) & (last_length <= tiny) & (length >= STALL * last_length))
+    return small & (jnp.abs(decrement) <= 1e3 * eps * size)
 
 
 class Stop(NamedTuple):

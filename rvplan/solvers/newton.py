@@ -246,9 +246,10 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     # rejected turn before (ν doubled)
     before = driver.select(fell & (lam == 0), Damping(lam_solved, 2.0 * s.damping.nu), s.damping)
     newton_try = s.newton_next & ~fell  # this turn's trial is the pure Newton step
-    # A pure Newton step at the rounding level with a rounding-level decrement: the minimiser
-    # to working precision.
-    floor = ~start & newton_try & ok & driver.at_rounding_floor(p, gp, s.it.path, s.energy)
+    # A pure Newton step at the rounding level (or one that stopped contracting at it) with a
+    # rounding-level decrement: the minimiser to working precision.
+    at_floor = driver.at_rounding_floor(p, gp, s.it.path, s.energy, jnp.sqrt(pp), s.last_step)
+    floor = ~start & newton_try & ok & at_floor
     stop = driver.stopping(s.gnorm, tol, floor, s.iteration, max_iter)
     take_n = ~start & stop.go & newton_try & usable & ((rho > 0.25) | negl)
     take_d = ~start & stop.go & ~take_n & (~newton_try | (lam == 0)) & usable & ((rho > 1e-4) | negl)
