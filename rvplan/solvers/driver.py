@@ -70,7 +70,7 @@ def at_rounding_floor(p, decrement, path, energy, length=None, last_length=None)
     by H⁻¹, whose conditioning grows like N⁴): at the sphere example's floor max |p| was
     2.7e-14, 4.1e-13, 7.1e-13, 2.1e-12 at N = 256, 1,024, 2,048, 4,096, against the fixed test
     1e3 eps (1 + max |x|) = 4.4e-13, so from N ≈ 2,048 that test held only by chance (N = 4,096:
-    200 iterations at max_iter, or 137, where the minimiser was reached in 18). With ``length``
+    200 iterations at max_iter, 137 with LAPACK's factors, where the minimiser was reached in 18). With ``length``
     (‖p‖) and ``last_length`` (the last accepted step's) a step also counts as rounding where
     both are below √eps (1 + max |x|) and it has stopped contracting: ‖p‖ ≥ ``STALL`` × the
     last accepted step's (in Newton's quadratic phase each step is far below the last one's:
