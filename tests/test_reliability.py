@@ -102,6 +102,20 @@ def test_N_4096_stops_at_the_rounding_floor_once_newton_steps_stop_contracting()
     assert float(jnp.max(jnp.abs(on.path - sol.path))) <= 1e-7
 
 
+@pytest.mark.study
+def test_newton_cg_at_N_4096_reports_the_rounding_floor_where_its_radius_collapses():
+    """Newton–CG's trials at the rounding floor have a ρ of noise and shrink its trust radius to
+    the rounding level; where the gradient measure is then at its rounding noise
+    (``newton_cg.FLOOR_NOISE`` eps (1 + max |x|) / h⁴) that is the floor, not "step failed"
+    (measured: 25 iterations, J_h equal to the banded Newton's to 13 digits)."""
+    prob = sphere_example(steps=4096)
+    sol = rv.solve(prob, method="newton-cg")
+    check_honest(sol)
+    assert sol.status == "converged: rounding floor", sol.status
+    banded = rv.solve(prob, method="newton-banded")
+    np.testing.assert_allclose(float(sol.energy), float(banded.energy), rtol=1e-12)
+
+
 def test_agents_that_start_a_millimetre_apart():
     agents = [
         rv.Agent(sphere_point(1.2, 0.0), jnp.zeros(3), end=sphere_point(1.2, 1.0), end_velocity=jnp.zeros(3)),

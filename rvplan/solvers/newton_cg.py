@@ -66,10 +66,15 @@ from ..problem import flag_axis, interior_times
 from . import driver
 from . import tangent as tg
 from .linalg import banded_factor, banded_factor_solve, banded_matvec
-from .status import NON_FINITE, OVERFLOW, RUNNING
+from .status import AT_FLOOR, NON_FINITE, OVERFLOW, RUNNING
 
 #: consecutive rejected trials after which the solve reports "step failed"
 MAX_REJECTS = 40
+#: a collapsed trust radius is the rounding floor, not a failure, where the gradient measure is
+#: below this many times eps (1 + max |x|) / h⁴, its rounding noise's order (the sphere example
+#: at N = 4,096: 1.1e-3 to 2.1e-3 at the floor, eps / h⁴ = 2.4e-4, the bound 9.8e-3); not scaled
+#: by J_h, which grows with the agents while a node's noise does not
+FLOOR_NOISE = 20.0
 #: trials whose neighbour lists overflow that are rejected (the radius shrunk, as for an
 #: infeasible trial) since the last accepted step before the solve resumes with more capacity
 #: (``_step``: why)
@@ -750,7 +755,14 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     # the radius at the rounding level of the path: no step can change anything any more
     tiny = delta_new <= 1e3 * eps * (1.0 + jnp.max(jnp.abs(it.path)))
     failing = ~fresh & ((rejects >= MAX_REJECTS) | (stop.go & tiny & ~real))
-    status = driver.next_status(stop, jnp.where(fresh, 0.0, gn), failing, blocked, overflow=grow_lists)
+    # ... unless the gradient measure is at its rounding noise (~ eps / h⁴, the README's
+    # "Stopping"): trials at the floor have a ρ of noise, and the radius collapses on them
+    # (the sphere example at N = 4,096: 25 iterations, "step failed" at the minimiser)
+    path_scale = 1.0 + jnp.max(jnp.abs(it.path))
+    noise = FLOOR_NOISE * eps * path_scale / prob.h**4
+    at_floor = failing & ~blocked & (gn <= noise)
+    status = driver.next_status(stop, jnp.where(fresh, 0.0, gn), failing & ~at_floor, blocked, overflow=grow_lists)
+    status = jnp.where(at_floor & (status == RUNNING), AT_FLOOR, status)
     status = jnp.where(fresh & ~over & ~jnp.isfinite(J_t), NON_FINITE, status)
     # an overflow that grows the lists is not an iteration: the trial is redone with more capacity
     # (a ``retry`` is one: a rejected trial)
