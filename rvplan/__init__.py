@@ -31,6 +31,7 @@ against the continuous equations. ``_programs`` (the compiled-program cache) and
 from importlib import metadata as _metadata
 
 from ._programs import set_max_programs as set_max_programs
+from ._programs import use_small_loops as use_small_loops
 from .clearance import Clearance as Clearance
 from .clearance import clearance as clearance
 from .energy import energy as energy

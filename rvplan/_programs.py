@@ -36,11 +36,14 @@ kernel when its body reads and writes fewer bytes than ``xla_cpu_small_while_loo
 (1,024 by default, too few for a banded factorisation's body: otherwise every op of the body is a
 separate call per turn). That threshold is a backend option XLA reads only from the ``XLA_FLAGS``
 environment variable, once, when JAX starts its CPU backend, so rvplan does not set it (it would
-change every JAX program of the process: with it, Newton–CG's expanded scatter loops become
-kernels too, 128 dense rings' first call 28 -> 30.5 s); it reads it, and where it is at least
+change every JAX program of the process, the user's own among them: Newton–CG's expanded
+scatter loops become kernels too, which once lengthened 128 dense rings' first call 28 -> 30.5 s;
+on issue 19's stop 42 code 13.2, 11.9 s without against 12.7, 13.1 s with, no difference); it
+reads it, and where it is at least
 ``SMALL_LOOP_BYTES`` the banded Newton factorises small super-blocks by written-out arithmetic
-(``solvers/linalg.py``). The command line and the benchmarks set it:
-``XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=65536``.
+(``solvers/linalg.py``). The command line and the benchmarks set it
+(``request_small_loops``), a user's script or notebook by ``rv.use_small_loops()`` before JAX
+starts: ``XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=65536``.
 
 A whole solve as one kernel (``RVPLAN_SMALL_LOOPS=whole``, ``WHOLE_LOOP_BYTES``): with a
 threshold above any body's bytes, every while loop without a library call is one kernel, the
@@ -107,23 +110,62 @@ def small_loop_request(environ=os.environ) -> str | None:
     return None if size is None else _small_loop_flag(size)
 
 
+def _small_loops_refused(environ) -> str | None:
+    """Why a small-loop option cannot be added to ``XLA_FLAGS`` now (None: it can)."""
+    if "--xla_backend_extra_options" in environ.get("XLA_FLAGS", ""):
+        return "XLA_FLAGS already sets --xla_backend_extra_options (yours are kept)"
+    try:
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:  # a JAX without it: leave XLA's defaults
+        return "this JAX cannot say whether its backend has started"
+    if backends_are_initialized():
+        return "JAX's backend has already started (XLA reads XLA_FLAGS once, when it starts)"
+    return None
+
+
+def _add_flag(option: str, environ) -> None:
+    flags = environ.get("XLA_FLAGS", "")
+    environ["XLA_FLAGS"] = f"{flags} {option}".strip()
+
+
 def request_small_loops(environ=os.environ) -> bool:
     """Add ``small_loop_request()``'s option (``SMALL_LOOP_FLAG`` by default) to ``XLA_FLAGS``
     for this process, if JAX has not started its backend yet and ``XLA_FLAGS`` sets no backend
     options of its own (the command line and the benchmarks call it first; a library import
     does not; ``RVPLAN_SMALL_LOOPS=0`` declines, ``=whole`` asks for whole loops as kernels).
     Returns whether it did."""
-    flags = environ.get("XLA_FLAGS", "")
     option = small_loop_request(environ)
-    if option is None or "--xla_backend_extra_options" in flags:
+    if option is None or _small_loops_refused(environ) is not None:
         return False
-    try:
-        from jax._src.xla_bridge import backends_are_initialized
-    except ImportError:  # a JAX without it: leave XLA's defaults
+    _add_flag(option, environ)
+    return True
+
+
+def use_small_loops(whole: bool = False) -> bool:
+    """Ask XLA:CPU for this process to run small while loops as single kernels: the banded
+    Newton then factorises by written-out arithmetic, each of its two loops one kernel (warm
+    solves of the paper's example at N = 128 1.4-2x faster than with XLA's defaults; batches
+    of 16 and 64 at N = 64 no slower), as ``rvplan demo`` and the benchmarks do. ``whole``:
+    every loop without a library call, a solver's whole iteration loop among them (warm
+    solves faster again, the solver's compile two to three times as long; not for batches).
+    Call it right after ``import rvplan``, before any JAX computation: XLA reads the option
+    from ``XLA_FLAGS`` once, when JAX starts its CPU backend, and it applies to every JAX
+    program of the process, the caller's own too (Newton–CG's first call for 128 dense rings:
+    no difference measured). ``RVPLAN_SMALL_LOOPS`` is not consulted here.
+
+    Returns True where the option is set; where it cannot be (JAX's backend has started, or
+    ``XLA_FLAGS`` sets backend options of its own) nothing changes and a ``UserWarning`` says
+    why. Without it rvplan runs with XLA's defaults (LAPACK's factors), as correct."""
+    option = _small_loop_flag(WHOLE_LOOP_BYTES if whole else SMALL_LOOP_BYTES)
+    if small_loop_bytes() == (WHOLE_LOOP_BYTES if whole else SMALL_LOOP_BYTES):
+        return True  # asked for before (by this call, the command line or the environment)
+    why = _small_loops_refused(os.environ)
+    if why is not None:
+        import warnings
+
+        warnings.warn(f"rv.use_small_loops: not set: {why}", UserWarning, stacklevel=2)
         return False
-    if backends_are_initialized():
-        return False
-    environ["XLA_FLAGS"] = f"{flags} {option}".strip()
+    _add_flag(option, os.environ)
     return True
 
 

@@ -199,6 +199,74 @@ print(json.dumps({"energy": float(sol.energy), "iterations": sol.iterations, "co
 """
 
 
+PUBLIC_SCRIPT = """
+import json, os, re, warnings
+import rvplan as rv
+from rvplan import _programs
+from rvplan.solvers.linalg import banded_solve, uses_written_out
+result = {}
+if os.environ["CASE"] == "before":
+    warnings.simplefilter("error")  # no warning where it takes effect, nor when asked again
+    result["set"] = rv.use_small_loops() and rv.use_small_loops()
+    result["bytes"] = _programs.small_loop_bytes()
+    import jax
+    import jax.numpy as jnp
+    jax.config.update("jax_enable_x64", True)
+    z, r = jnp.zeros((129, 4, 4)), jnp.zeros((129, 4))
+    text = _programs.compile_lowered(jax.jit(banded_solve).trace(z, z, z, r).lower()).as_text()
+    lines = [l for l in text.splitlines() if 'op_name="jit(banded_solve)/while"' in l]
+    result["small"] = sum(bool(re.search(r" call[(]", l) and 'xla_cpu_small_call="true"' in l) for l in lines)
+    warnings.simplefilter("always")
+    with warnings.catch_warnings(record=True) as caught:  # another setting, once XLA_FLAGS has one
+        result["whole_later"] = rv.use_small_loops(whole=True)
+elif os.environ["CASE"] == "whole":
+    caught = []
+    result["set"] = rv.use_small_loops(whole=True)
+    result["bytes"] = _programs.small_loop_bytes()
+else:
+    import jax
+    jax.devices()  # the backend started
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result["set"] = rv.use_small_loops()
+    result["bytes"] = _programs.small_loop_bytes()
+result["written_out"] = uses_written_out(4)
+result["flags"] = os.environ.get("XLA_FLAGS", "")
+result["warnings"] = [str(w.message) for w in caught]
+print(json.dumps(result))
+"""
+
+
+def test_use_small_loops_sets_the_threshold_before_jax_starts_and_says_why_not_after():
+    # rv.use_small_loops(): the library's way to ask for what ``rvplan demo`` asks for (the
+    # banded solve's two loops one kernel each), from a script or a notebook; after JAX's
+    # backend started, or over a caller's own backend options, nothing changes and it warns
+    import json
+    import subprocess
+    import sys
+
+    from rvplan._programs import SMALL_LOOP_BYTES, SMALL_LOOP_FLAG, WHOLE_LOOP_BYTES
+
+    def run(case):
+        env = dict(os.environ, CASE=case, RVPLAN_CACHE="0")
+        env.pop("XLA_FLAGS", None)
+        command = [sys.executable, "-c", PUBLIC_SCRIPT]
+        out = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    before = run("before")
+    assert before["set"] and before["bytes"] == SMALL_LOOP_BYTES and before["written_out"]
+    assert before["small"] == 2  # both loops of the banded solve one kernel each
+    assert before["flags"] == SMALL_LOOP_FLAG and before["whole_later"] is False
+    assert len(before["warnings"]) == 1 and "already sets" in before["warnings"][0]
+    whole = run("whole")
+    assert whole["set"] and whole["bytes"] == WHOLE_LOOP_BYTES and whole["written_out"]
+    after = run("after")
+    assert after["set"] is False and after["flags"] == "" and after["bytes"] == 1024 and not after["written_out"]
+    assert len(after["warnings"]) == 1 and "already started" in after["warnings"][0]
+
+
 @pytest.mark.study
 def test_a_whole_solve_as_one_kernel_takes_the_same_steps():
     # RVPLAN_SMALL_LOOPS=whole: the banded Newton's iteration loop is one kernel (a small call
