@@ -211,11 +211,16 @@ if os.environ["CASE"] == "before":
     result["bytes"] = _programs.small_loop_bytes()
     import jax
     import jax.numpy as jnp
-    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from rvplan.examples import sphere_example
+    # float32 (x64 left off, as a user may): the written-out factors' loops, and a whole solve
     z, r = jnp.zeros((129, 4, 4)), jnp.zeros((129, 4))
     text = _programs.compile_lowered(jax.jit(banded_solve).trace(z, z, z, r).lower()).as_text()
     lines = [l for l in text.splitlines() if 'op_name="jit(banded_solve)/while"' in l]
     result["small"] = sum(bool(re.search(r" call[(]", l) and 'xla_cpu_small_call="true"' in l) for l in lines)
+    sol = rv.solve(sphere_example(steps=16))
+    path = np.asarray(sol.path)
+    result["float32"] = [str(path.dtype), bool(sol.converged), bool(np.isfinite(path).all()), sol.status]
     warnings.simplefilter("always")
     with warnings.catch_warnings(record=True) as caught:  # another setting, once XLA_FLAGS has one
         result["whole_later"] = rv.use_small_loops(whole=True)
@@ -248,8 +253,7 @@ def test_use_small_loops_sets_the_threshold_before_jax_starts_and_says_why_not_a
     from rvplan._programs import SMALL_LOOP_BYTES, SMALL_LOOP_FLAG, WHOLE_LOOP_BYTES
 
     def run(case):
-        env = dict(os.environ, CASE=case, RVPLAN_CACHE="0")
-        env.pop("XLA_FLAGS", None)
+        env = dict(os.environ, CASE=case, RVPLAN_CACHE="0")  # the suite's XLA_FLAGS kept (conftest)
         command = [sys.executable, "-c", PUBLIC_SCRIPT]
         out = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-2000:]
@@ -258,12 +262,16 @@ def test_use_small_loops_sets_the_threshold_before_jax_starts_and_says_why_not_a
     before = run("before")
     assert before["set"] and before["bytes"] == SMALL_LOOP_BYTES and before["written_out"]
     assert before["small"] == 2  # both loops of the banded solve one kernel each
-    assert before["flags"] == SMALL_LOOP_FLAG and before["whole_later"] is False
+    assert before["float32"][:3] == ["float32", True, True], before["float32"]  # no NaN, converged
+    inherited = os.environ.get("XLA_FLAGS", "")
+    assert "--xla_backend_extra_options" not in inherited
+    assert before["flags"] == f"{inherited} {SMALL_LOOP_FLAG}".strip() and before["whole_later"] is False
     assert len(before["warnings"]) == 1 and "already sets" in before["warnings"][0]
     whole = run("whole")
     assert whole["set"] and whole["bytes"] == WHOLE_LOOP_BYTES and whole["written_out"]
     after = run("after")
-    assert after["set"] is False and after["flags"] == "" and after["bytes"] == 1024 and not after["written_out"]
+    assert after["set"] is False and after["flags"] == inherited and after["bytes"] == 1024
+    assert not after["written_out"]
     assert len(after["warnings"]) == 1 and "already started" in after["warnings"][0]
 
 
