@@ -84,10 +84,11 @@ def _shifted(tree, eps):
     return jax.tree.map(lambda a: a + eps.astype(a.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
 
 
-def _in_kernel_ms(f, args, count, repeats, loops=True):
+def _in_kernel_ms(f, args, count, repeats, loops=True, reductions=True):
     """f(*args) run ``count`` times in one while loop: median ms per run (``f``'s floating
     inputs shifted by a carried zero, its outputs summed into the carry, so that none is dead;
-    ``loops``: XLA's optional loop passes, as ``compile_lowered``'s)."""
+    ``loops``, ``reductions``: XLA's optional loop passes and tree reductions, as
+    ``compile_lowered``'s)."""
 
     def body(c):
         i, eps, acc = c
@@ -99,7 +100,7 @@ def _in_kernel_ms(f, args, count, repeats, loops=True):
         return jax.lax.while_loop(lambda c: c[0] < count, body, (0, eps, jnp.zeros_like(eps)))[2]
 
     zero = jnp.zeros((), jnp.float64)
-    exe = compile_lowered(jax.jit(run).trace(zero).lower(), loops=loops)
+    exe = compile_lowered(jax.jit(run).trace(zero).lower(), loops=loops, reductions=reductions)
     return _median_ms(exe, (zero,), max(5, repeats // 5)) / count
 
 
@@ -131,7 +132,8 @@ def profile(name, prob, init, repeats):
     max_step = solve_module._max_step(prob, "auto")
     solve = lambda p, i: minimise("newton", p, i, jnp.asarray(1e-9, i.path.dtype), 200, max_step).energy  # noqa: E731
     loops = solve_module._loop_passes("newton", prob)  # as rv.solve compiles the solver
-    solve_in_kernel = _in_kernel_ms(solve, (prob, it0), IN_KERNEL_SOLVES, repeats, loops)
+    reductions = solve_module._tree_reductions("newton", batched=False)
+    solve_in_kernel = _in_kernel_ms(solve, (prob, it0), IN_KERNEL_SOLVES, repeats, loops, reductions)
     total = sum(r["ms"] for r in rows.values())
     print(f"\n{name}: {sol.status}, {sol.iterations} iterations, {per_iteration:.3f} ms per iteration (the solver's)")
     per_it = solve_in_kernel / max(sol.iterations, 1)

@@ -91,8 +91,8 @@ def capture():
     texts = []
     original = _programs.compile_lowered
 
-    def compile_lowered(lowered, once=False, loops=True):
-        compiled = original(lowered, once, loops)
+    def compile_lowered(lowered, once=False, loops=True, reductions=True):
+        compiled = original(lowered, once, loops, reductions)
         texts.append(compiled.as_text() or "")
         return compiled
 

@@ -308,20 +308,42 @@ ONCE_OPTIONS = CPU_OPTIONS | {"xla_backend_optimization_level": 0}
 #: (``loops=False``; which solvers: ``solve._loop_passes``)
 LOOP_PASSES = ("while-loop-invariant-code-motion", "simplify-while-loops", "post_scatter_expansion_simplification")
 
+#: XLA's rewrite of every reduction of more than 32 elements into a reduce-window and a
+#: reduce: each of those reduce-windows is a kernel of its own (17 per turn of the banded
+#: Newton at N = 128, the segment test's and J_h's sums). Off (``reductions=False``) for the
+#: banded Newton's unbatched programs (``solve._tree_reductions``): with the small loops its
+#: runtime calls per warm solve of the paper's example 3,500 -> 3,132, the warm solve 5-18 %
+#: faster in one process (three processes, alternating; whole setting 2-18 %), XLA's defaults
+#: 0.96-1.01, the same iterations and J_h to 2e-16 (the sums' rounding order changes); batches
+#: 0.97-1.14 slower or even, Newton–CG even (but another path through rounding from the 128
+#: rings' symmetric start): both keep it.
+TREE_REDUCTION_PASS = "tree_reduction_rewriter"
 
-def cpu_options(once: bool, loops: bool = True) -> dict:
+
+def _flag_passes(environ=os.environ) -> list:
+    """The HLO passes ``XLA_FLAGS`` disables (a program's own list replaces it: kept in it)."""
+    match = re.search(r"--xla_disable_hlo_passes=(\S+)", environ.get("XLA_FLAGS", ""))
+    return [p for p in match.group(1).split(",") if p] if match else []
+
+
+def cpu_options(once: bool, loops: bool = True, reductions: bool = True) -> dict:
     """The XLA:CPU options of a program (``ONCE_OPTIONS`` for one that runs once per problem;
-    without ``LOOP_PASSES`` where ``loops`` is False)."""
+    without ``LOOP_PASSES`` where ``loops`` is False, without ``TREE_REDUCTION_PASS`` where
+    ``reductions`` is False; with the passes ``XLA_FLAGS`` disables)."""
     options = ONCE_OPTIONS if once else CPU_OPTIONS
-    return options if loops else options | {"xla_disable_hlo_passes": ",".join(LOOP_PASSES)}
+    off = ([] if loops else list(LOOP_PASSES)) + ([] if reductions else [TREE_REDUCTION_PASS])
+    if not off:
+        return options
+    off = list(dict.fromkeys(_flag_passes() + off))
+    return options | {"xla_disable_hlo_passes": ",".join(off)}
 
 
-def compile_lowered(lowered, once=False, loops=True):
-    """``lowered.compile()``, with ``cpu_options(once, loops)`` on the CPU backend where XLA
-    accepts them."""
+def compile_lowered(lowered, once=False, loops=True, reductions=True):
+    """``lowered.compile()``, with ``cpu_options(once, loops, reductions)`` on the CPU backend
+    where XLA accepts them."""
     if jax.default_backend() == "cpu":
         try:
-            return lowered.compile(compiler_options=cpu_options(once, loops))
+            return lowered.compile(compiler_options=cpu_options(once, loops, reductions))
         except Exception:  # an XLA that no longer knows an option: compile with its defaults
             pass
     return lowered.compile()
@@ -374,28 +396,29 @@ def sizes(lowered, compiled):
     return {"stablehlo_ops": stablehlo, "kernels": kernels}
 
 
-def build(fun, args, *, name, parts=(), disk=True, once=False, loops=True, background=False):
+def build(fun, args, *, name, parts=(), disk=True, once=False, loops=True, reductions=True, background=False):
     """The compiled program of ``fun`` for the structure of ``args`` (a tuple of positional
     pytrees): loaded from the disk cache where it holds one for this function, ``parts``
     (hashable, printable data the program depends on besides its arguments) and the
     arguments' structure; otherwise traced, lowered and compiled, and stored. ``disk``: False
     for a function whose code the cache's fingerprint does not cover (not rvplan's).
     ``once``: a program that runs once per problem (``ONCE_OPTIONS``); ``loops``: False
-    compiles it without ``LOOP_PASSES``; ``background``: compiled by a worker thread (a
+    compiles it without ``LOOP_PASSES``, ``reductions`` False without ``TREE_REDUCTION_PASS``;
+    ``background``: compiled by a worker thread (a
     ``Pending`` program; traced and lowered here)."""
     leaves, treedef = jax.tree.flatten(args)
     avals = [_disk_leaf(x) for x in leaves]
     key = None
     usable = disk and None not in avals and _diskcache.keyable(treedef, parts)
     if usable and _diskcache.directory() is not None:
-        options = cpu_options(once, loops) if jax.default_backend() == "cpu" else {}
+        options = cpu_options(once, loops, reductions) if jax.default_backend() == "cpu" else {}
         key = _diskcache.key_of((name, parts, str(treedef), tuple(avals), sorted(options.items()), small_loop_bytes()))
         t0 = time.perf_counter()
         loaded = _diskcache.load(key, name)
         if loaded is not None:
             _record({"name": name, "source": "disk", "load": time.perf_counter() - t0})
-            return _FromDisk(loaded, key, lambda: _compile(fun, args, name, None, once, loops))
-    return _compile(fun, args, name, key, once, loops, background)
+            return _FromDisk(loaded, key, lambda: _compile(fun, args, name, None, once, loops, reductions))
+    return _compile(fun, args, name, key, once, loops, reductions, background=background)
 
 
 _PAUSES = [0]  # traces under way that paused the collector (nested builds: the outermost resumes it)
@@ -425,7 +448,7 @@ def tracing():
                     gc.enable()
 
 
-def _compile(fun, args, name, key, once=False, loops=True, background=False):
+def _compile(fun, args, name, key, once=False, loops=True, reductions=True, background=False):
     """Trace, lower and compile ``fun`` for ``args``; store it under ``key`` (unless None).
     ``background``: the compile is a worker thread's (a ``Pending`` program)."""
     with tracing():
@@ -437,7 +460,7 @@ def _compile(fun, args, name, key, once=False, loops=True, background=False):
 
     def finish():
         t3 = time.perf_counter()
-        compiled, from_jax_cache = _compiled_and_where_from(lowered, once, loops)
+        compiled, from_jax_cache = _compiled_and_where_from(lowered, once, loops, reductions)
         t4 = time.perf_counter()
         source = "jax cache" if from_jax_cache else "compiled"
         entry = {"name": name, "source": source, "trace": t1 - t0, "lower": t2 - t1, "compile": t4 - t3}
@@ -455,7 +478,7 @@ def _compile(fun, args, name, key, once=False, loops=True, background=False):
     return Pending(_worker().submit(finish)) if background else finish()
 
 
-def _compiled_and_where_from(lowered, once=False, loops=True):
+def _compiled_and_where_from(lowered, once=False, loops=True, reductions=True):
     """(compiled program, whether JAX's persistent compilation cache served it)."""
     hits = []
     me = threading.get_ident()
@@ -466,7 +489,7 @@ def _compiled_and_where_from(lowered, once=False, loops=True):
 
     jax.monitoring.register_event_listener(listener)
     try:
-        compiled = compile_lowered(lowered, once, loops)
+        compiled = compile_lowered(lowered, once, loops, reductions)
     finally:
         jax.monitoring.unregister_event_listener(listener)
     return compiled, bool(hits)

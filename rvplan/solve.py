@@ -81,6 +81,14 @@ def _loop_passes(solver, prob) -> bool:
     return not (solver == "newton" and uses_written_out(prob.n_agents * prob.manifold.dim))
 
 
+def _tree_reductions(solver, batched: bool) -> bool:
+    """Whether a solver's program keeps XLA's tree reductions (``_programs.TREE_REDUCTION_PASS``):
+    not the unbatched banded Newton's (the paper's example at N = 128 with the small loops:
+    5-18 % faster warm solves, the same iterations); the rest keep them (batches and
+    Newton–CG measured no gain; L-BFGS not measured)."""
+    return not (solver == "newton" and not batched)
+
+
 def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None, background=False):
     """The compiled program of ``solver`` for these arguments' structure (built and timed
     once): ``args`` is ``(prob, it0, tol)``, plus a ``newton_cg.Resume`` for Newton–CG;
@@ -104,8 +112,11 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
         if batch_devices is not None:
             run = jax.vmap(run, in_axes=(0, 0, None))
         loops = _loop_passes(solver, args[0])
+        reductions = _tree_reductions(solver, batch_devices is not None)
         name = f"rvplan.solvers.{solver}"
-        return _programs.build(run, args, name=name, parts=parts, loops=loops, background=background)
+        return _programs.build(
+            run, args, name=name, parts=parts, loops=loops, reductions=reductions, background=background
+        )
 
     exe, built = _programs.lookup(key, build)
     return exe, (time.perf_counter() - t0) if built else 0.0

@@ -240,3 +240,26 @@ def test_output_structures_are_encoded_without_pickle():
     assert _diskcache.encode_tree(jax.tree.structure(rv.Cap(jnp.zeros(3), 0.1, 1.0))) is None  # not a NamedTuple
     with pytest.raises(ValueError, match="rvplan"):
         _diskcache.decode_tree({"namedtuple": ["os", "stat_result"], "children": []})
+
+
+def test_tree_reductions_can_be_switched_off_per_program_keeping_the_flags_passes(monkeypatch):
+    # reductions=False: XLA's tree reduction rewriter (a reduce-window kernel per reduction of
+    # more than 32 elements) is off for that program, the passes XLA_FLAGS disables stay off
+    # (a program's own list replaces the flag's), and the sum is the same to rounding
+    x = jnp.linspace(0.0, 1.0, 4096) ** 2
+    lowered = jax.jit(lambda v: jnp.sum(jnp.sin(v))).trace(x).lower()
+    tree = _programs.compile_lowered(lowered)
+    flat = _programs.compile_lowered(lowered, reductions=False)
+    assert "reduce-window" in tree.as_text() and "reduce-window" not in flat.as_text()
+    np.testing.assert_allclose(float(flat(x)), float(tree(x)), rtol=1e-13)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_disable_hlo_passes=a-pass,b-pass --xla_cpu_use_fusion_emitters=false")
+    options = _programs.cpu_options(False, loops=False, reductions=False)
+    off = options["xla_disable_hlo_passes"].split(",")
+    assert off[:2] == ["a-pass", "b-pass"] and set(_programs.LOOP_PASSES) < set(off)
+    assert _programs.TREE_REDUCTION_PASS in off
+    assert _programs.cpu_options(False) == _programs.CPU_OPTIONS  # nothing of its own: the flag's apply
+    # which solvers: the unbatched banded Newton only (measured: README, Performance)
+    from rvplan.solve import _tree_reductions
+
+    assert not _tree_reductions("newton", batched=False)
+    assert _tree_reductions("newton", batched=True) and _tree_reductions("newton-cg", batched=False)
