@@ -312,9 +312,10 @@ LOOP_PASSES = ("while-loop-invariant-code-motion", "simplify-while-loops", "post
 #: reduce: each of those reduce-windows is a kernel of its own (17 per turn of the banded
 #: Newton at N = 128, the segment test's and J_h's sums). Off (``reductions=False``) for the
 #: banded Newton's unbatched programs (``solve._tree_reductions``): with the small loops its
-#: runtime calls per warm solve of the paper's example 3,500 -> 3,132, the warm solve 5-18 %
-#: faster in one process (three processes, alternating; whole setting 2-18 %), XLA's defaults
-#: 0.96-1.01, the same iterations and J_h to 2e-16 (the sums' rounding order changes); batches
+#: runtime calls per warm solve of the paper's example 3,500 -> 3,132, its warm solve 6-18 %
+#: faster in one process (three processes, alternating; the passing example 1-9 %, the whole
+#: setting 2-18 %), XLA's defaults 0.96-1.01, the same iterations and J_h to 2e-16 (the sums'
+#: rounding order changes); batches
 #: 0.97-1.14 slower or even, Newton–CG even (but another path through rounding from the 128
 #: rings' symmetric start): both keep it.
 TREE_REDUCTION_PASS = "tree_reduction_rewriter"

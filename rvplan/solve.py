@@ -83,8 +83,8 @@ def _loop_passes(solver, prob) -> bool:
 
 def _tree_reductions(solver, batched: bool) -> bool:
     """Whether a solver's program keeps XLA's tree reductions (``_programs.TREE_REDUCTION_PASS``):
-    not the unbatched banded Newton's (the paper's example at N = 128 with the small loops:
-    5-18 % faster warm solves, the same iterations); the rest keep them (batches and
+    not the unbatched banded Newton's (at N = 128 with the small loops the paper's example's
+    warm solves 6-18 % faster, the passing one's 1-9 %, the same iterations); the rest keep them (batches and
     Newton–CG measured no gain; L-BFGS not measured)."""
     return not (solver == "newton" and not batched)
 
