@@ -206,8 +206,9 @@ from rvplan import _programs
 from rvplan.solvers.linalg import banded_solve, uses_written_out
 result = {}
 if os.environ["CASE"] == "before":
-    warnings.simplefilter("error")  # no warning where it takes effect, nor when asked again
-    result["set"] = rv.use_small_loops() and rv.use_small_loops()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning where it takes effect, nor when asked again
+        result["set"] = rv.use_small_loops() and rv.use_small_loops()
     result["bytes"] = _programs.small_loop_bytes()
     import jax
     import jax.numpy as jnp
@@ -221,8 +222,8 @@ if os.environ["CASE"] == "before":
     sol = rv.solve(sphere_example(steps=16))
     path = np.asarray(sol.path)
     result["float32"] = [str(path.dtype), bool(sol.converged), bool(np.isfinite(path).all()), sol.status]
-    warnings.simplefilter("always")
     with warnings.catch_warnings(record=True) as caught:  # another setting, once XLA_FLAGS has one
+        warnings.simplefilter("always")
         result["whole_later"] = rv.use_small_loops(whole=True)
 elif os.environ["CASE"] == "whole":
     caught = []
