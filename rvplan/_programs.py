@@ -156,8 +156,8 @@ def use_small_loops(whole: bool = False) -> bool:
     Returns True where the option is set; where it cannot be (JAX's backend has started, or
     ``XLA_FLAGS`` sets backend options of its own) nothing changes and a ``UserWarning`` says
     why. Without it rvplan runs with XLA's defaults (LAPACK's factors), as correct."""
-    option = _small_loop_flag(WHOLE_LOOP_BYTES if whole else SMALL_LOOP_BYTES)
-    if small_loop_bytes() == (WHOLE_LOOP_BYTES if whole else SMALL_LOOP_BYTES):
+    size = WHOLE_LOOP_BYTES if whole else SMALL_LOOP_BYTES
+    if small_loop_bytes() == size:
         return True  # asked for before (by this call, the command line or the environment)
     why = _small_loops_refused(os.environ)
     if why is not None:
@@ -165,7 +165,7 @@ def use_small_loops(whole: bool = False) -> bool:
 
         warnings.warn(f"rv.use_small_loops: not set: {why}", UserWarning, stacklevel=2)
         return False
-    _add_flag(option, os.environ)
+    _add_flag(_small_loop_flag(size), os.environ)
     return True
 
 

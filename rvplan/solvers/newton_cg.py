@@ -753,12 +753,12 @@ def _step(prob, tol, max_iter: int, max_step, capacity, s: State) -> State:
     real = accept & ~negligible & ~fresh
     blocked = jnp.where(stop.go & ~fresh, jnp.where(real, between, s.blocked | between), s.blocked)
     # the radius at the rounding level of the path: no step can change anything any more
-    tiny = delta_new <= 1e3 * eps * (1.0 + jnp.max(jnp.abs(it.path)))
+    path_scale = 1.0 + jnp.max(jnp.abs(it.path))
+    tiny = delta_new <= 1e3 * eps * path_scale
     failing = ~fresh & ((rejects >= MAX_REJECTS) | (stop.go & tiny & ~real))
     # ... unless the gradient measure is at its rounding noise (~ eps / h⁴, the README's
     # "Stopping"): trials at the floor have a ρ of noise, and the radius collapses on them
     # (the sphere example at N = 4,096: 25 iterations, "step failed" at the minimiser)
-    path_scale = 1.0 + jnp.max(jnp.abs(it.path))
     noise = FLOOR_NOISE * eps * path_scale / prob.h**4
     at_floor = failing & ~blocked & (gn <= noise)
     status = driver.next_status(stop, jnp.where(fresh, 0.0, gn), failing & ~at_floor, blocked, overflow=grow_lists)
