@@ -462,6 +462,7 @@ def test_a_standing_disks_segment_minimum_is_the_exact_distance(M):
     assert np.all(got[4:12] < 0)
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_the_certificate_of_a_solution_is_not_computed_twice(monkeypatch):
     # rv.solve certifies its solution; rv.clearance of the same problem and an equal path returns
     # that certificate, and computes anew for another path, another samples or another problem

@@ -75,8 +75,14 @@ def test_sphere_log_at_and_near_antipode(dtype):
     assert float(M.dist(x, -x)) == pytest.approx(np.pi, rel=1e-6)
 
 
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("name", ["sphere", "so3", "hyperbolic", "se2", "product"])
+@pytest.mark.parametrize(
+    "name, dtype",
+    [
+        pytest.param(n, d, marks=pytest.mark.study) if n in ("so3", "product") and d == jnp.float32 else (n, d)
+        for d in DTYPES
+        for n in ["sphere", "so3", "hyperbolic", "se2", "product"]
+    ],
+)
 def test_gradients_finite_at_edge_cases(name, dtype):
     """Reverse-mode gradients of dist, sqdist, log, exp, transport at x = y, 1e-12 apart, cut locus."""
     M = {

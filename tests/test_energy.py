@@ -71,7 +71,9 @@ PROBLEMS = {
 }
 
 
-@pytest.mark.parametrize("name", list(PROBLEMS))
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.study) if n.startswith("five") else n for n in PROBLEMS]
+)
 def test_energy_matches_the_independent_reference(name):
     """On the feasible start and on random perturbations of it, with random free end
     velocities: rv.energy and the reference J_h agree to rounding (and both are +∞ exactly
@@ -99,7 +101,7 @@ def test_energy_matches_the_independent_reference(name):
 
 @pytest.mark.parametrize(
     "make",
-    [lambda: sphere_example(steps=16), lambda: _se2_bodies(N=24)],
+    [lambda: sphere_example(steps=16), pytest.param(lambda: _se2_bodies(N=24), marks=pytest.mark.study)],
     ids=["sphere example, cap + collision", "SE2, three bodies, disks + collisions"],
 )
 def test_solutions_match_a_dense_newton_on_the_reference_energy(make):

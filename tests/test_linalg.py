@@ -152,7 +152,9 @@ out = {}
 for K in (33, 129, 1025):
     z, r = jnp.zeros((K, 4, 4)), jnp.zeros((K, 4))
     text = _programs.compile_lowered(jax.jit(banded_solve).trace(z, z, z, r).lower()).as_text()
-    lines = [l for l in text.splitlines() if 'op_name="jit(banded_solve)/while"' in l]
+    # the factorisation's loop, and the back substitution's in the branch that runs where it succeeded
+    loop = re.compile(r'op_name="jit[(]banded_solve[)]/(cond/branch_1_fun/)?while"')
+    lines = [l for l in text.splitlines() if loop.search(l)]
     whiles = [l for l in lines if re.search(r" while[(]", l)]
     small = [l for l in lines if re.search(r" call[(]", l) and 'xla_cpu_small_call="true"' in l]
     out[K] = [len(whiles), len(small)]
@@ -217,7 +219,8 @@ if os.environ["CASE"] == "before":
     # float32 (x64 left off, as a user may): the written-out factors' loops, and a whole solve
     z, r = jnp.zeros((129, 4, 4)), jnp.zeros((129, 4))
     text = _programs.compile_lowered(jax.jit(banded_solve).trace(z, z, z, r).lower()).as_text()
-    lines = [l for l in text.splitlines() if 'op_name="jit(banded_solve)/while"' in l]
+    loop = re.compile(r'op_name="jit[(]banded_solve[)]/(cond/branch_1_fun/)?while"')
+    lines = [l for l in text.splitlines() if loop.search(l)]
     result["small"] = sum(bool(re.search(r" call[(]", l) and 'xla_cpu_small_call="true"' in l) for l in lines)
     sol = rv.solve(sphere_example(steps=16))
     path = np.asarray(sol.path)

@@ -106,6 +106,7 @@ def _planar_fleet(n, cutoff, se2=False, seed=0):
     return prob, (1 - s) * ends[0][:, None] + s * ends[1][:, None]
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_host_partner_count_is_the_compiled_lists_count():
     # ``solver_count`` sizes the solvers' slots without compiling: the count of the lists at
     # the solvers' reach (never less, where a pair sits at the reach to rounding)
@@ -220,6 +221,7 @@ def _cg_ring():
     return ring_example(n_agents=6, steps=16, sigma=0.01).replace(collision=rv.Collision(sigma=0.01, cutoff=1.1))
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_newton_cg_reaches_the_banded_newton_solution():
     prob = _cg_ring()
     a = rv.solve(prob, method="newton-banded")
@@ -359,6 +361,7 @@ def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):
     assert sol.converged and abs(float(sol.energy) - float(ref.energy)) <= 1e-10 * abs(float(ref.energy))
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_newton_cg_rejects_an_overflowing_trial_before_it_grows_the_capacity(monkeypatch):
     # A trial whose lists overflow is rejected (the radius shrunk) up to OVERFLOW_REJECTS times
     # since the last accepted step before the capacity grows. Here the lists are made to overflow
@@ -506,6 +509,7 @@ def test_alternating_start_breaks_the_rings_symmetry():
         alternating_start(ring_example(n_agents=3, steps=8))  # no two rings
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_many_agents_from_a_users_path_are_checked_while_the_solver_compiles():
     # a user's path of many agents is checked along its segments (the certificate) after the
     # solver is traced and while it compiles (rvplan.solve._solve_cg): an infeasible one is

@@ -116,6 +116,7 @@ def test_four_cases_and_three_kinds_of_end_set_make_one_newton_system():
         rv.energy(prob, it.path)
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_four_cases_solved_by_both_newton_solvers_meet_their_own_end_conditions():
     prob = _four_cases(16)
     sols = [rv.solve(prob, method=m, tol=1e-10) for m in ("newton", "newton-cg")]
@@ -174,6 +175,7 @@ def _pair(x_end):
     return rv.Problem(M, agents, horizon=1.0, steps=10, kappa=0.1, collision=rv.Collision(0.05))
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_mixed_problems_under_grad_and_solve_batch():
     def loss_of(sol):
         return sol.energy + jnp.sum(sol.path[..., 0, :, 1], -1) + jnp.sum(sol.path[..., 1, :, 0] ** 2, -1)  # per member

@@ -134,6 +134,7 @@ def cap_clearance_numpy(prob, path, centre, samples=256):
     return float(np.min(np.arccos(np.clip(c @ x, -1, 1))) - float(prob.obstacles[0].radius))
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_a_cap_moving_over_a_standing_agent_between_two_nodes_is_found():
     # at the nodes the cap is 1/16 rad away (clear), mid-segment it covers the agent: only the
     # centre's motion in the segment bound keeps the bound from proving the segment clear
@@ -199,6 +200,7 @@ def test_node_potentials_take_the_obstacle_where_it_stands_and_agree_with_autodi
         np.testing.assert_allclose(H, H_ad, atol=1e-11 * scale)
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_solvers_and_batches_agree_on_a_moving_obstacle():
     prob = crossing_problem(16)
     ref = rv.solve(prob)

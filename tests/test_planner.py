@@ -132,7 +132,7 @@ def perturbed_start(prob, seed=0, size=0.05):
     return tg.retract(prob, it, fr, size * used * jax.random.normal(jax.random.PRNGKey(seed), shape))
 
 
-@pytest.mark.parametrize("case", [1, 3])
+@pytest.mark.parametrize("case", [1, pytest.param(3, marks=pytest.mark.study)])
 def test_banded_hessian_matches_finite_differences_and_dense_autodiff(case):
     prob = two_agents_on_sphere(case, N=6)
     it = perturbed_start(prob, seed=case)
@@ -171,7 +171,9 @@ def _window_by_autodiff(M, h, kappa, X, B, free):
 
 
 @pytest.mark.parametrize(
-    "manifold", [rv.Sphere(2), rv.Sphere(3), rv.Euclidean(3), rv.SE2(mass=2.0, inertia=0.3)], ids=repr
+    "manifold",
+    [rv.Sphere(2), pytest.param(rv.Sphere(3), marks=pytest.mark.study), rv.Euclidean(3), rv.SE2(mass=2.0, inertia=0.3)],
+    ids=repr,
 )
 def test_closed_form_windows_and_start_agree_with_autodiff(manifold):
     # Node spacings in the series branch of θ/sin θ (1e-3), near its threshold, typical, and
@@ -300,7 +302,7 @@ def test_closed_form_node_potentials_agree_with_autodiff():
         np.testing.assert_allclose(H, H_ad, atol=1e-11 * scale)
 
 
-@pytest.mark.parametrize("case", [1, 2, 3, 4])
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.study) if c != 2 else c for c in (1, 2, 3, 4)])
 def test_boundary_cases_hold_and_energy_is_stationary_in_free_end_data(case):
     prob = two_agents_on_sphere(case)
     sol = rv.solve(prob)
@@ -382,6 +384,7 @@ def _banded_runs(monkeypatch, prob, init, variants):
     return runs
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_newton_steps_far_longer_than_the_last_accepted_are_not_tried_and_no_iterate_changes(monkeypatch):
     # From the passing agents' latitude circles (here with a weaker cap, τ = 1e-4) the pure
     # Newton step, tried first at every new iterate, can be far longer than the damped step
@@ -403,6 +406,7 @@ def test_newton_steps_far_longer_than_the_last_accepted_are_not_tried_and_no_ite
     assert t_skip < t_every, (t_skip, t_every)
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_damping_restarts_at_the_curvature_along_the_rejected_newton_step(monkeypatch):
     # From the passing agents' latitude circles the first pure Newton step after the big first
     # one is rejected at λ = 0; a fixed restart (1e-4 of the mean Hessian diagonal, dominated by
@@ -449,6 +453,7 @@ def test_a_failed_newton_factorisation_at_zero_damping_is_followed_by_the_damped
     assert h[1, 0] < 0.5 * h[0, 0], h[:2, 0]
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_where_the_newton_factorisation_fails_at_zero_damping_the_least_rung_that_factorises_is_taken(monkeypatch):
     # The paper's example's detour start: H's least eigenvalue is −1.3e-7 of the mean diagonal s at
     # N = 256, the floor 1e-4 (which the damped step there used to get) overshoots it 800 times,
@@ -466,6 +471,7 @@ def test_where_the_newton_factorisation_fails_at_zero_damping_the_least_rung_tha
     np.testing.assert_allclose(np.asarray(ladder.path), np.asarray(floor.path), atol=1e-7)
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_damping_near_an_indefinite_hessian_rises_by_nielsens_factor_not_to_the_floor():
     # The paper's example with T = 2: its Hessian turns indefinite along the way, and each damped
     # factorisation that failed there threw λ s from just below the definiteness bound (~1e-2) to

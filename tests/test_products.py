@@ -167,6 +167,7 @@ def test_four_agents_meeting_in_the_middle_start_as_a_roundabout():
     assert np.all(spin > 1e-3) or np.all(spin < -1e-3), spin  # all turn the same way round the centre
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_refined_paths_lie_on_the_segments():
     from rvplan.study import refined
 

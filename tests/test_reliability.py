@@ -130,6 +130,7 @@ def test_agents_that_start_a_millimetre_apart():
     assert 0 < c.pair_distance <= 1.001e-3  # the start itself is the closest approach
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_multistart_returns_the_lowest_certified_solution_and_keeps_the_others():
     prob = sphere_example(steps=16)
     sol = rv.solve(prob, init="multistart")
@@ -151,6 +152,7 @@ def one_agent_cap(radius, tau, lon_end):
     return rv.Problem(rv.Sphere(2), [agent], horizon=1.0, steps=5, obstacles=[cap])
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_a_failing_problem_in_a_batch_leaves_the_others_unchanged():
     # problem 1 is blocked (its minimiser tunnels through the cap between nodes, see
     # test_verify); problems 0 and 2 converge

@@ -155,7 +155,9 @@ def circle_problem(case, N):
     return rv.Problem(rv.Euclidean(2), [agent], horizon=2.0, steps=N, kappa=1.0)
 
 
-@pytest.mark.parametrize("case", [1, 3, 4])
+@pytest.mark.parametrize(
+    "case", [pytest.param(1, marks=pytest.mark.study), 3, pytest.param(4, marks=pytest.mark.study)]
+)
 def test_natural_boundary_conditions_on_a_circle(case):
     study = rv.convergence_study(lambda N: circle_problem(case, N), [16, 32])
     assert all(s.converged for s in study.solutions)

@@ -7,20 +7,24 @@ size b (b = n_agents · dim M), stored as
 * ``sub1[k]``  = H[k, k − 1]  (K, b, b), ``sub1[0]`` unused
 * ``sub2[k]``  = H[k, k − 2]  (K, b, b), ``sub2[0]``, ``sub2[1]`` unused
 
-Pairs of consecutive blocks form super-blocks of size 2b, and the matrix becomes
-block-*tridiagonal*; its Cholesky factorisation is one ``lax.scan`` of dense 2b × 2b
-Cholesky factors. Cost O(K b³), memory O(K b²); nothing of size (K b)² is ever formed.
+With LAPACK, pairs of consecutive blocks form super-blocks of size 2b, and the matrix becomes
+block-*tridiagonal*; its Cholesky factorisation is one loop of dense 2b × 2b Cholesky
+factors (half the library calls of b × b ones). Cost O(K b³), memory O(K b²); nothing of
+size (K b)² is ever formed.
 
 Where XLA:CPU emits small loops as one kernel (``rvplan._programs.small_loop_bytes``; the
-command line and benchmarks set it), super-blocks of at most ``WRITTEN_OUT`` rows are
-factorised by written-out arithmetic into the inverse W = L⁻¹ of their Cholesky factor, and
-the substitutions become products with W: a loop without library calls is then one kernel,
-while each LAPACK call on an 8 × 8 block costs microseconds of call overhead (K = 129 blocks
-of b = 4, one solve 0.62 -> 0.21 ms on a 2-core AMD EPYC; issue 19). Otherwise, and for
-larger super-blocks, LAPACK factorises (L, triangular solves). Batched over many small systems
-(Newton–CG's per-agent preconditioner, ``vmap``), the written-out factors are faster without
-that setting too: each LAPACK call and each batched dot of tiny blocks is then a loop over the
-batch, while written-out products are elementwise arithmetic over it.
+command line and benchmarks set it), blocks with super-blocks of at most ``WRITTEN_OUT`` rows
+are factorised by written-out arithmetic into the inverses W = L⁻¹ of their Cholesky factors,
+and the substitutions become products with W: a loop without library calls is then one
+kernel, while each LAPACK call on an 8 × 8 block costs microseconds of call overhead (K = 129
+blocks of b = 4, one solve 0.62 -> 0.21 ms on a 2-core AMD EPYC; issue 19). A single solve
+(``banded_solve``, the Newton step) then factorises the pentadiagonal form in its own b × b
+blocks (half the arithmetic: 0.069–0.075 -> 0.031–0.037 ms inside a whole-loop kernel);
+``banded_factor`` keeps the super-blocks (Newton–CG's preconditioner, many right-hand sides).
+Batched over many small systems (Newton–CG's per-agent preconditioner, ``vmap``), the
+written-out factors are faster without that setting too: each LAPACK call and each batched
+dot of tiny blocks is then a loop over the batch, while written-out products are elementwise
+arithmetic over it.
 
 Tried and not kept: block cyclic reduction (odd-even elimination of the super-blocks, ⌈log₂ M⌉
 levels of batched arithmetic instead of a loop over them): the preconditioner's factorisation
@@ -138,28 +142,20 @@ def _pair_rows(rhs):
     return r.reshape(-1, 2 * b)
 
 
-def _factor_scan(diag, sub1, sub2, w, r=None):
-    """The block Cholesky factors (F, C) per super-block (F as ``_factor``'s for ``w``), in one scan;
-    with super-block rows ``r`` (S, 2b) the forward substitution L y = r runs in the same scan
-    (y; else None)."""
+def _factor_scan(diag, sub1, sub2, w):
+    """The block Cholesky factors (F, C) per super-block (F as ``_factor``'s for ``w``), in one scan."""
     S, T = _super_blocks(diag, sub1, sub2)
-    b2 = S.shape[-1]
-    forward = r is not None
-    r = r if forward else jnp.zeros(S.shape[:2], S.dtype)
 
-    def step(carry, inp):
-        F_prev, y_prev = carry
-        S_s, T_s, r_s = inp
+    def step(F_prev, inp):
+        S_s, T_s = inp
         C = _inv(F_prev, T_s.T, w).T  # T_s L_prev^{-T}
         F = _factor(S_s - _mm(C, C.T, w), w)
-        y = _inv(F, r_s - C @ y_prev, w) if forward else y_prev
-        return (F, y), (F, C, y)
+        return F, (F, C)
 
     # The first super-block has no predecessor: an identity factor and zero coupling.
     T = put(T, 0, 0.0)
-    init = (jnp.eye(b2, dtype=diag.dtype), jnp.zeros(b2, r.dtype))
-    _, (F, C, y) = jax.lax.scan(step, init, (S, T, r))
-    return F, C, (y if forward else None)
+    _, (F, C) = jax.lax.scan(step, jnp.eye(S.shape[-1], dtype=diag.dtype), (S, T))
+    return F, C
 
 
 def _back(F, C, y, K, w):
@@ -185,7 +181,7 @@ def banded_factor(diag, sub1, sub2, written_out=None):
     ``banded_solve``), given the same ``written_out`` (``uses_written_out``); Newton–CG's
     per-agent preconditioner asks for written-out factors whatever the loops' setting.
     """
-    F, C, _ = _factor_scan(diag, sub1, sub2, uses_written_out(diag.shape[-1], written_out))
+    F, C = _factor_scan(diag, sub1, sub2, uses_written_out(diag.shape[-1], written_out))
     return F, C, jnp.all(jnp.isfinite(F))
 
 
@@ -203,13 +199,109 @@ def banded_factor_solve(F, C, rhs, written_out=None):
     return _back(F, C, y, rhs.shape[0], w)
 
 
+def _until_failure(body, count, init):
+    """Run ``body`` on (step, carry) for steps 0 … count − 1 while its factors stay finite:
+    ``body(k, carry) -> (finite, carry)``; returns (ok, carry), ok where every step's were."""
+
+    def step(c):
+        k, _, carry = c
+        finite, carry = body(k, carry)
+        return k + 1, finite, carry
+
+    _, ok, carry = jax.lax.while_loop(lambda c: (c[0] < count) & c[1], step, (0, jnp.asarray(True), init))
+    return ok, carry
+
+
+def _set(a, k, v):
+    return jax.lax.dynamic_update_index_in_dim(a, v, k, 0)
+
+
+def _super_forward(diag, sub1, sub2, w, r):
+    """``_factor_scan`` with the forward substitution, stopping at the first super-block whose
+    factor is not finite: (ok, F, C, y), the factors past a failure left zero."""
+    S, T = _super_blocks(diag, sub1, sub2)
+    T = put(T, 0, 0.0)  # the first super-block has no predecessor
+
+    def body(s, carry):
+        F_prev, y_prev, Fs, Cs, ys = carry
+        C = _inv(F_prev, T[s].T, w).T  # T_s L_prev^{-T}
+        F = _factor(S[s] - _mm(C, C.T, w), w)
+        y = _inv(F, r[s] - C @ y_prev, w)
+        return jnp.all(jnp.isfinite(F)), (F, y, _set(Fs, s, F), _set(Cs, s, C), _set(ys, s, y))
+
+    b2 = S.shape[-1]
+    init = (jnp.eye(b2, dtype=S.dtype), jnp.zeros(b2, r.dtype), jnp.zeros_like(S), jnp.zeros_like(S), jnp.zeros_like(r))
+    ok, (_, _, F, C, y) = _until_failure(body, S.shape[0], init)
+    return ok, F, C, y
+
+
+def _penta_forward(diag, sub1, sub2, r):
+    """The block Cholesky factorisation of the pentadiagonal H in its own b × b blocks, written
+    out, with the forward substitution L y = r, stopping at the first block whose factor is
+    not finite: (ok, W, L1, L2, y) with W_k = L_kk⁻¹, L1_k = L_{k,k−1}, L2_k = L_{k,k−2}:
+
+        L2_k = H_{k,k−2} W_{k−2}ᵀ,  L1_k = (H_{k,k−1} − L2_k L1_{k−1}ᵀ) W_{k−1}ᵀ,
+        W_k = chol(H_kk − L2_k L2_kᵀ − L1_k L1_kᵀ)⁻¹,  y_k = W_k (r_k − L2_k y_{k−2} − L1_k y_{k−1}).
+
+    Half the arithmetic of the 2b × 2b super-blocks (whose coupling blocks are a quarter zero
+    and whose factors' inverses half), the same number of square roots in sequence."""
+    K, b, _ = diag.shape
+    sub1, sub2 = put(sub1, 0, 0.0), put(sub2, slice(0, 2), 0.0)  # no block before the first two
+
+    def body(k, carry):
+        W1, W2, L1_prev, y1, y2, Ws, L1s, L2s, ys = carry  # W_{k−1}, W_{k−2}, L1_{k−1}, y_{k−1}, y_{k−2}
+        L2 = _mm(sub2[k], W2.T, True)
+        L1 = _mm(sub1[k] - _mm(L2, L1_prev.T, True), W1.T, True)
+        W = _inverse_cholesky(diag[k] - _mm(L2, L2.T, True) - _mm(L1, L1.T, True))
+        y = W @ (r[k] - L2 @ y2 - L1 @ y1)
+        return jnp.all(jnp.isfinite(W)), (
+            W,
+            W1,
+            L1,
+            y,
+            y1,
+            _set(Ws, k, W),
+            _set(L1s, k, L1),
+            _set(L2s, k, L2),
+            _set(ys, k, y),
+        )
+
+    eye, zero, z = jnp.eye(b, dtype=diag.dtype), jnp.zeros((b, b), diag.dtype), jnp.zeros(b, r.dtype)
+    init = (eye, eye, zero, z, z, jnp.zeros_like(diag), jnp.zeros_like(diag), jnp.zeros_like(diag), jnp.zeros_like(r))
+    ok, (*_, W, L1, L2, y) = _until_failure(body, K, init)
+    return ok, W, L1, L2, y
+
+
+def _penta_back(W, L1, L2, y):
+    """The back substitution Lᵀ x = y of ``_penta_forward``'s factors: x_k = W_kᵀ (y_k −
+    L1_{k+1}ᵀ x_{k+1} − L2_{k+2}ᵀ x_{k+2})."""
+    L1_next = jnp.concatenate([L1[1:], jnp.zeros_like(L1[:1])])
+    L2_next = jnp.concatenate([L2[2:], jnp.zeros_like(L2[:2])])
+
+    def back(carry, inp):
+        x1, x2 = carry
+        W_k, A1, A2, y_k = inp
+        x = W_k.T @ (y_k - A1.T @ x1 - A2.T @ x2)
+        return (x, x1), x
+
+    z = jnp.zeros(y.shape[-1], y.dtype)
+    _, x = jax.lax.scan(back, (z, z), (W, L1_next, L2_next, y), reverse=True)
+    return x
+
+
 def banded_solve(diag, sub1, sub2, rhs, written_out=None):
     """Solve H x = rhs for a symmetric positive-definite block-pentadiagonal H.
 
-    The factorisation and the forward substitution run in one scan (the right-hand side is
-    known when the factors are formed), then the back substitution: two sequential loops,
-    not three (measured in one process, alternating, with LAPACK's factors: K = 129 blocks of
-    b = 4, 0.515 -> 0.490 ms).
+    Written out (``uses_written_out``): the pentadiagonal factorisation in b × b blocks
+    (``_penta_forward``; K = 129 blocks of b = 4, one solve inside a whole-loop kernel 0.069 -
+    0.075 ms with the 8 × 8 super-blocks, 0.031 - 0.037 ms so, on a 2-core AMD EPYC); with
+    LAPACK the super-blocks (half the library calls). Either way the factorisation and the
+    forward substitution run in one loop (the right-hand side is known when the factors are
+    formed), which stops at the first block that fails to factorise (the damped Newton's
+    ladder: 4 of the paper's example's 14 factorisations at N = 128 fail, near the middle),
+    then the back substitution, only where none did: two sequential loops, not three
+    (measured in one process, alternating, with LAPACK's factors: K = 129 blocks of b = 4,
+    0.515 -> 0.490 ms).
 
     Args:
       diag, sub1, sub2: (K, b, b) blocks as in the module docstring.
@@ -220,10 +312,15 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None):
       ``(x, ok)``: the solution (K, b) and whether H was numerically positive definite
       (the factorisation produced no NaN). Where ``ok`` is False, x is meaningless.
     """
-    w = uses_written_out(diag.shape[-1], written_out)
-    F, C, y = _factor_scan(diag, sub1, sub2, w, _pair_rows(rhs))
-    x = _back(F, C, y, rhs.shape[0], w)
-    return x, jnp.all(jnp.isfinite(F)) & jnp.all(jnp.isfinite(x))
+    K = rhs.shape[0]
+    if uses_written_out(diag.shape[-1], written_out):
+        ok, W, L1, L2, y = _penta_forward(diag, sub1, sub2, rhs)
+        back = lambda: _penta_back(W, L1, L2, y)  # noqa: E731
+    else:
+        ok, F, C, y = _super_forward(diag, sub1, sub2, False, _pair_rows(rhs))
+        back = lambda: _back(F, C, y, K, False)  # noqa: E731
+    x = jax.lax.cond(ok, back, lambda: jnp.zeros_like(rhs))
+    return x, ok & jnp.all(jnp.isfinite(x))
 
 
 def _mv(A, x):
