@@ -118,7 +118,7 @@ def profile(name, prob, init, repeats):
     parts = {
         "frame": (lambda p, i: tg.frame(p, i), (prob, it)),
         "gradient + Hessian": (lambda p, i, f: tg.gradient_and_hessian(p, i, f), (prob, it, fr)),
-        "factorise + solve": (lambda h, r: banded_solve(*h, r), (H, g)),
+        "factorise + solve": (lambda h, r: banded_solve(*h, r, early=True), (H, g)),
         "retract": (lambda p, i, f, z: tg.retract(p, i, f, z), (prob, it, fr, Z)),
         "J_h at the trial's nodes": (lambda p, i: tg.energy_at(p, i), (prob, trial)),
         "segment test": (lambda p, x: segments_clear(p, x), (prob, trial.path)),

@@ -1,8 +1,11 @@
-"""The block-banded Cholesky solves against numpy's dense solve: super-blocks (2b rows) up to
-``WRITTEN_OUT`` are factorised by written-out arithmetic, larger ones by LAPACK; both paths."""
+"""The block-banded Cholesky solves against numpy's dense solve: blocks whose super-blocks (2b
+rows) are at most ``WRITTEN_OUT`` are factorised by written-out arithmetic (a single solve in
+its pentadiagonal b × b blocks, ``banded_factor`` in super-blocks), larger ones by LAPACK; both
+paths, stopping at a failure or not, vmapped or not."""
 
 import os
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -27,15 +30,16 @@ def random_banded(K, b, seed):
     return jnp.asarray(diag), jnp.asarray(sub1), jnp.asarray(sub2)
 
 
+@pytest.mark.parametrize("early", [False, True])
 @pytest.mark.parametrize("written_out", [True, False, None])
 @pytest.mark.parametrize("K, b", [(7, 2), (8, 3), (2, 4), (1, 2), (6, 5)])
-def test_banded_solves_match_the_dense_solve(K, b, written_out):
+def test_banded_solves_match_the_dense_solve(K, b, written_out, early):
     H = random_banded(K, b, seed=K * 10 + b)
     dense = np.asarray(banded_to_dense(*H))
     assert np.allclose(dense, dense.T)
     rhs = np.random.default_rng(0).normal(size=(K, b))
     exact = np.linalg.solve(dense, rhs.ravel()).reshape(K, b)
-    x, ok = banded_solve(*H, jnp.asarray(rhs), written_out=written_out)
+    x, ok = banded_solve(*H, jnp.asarray(rhs), written_out=written_out, early=early)
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(x), exact, rtol=1e-12, atol=1e-12)
     F, C, ok_f = banded_factor(*H, written_out=written_out)
@@ -46,14 +50,34 @@ def test_banded_solves_match_the_dense_solve(K, b, written_out):
     np.testing.assert_allclose(np.asarray(banded_matvec(*H, x)), rhs, rtol=1e-11, atol=1e-11)
 
 
+@pytest.mark.parametrize("early", [False, True])
 @pytest.mark.parametrize("written_out", [True, False])
 @pytest.mark.parametrize("b", [2, 5])
-def test_an_indefinite_matrix_is_reported_not_solved(b, written_out):
+def test_an_indefinite_matrix_is_reported_not_solved(b, written_out, early):
     diag, sub1, sub2 = random_banded(6, b, seed=3)
     diag = diag.at[4].set(-diag[4])  # a negative diagonal block: not positive definite
-    _, ok = banded_solve(diag, sub1, sub2, jnp.ones((6, b)), written_out=written_out)
+    _, ok = banded_solve(diag, sub1, sub2, jnp.ones((6, b)), written_out=written_out, early=early)
     assert not bool(ok)
     assert not bool(banded_factor(diag, sub1, sub2, written_out=written_out)[2])
+
+
+@pytest.mark.parametrize("written_out", [True, False])
+def test_vmapped_solves_stopping_early_or_not_are_each_systems_own(written_out):
+    # a batch with an indefinite member (failing at block 3 of 9) and two definite ones: each
+    # member's verdict and solution as solved alone, whether its loop may stop early or not
+    K, b = 9, 2
+    mats = [random_banded(K, b, seed=s) for s in (4, 5, 6)]
+    mats[1] = (mats[1][0].at[3].set(-mats[1][0][3]),) + mats[1][1:]
+    H = tuple(jnp.stack(parts) for parts in zip(*mats))
+    rhs = jnp.asarray(np.random.default_rng(2).normal(size=(3, K, b)))
+    for early in (False, True):
+        solve = jax.vmap(lambda d, s1, s2, r: banded_solve(d, s1, s2, r, written_out=written_out, early=early))
+        x, ok = solve(*H, rhs)
+        assert np.asarray(ok).tolist() == [True, False, True]
+        for i in (0, 2):
+            dense = np.asarray(banded_to_dense(*mats[i]))
+            exact = np.linalg.solve(dense, np.asarray(rhs[i]).ravel()).reshape(K, b)
+            np.testing.assert_allclose(np.asarray(x[i]), exact, rtol=1e-12, atol=1e-12)
 
 
 def biharmonic(K, b, delta):

@@ -341,6 +341,7 @@ def test_newton_cg_preconditioner_solves_each_agents_shifted_band(written_out, m
     np.testing.assert_allclose(np.asarray(back), r, rtol=1e-11, atol=1e-11)
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_newton_cg_grows_an_overflowing_capacity(monkeypatch):
     import importlib
 
@@ -421,7 +422,7 @@ def test_batch_and_traced_solves_refuse_newton_cg_by_name():
         rv.solve(prob, method="cg")
 
 
-@pytest.mark.parametrize("which", ["ring", "se2 case 3"])
+@pytest.mark.parametrize("which", ["ring", pytest.param("se2 case 3", marks=pytest.mark.study)])
 def test_newton_cg_pair_terms_are_the_hessian_of_the_listed_energy(which):
     """Newton–CG writes the pair terms' gradient and Hessian out (closed-form distance
     derivatives, the end node on S by autodiff): they must be J_h's, which autodiff of the

@@ -46,6 +46,7 @@ def disk_clearance_numpy(prob, path, samples=64):
     return float(np.min(np.linalg.norm(q - (c + t[..., None] * w), axis=-1)) - r)
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_a_moving_disk_is_dodged_and_certified_where_it_is_at_each_time():
     moving, standing = crossing_problem(32), crossing_problem(32, velocity=None)
     sol, still = rv.solve(moving), rv.solve(standing)

@@ -10,9 +10,10 @@ import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
-#: the quick tier runs the first notebook (the paper's sphere example); the others are studies
-#: (``-m study``: 20-50 s each, most of it their kernels' compiles)
-QUICK = {"01_sphere_example"}
+#: notebooks the quick tier runs: none since the quick tier outgrew its 8 minutes (notebook 01 took
+#: 20-30 s); every notebook is a study (``-m study``: 20-50 s each, most of it their kernels'
+#: compiles), which .ci/run runs; the paper's sphere example stays in the quick tier through the demo
+QUICK = set()
 
 
 def test_there_are_notebooks():

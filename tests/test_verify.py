@@ -102,7 +102,11 @@ MINIMISERS = {
 
 
 @pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.study) if n.startswith("SO3") else n for n in MINIMISERS]
+    "name",
+    [
+        pytest.param(n, marks=pytest.mark.study) if n.startswith("SO3") or n == "S2, potential" else n
+        for n in MINIMISERS
+    ],
 )
 def test_el_residual_of_discrete_minimisers_is_second_order(name):
     make, steps, max_is_asymptotic = MINIMISERS[name]

@@ -199,16 +199,19 @@ def banded_factor_solve(F, C, rhs, written_out=None):
     return _back(F, C, y, rhs.shape[0], w)
 
 
-def _until_failure(body, count, init):
-    """Run ``body`` on (step, carry) for steps 0 … count − 1 while its factors stay finite:
-    ``body(k, carry) -> (finite, carry)``; returns (ok, carry), ok where every step's were."""
+def _until_failure(body, count, init, early):
+    """Run ``body`` on (step, carry) for steps 0 … count − 1 (``early``: while its factors stay
+    finite): ``body(k, carry) -> (finite, carry)``; returns (ok, carry), ok where every step's
+    factors were finite. Not ``early`` the trip count is fixed: under ``vmap`` a loop whose
+    condition is batched selects its whole carry, the factors of every block, at each step."""
 
     def step(c):
-        k, _, carry = c
+        k, ok, carry = c
         finite, carry = body(k, carry)
-        return k + 1, finite, carry
+        return k + 1, ok & finite, carry
 
-    _, ok, carry = jax.lax.while_loop(lambda c: (c[0] < count) & c[1], step, (0, jnp.asarray(True), init))
+    go = (lambda c: (c[0] < count) & c[1]) if early else (lambda c: c[0] < count)
+    _, ok, carry = jax.lax.while_loop(go, step, (0, jnp.asarray(True), init))
     return ok, carry
 
 
@@ -216,9 +219,9 @@ def _set(a, k, v):
     return jax.lax.dynamic_update_index_in_dim(a, v, k, 0)
 
 
-def _super_forward(diag, sub1, sub2, w, r):
-    """``_factor_scan`` with the forward substitution, stopping at the first super-block whose
-    factor is not finite: (ok, F, C, y), the factors past a failure left zero."""
+def _super_forward(diag, sub1, sub2, w, r, early):
+    """``_factor_scan`` with the forward substitution (``early``: stopping at the first
+    super-block whose factor is not finite): (ok, F, C, y), the factors past a failure left zero."""
     S, T = _super_blocks(diag, sub1, sub2)
     T = put(T, 0, 0.0)  # the first super-block has no predecessor
 
@@ -231,14 +234,14 @@ def _super_forward(diag, sub1, sub2, w, r):
 
     b2 = S.shape[-1]
     init = (jnp.eye(b2, dtype=S.dtype), jnp.zeros(b2, r.dtype), jnp.zeros_like(S), jnp.zeros_like(S), jnp.zeros_like(r))
-    ok, (_, _, F, C, y) = _until_failure(body, S.shape[0], init)
+    ok, (_, _, F, C, y) = _until_failure(body, S.shape[0], init, early)
     return ok, F, C, y
 
 
-def _penta_forward(diag, sub1, sub2, r):
+def _penta_forward(diag, sub1, sub2, r, early):
     """The block Cholesky factorisation of the pentadiagonal H in its own b × b blocks, written
-    out, with the forward substitution L y = r, stopping at the first block whose factor is
-    not finite: (ok, W, L1, L2, y) with W_k = L_kk⁻¹, L1_k = L_{k,k−1}, L2_k = L_{k,k−2}:
+    out, with the forward substitution L y = r (``early``: stopping at the first block whose
+    factor is not finite): (ok, W, L1, L2, y) with W_k = L_kk⁻¹, L1_k = L_{k,k−1}, L2_k = L_{k,k−2}:
 
         L2_k = H_{k,k−2} W_{k−2}ᵀ,  L1_k = (H_{k,k−1} − L2_k L1_{k−1}ᵀ) W_{k−1}ᵀ,
         W_k = chol(H_kk − L2_k L2_kᵀ − L1_k L1_kᵀ)⁻¹,  y_k = W_k (r_k − L2_k y_{k−2} − L1_k y_{k−1}).
@@ -268,7 +271,7 @@ def _penta_forward(diag, sub1, sub2, r):
 
     eye, zero, z = jnp.eye(b, dtype=diag.dtype), jnp.zeros((b, b), diag.dtype), jnp.zeros(b, r.dtype)
     init = (eye, eye, zero, z, z, jnp.zeros_like(diag), jnp.zeros_like(diag), jnp.zeros_like(diag), jnp.zeros_like(r))
-    ok, (*_, W, L1, L2, y) = _until_failure(body, K, init)
+    ok, (*_, W, L1, L2, y) = _until_failure(body, K, init, early)
     return ok, W, L1, L2, y
 
 
@@ -289,7 +292,7 @@ def _penta_back(W, L1, L2, y):
     return x
 
 
-def banded_solve(diag, sub1, sub2, rhs, written_out=None):
+def banded_solve(diag, sub1, sub2, rhs, written_out=None, early=False):
     """Solve H x = rhs for a symmetric positive-definite block-pentadiagonal H.
 
     Written out (``uses_written_out``): the pentadiagonal factorisation in b × b blocks
@@ -297,9 +300,10 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None):
     0.075 ms with the 8 × 8 super-blocks, 0.031 - 0.037 ms so, on a 2-core AMD EPYC); with
     LAPACK the super-blocks (half the library calls). Either way the factorisation and the
     forward substitution run in one loop (the right-hand side is known when the factors are
-    formed), which stops at the first block that fails to factorise (the damped Newton's
-    ladder: 4 of the paper's example's 14 factorisations at N = 128 fail, near the middle),
-    then the back substitution, only where none did: two sequential loops, not three
+    formed), with ``early`` stopping at the first block that fails to factorise (the damped
+    Newton's ladder: 4 of the paper's example's 14 factorisations at N = 128 fail, near the
+    middle; not under ``vmap``, where the loop would select all its factors at every step),
+    then the back substitution, only where none failed: two sequential loops, not three
     (measured in one process, alternating, with LAPACK's factors: K = 129 blocks of b = 4,
     0.515 -> 0.490 ms).
 
@@ -307,6 +311,7 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None):
       diag, sub1, sub2: (K, b, b) blocks as in the module docstring.
       rhs: (K, b).
       written_out: the factors' kind, as ``banded_factor``'s.
+      early: stop the factorisation at its first failure (for a caller that is not vmapped).
 
     Returns:
       ``(x, ok)``: the solution (K, b) and whether H was numerically positive definite
@@ -314,10 +319,10 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None):
     """
     K = rhs.shape[0]
     if uses_written_out(diag.shape[-1], written_out):
-        ok, W, L1, L2, y = _penta_forward(diag, sub1, sub2, rhs)
+        ok, W, L1, L2, y = _penta_forward(diag, sub1, sub2, rhs, early)
         back = lambda: _penta_back(W, L1, L2, y)  # noqa: E731
     else:
-        ok, F, C, y = _super_forward(diag, sub1, sub2, False, _pair_rows(rhs))
+        ok, F, C, y = _super_forward(diag, sub1, sub2, False, _pair_rows(rhs), early)
         back = lambda: _back(F, C, y, K, False)  # noqa: E731
     x = jax.lax.cond(ok, back, lambda: jnp.zeros_like(rhs))
     return x, ok & jnp.all(jnp.isfinite(x))

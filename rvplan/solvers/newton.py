@@ -159,7 +159,7 @@ def _linearised(prob, s: State) -> State:
     return s._replace(frame=fr, grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
 
 
-def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
+def _candidate(prob, s: State, newton_try, lam, scale, max_step, start, batched):
     """The step solving (H + λ s I) p = −g, capped, tried and scored (``start``: the first
     turn, whose trial is the iterate itself; ``newton_try``: the pure Newton step, λ = 0, and
     where H is not positive definite, or the step is ``LONG_NEWTON`` times longer than the
@@ -187,7 +187,8 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
             tries = carry[0]
             rung = LAM_FLOOR * 10.0 ** (tries - RUNGS).astype(s.grad.dtype)  # at λ = 0, attempt ≥ 1
             lam_t = jnp.where(tries == 0, lam0, jnp.where(lam > 0, lam, rung))
-            p, ok = banded_solve(diag + (lam_t * scale) * eye, sub1, sub2, -s.grad)
+            # a failed factorisation stops where it fails (not vmapped: ``linalg.banded_solve``)
+            p, ok = banded_solve(diag + (lam_t * scale) * eye, sub1, sub2, -s.grad, early=not batched)
             p = jnp.where(ok, p, 0.0)
             # the step's cap c ≤ 1 and ‖p‖², once per solve (the test above and the model below)
             c = one if max_step is None else driver.cap_step(p, max_step, (N + 1, n, m))
@@ -224,7 +225,7 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start):
     return p, gp, pp, ok, fell, lam, trial, J_t, rho, usable, negligible, between
 
 
-def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
+def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
     """One turn of the loop: one linear solve and one trial. The first turn linearises at the
     start and takes the start itself as its trial (no linear solve, no segment test: the start
     is checked): J_h there (NON_FINITE where it is not finite); it is no iteration."""
@@ -239,7 +240,7 @@ def _step(prob, tol, max_iter: int, max_step, s: State) -> State:
     # step was already judged, only damped steps (the Newton step would be the same again).
     lam = s.damping.lam
     p, gp, pp, ok, fell, lam_solved, trial, J_t, rho, usable, negl, between = _candidate(
-        prob, s, s.newton_next, lam, scale, max_step, start
+        prob, s, s.newton_next, lam, scale, max_step, start, batched
     )
     # a Newton factorisation that failed at λ = 0 was followed in its turn by the damped one on
     # the first rung of the ladder that factorised: the damping as if that λ had been set by a
@@ -296,5 +297,5 @@ def newton(
     "hess" (``tangent.gradient_and_hessian``'s) for the implicit derivatives to reuse.
     ``batched``: the program is vmapped over problems (``_init``).
     """
-    state = driver.run(lambda s: _step(prob, tol, max_iter, max_step, s), _init(prob, it0, max_iter, batched))
+    state = driver.run(lambda s: _step(prob, tol, max_iter, max_step, batched, s), _init(prob, it0, max_iter, batched))
     return driver.result(state, **({"frame": state.frame, "hess": state.hess} if linearisation else {}))
