@@ -26,7 +26,7 @@ from .manifolds import SE2, Euclidean
 from .problem import Problem, batch_times, check_path
 from .solution import BatchSolution, Solution, outcome, outcomes, result_fields
 from .solvers import minimise, newton_cg
-from .solvers.linalg import uses_written_out
+from .solvers.linalg import solve_written_out
 from .solvers.status import OVERFLOW
 from .starts import MULTISTARTS, check_segments, deferred_check, initial, initials, multistart_inits
 
@@ -72,13 +72,13 @@ def _max_step(prob, max_step):
 def _loop_passes(solver, prob) -> bool:
     """Whether a solver's program keeps XLA's optional loop passes (``_programs.LOOP_PASSES``):
     not Newton–CG's (nested loops; 128 dense rings' compile 6.2 -> 4.9 s, the solve
-    unchanged), nor the banded Newton's whose super-blocks are factorised by written-out
-    arithmetic (``linalg.uses_written_out``; the sphere example at
+    unchanged), nor the banded Newton's whose blocks are factorised by written-out
+    arithmetic (``linalg.solve_written_out``; the sphere example at
     N = 128: compile 10.0 -> 6.8 s, the warm solve 7.6 vs 7.5 ms); the banded Newton with
     LAPACK's factors keeps them (the sphere demo's warm solve was 6.6 -> 7.6 ms without them)."""
     if solver == "newton-cg":
         return False
-    return not (solver == "newton" and uses_written_out(prob.n_agents * prob.manifold.dim))
+    return not (solver == "newton" and solve_written_out(prob.n_agents * prob.manifold.dim))
 
 
 def _tree_reductions(solver, batched: bool) -> bool:
@@ -98,7 +98,7 @@ def compiled(args, solver, max_iter, max_step, batch_devices=None, capacity=None
     its trace and lowering). Returns (program, build seconds)."""
     leaves, treedef = jax.tree.flatten(args)
     parts = (solver, max_iter, max_step, batch_devices, capacity)
-    small = _programs.small_loop_bytes()  # (the factorisation's kind, ``linalg.uses_written_out``)
+    small = _programs.small_loop_bytes()  # (the factorisation's kind, ``linalg.solve_written_out``)
     key = ("solver", treedef, tuple(_programs.leaf_key(a) for a in leaves), small, *parts)
     t0 = time.perf_counter()
 

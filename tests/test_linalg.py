@@ -17,6 +17,7 @@ from rvplan.solvers.linalg import (
     banded_matvec,
     banded_solve,
     banded_to_dense,
+    solve_written_out,
 )
 
 
@@ -99,10 +100,11 @@ def biharmonic(K, b, delta):
 @pytest.mark.parametrize("b", [2, 4, 5])
 @pytest.mark.parametrize("delta", [1e-4, 1e-8])
 def test_ill_conditioned_solves_are_backward_stable(b, delta, written_out):
-    # The written-out factors (2b <= WRITTEN_OUT: b = 2, 4) multiply by L⁻¹ where LAPACK
+    # The written-out factors (banded_factor's super-blocks: 2b <= WRITTEN_OUT, b = 2, 4;
+    # banded_solve's blocks: b <= WRITTEN_OUT, b = 2, 4, 5) multiply by L⁻¹ where LAPACK
     # substitutes; both must be backward stable and within a small multiple of cond·eps of
     # the exact solution (measured: backward 3e-17-6e-17, forward 0.01-0.05 cond·eps, alike).
-    assert (2 * 4 <= WRITTEN_OUT) and (2 * 5 > WRITTEN_OUT)
+    assert (2 * 4 <= WRITTEN_OUT) and (2 * 5 > WRITTEN_OUT) and solve_written_out(5, True)
     K = 96
     M, H = biharmonic(K, b, delta)
     rhs = np.random.default_rng(1).normal(size=(K, b))

@@ -19,7 +19,9 @@ and the substitutions become products with W: a loop without library calls is th
 kernel, while each LAPACK call on an 8 × 8 block costs microseconds of call overhead (K = 129
 blocks of b = 4, one solve 0.62 -> 0.21 ms on a 2-core AMD EPYC; issue 19). A single solve
 (``banded_solve``, the Newton step) then factorises the pentadiagonal form in its own b × b
-blocks (half the arithmetic: 0.069–0.075 -> 0.031–0.037 ms inside a whole-loop kernel);
+blocks, up to ``WRITTEN_OUT`` rows each (``solve_written_out``; half the arithmetic: K = 129,
+b = 4, 0.069–0.075 -> 0.031–0.037 ms inside a whole-loop kernel; 4 agents on S², b = 8, whose
+super-blocks called LAPACK: the warm solve at N = 64 10.0 -> 7.8 ms, compile alike);
 ``banded_factor`` keeps the super-blocks (Newton–CG's preconditioner, many right-hand sides).
 Batched over many small systems (Newton–CG's per-agent preconditioner, ``vmap``), the
 written-out factors are faster without that setting too: each LAPACK call and each batched
@@ -83,6 +85,15 @@ def uses_written_out(b, written_out=None) -> bool:
     if written_out is None:
         written_out = written_out_default()
     return bool(written_out) and 2 * b <= WRITTEN_OUT
+
+
+def solve_written_out(b, written_out=None) -> bool:
+    """Whether ``banded_solve`` factorises blocks of size b by written-out arithmetic: in its
+    pentadiagonal form the blocks themselves, up to ``WRITTEN_OUT`` rows (``uses_written_out``
+    counts the super-blocks' 2b rows)."""
+    if written_out is None:
+        written_out = written_out_default()
+    return bool(written_out) and b <= WRITTEN_OUT
 
 
 def _mm(A, B, w):
@@ -295,7 +306,7 @@ def _penta_back(W, L1, L2, y):
 def banded_solve(diag, sub1, sub2, rhs, written_out=None, early=False):
     """Solve H x = rhs for a symmetric positive-definite block-pentadiagonal H.
 
-    Written out (``uses_written_out``): the pentadiagonal factorisation in b × b blocks
+    Written out (``solve_written_out``): the pentadiagonal factorisation in b × b blocks
     (``_penta_forward``; K = 129 blocks of b = 4, one solve inside a whole-loop kernel 0.069 -
     0.075 ms with the 8 × 8 super-blocks, 0.031 - 0.037 ms so, on a 2-core AMD EPYC); with
     LAPACK the super-blocks (half the library calls). Either way the factorisation and the
@@ -318,7 +329,7 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None, early=False):
       (the factorisation produced no NaN). Where ``ok`` is False, x is meaningless.
     """
     K = rhs.shape[0]
-    if uses_written_out(diag.shape[-1], written_out):
+    if solve_written_out(diag.shape[-1], written_out):
         ok, W, L1, L2, y = _penta_forward(diag, sub1, sub2, rhs, early)
         back = lambda: _penta_back(W, L1, L2, y)  # noqa: E731
     else:
