@@ -72,6 +72,7 @@ def test_harmonic_se2_converges_at_second_order():
     assert abs(order - 2.0) < 0.3, errors
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_case_4_with_an_end_alone_converges_to_its_natural_cubic():
     """``end`` alone is case 4 with S = {end}: x(T) fixed, ẋ(T) free, and the natural condition
     D_tẋ(T) = 0. In ℝ² with κ = 0, V = 0 the minimiser is the cubic with x(0), ẋ(0), x(T) and
@@ -213,6 +214,7 @@ def test_closed_form_windows_and_start_agree_with_autodiff(manifold):
             np.testing.assert_allclose(H, H_ad, atol=1e-10 * scale, err_msg=f"start, {spacing}")
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_closed_form_windows_of_free_and_fixed_ends_agree_with_autodiff():
     # Every window of a problem as the Newton system forms it: an end node free on S (cases
     # 3, 4) enters through its projection's derivatives, a fixed end (cases 1, 2) with zeros.

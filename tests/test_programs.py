@@ -190,6 +190,7 @@ def test_a_fresh_process_loads_what_an_earlier_one_compiled(tmp_path):
     assert set(again["sources"]) == {"disk"} and again["energy"] == cold["energy"]
 
 
+@pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
 def test_two_processes_writing_at_once_leave_whole_entries(tmp_path):
     procs = [run_cached(tmp_path, background=True) for _ in range(2)]
     results = [json.loads(p.communicate(timeout=600)[0].strip().splitlines()[-1]) for p in procs]

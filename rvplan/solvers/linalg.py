@@ -230,9 +230,11 @@ def _set(a, k, v):
     return jax.lax.dynamic_update_index_in_dim(a, v, k, 0)
 
 
-def _super_forward(diag, sub1, sub2, w, r, early):
-    """``_factor_scan`` with the forward substitution (``early``: stopping at the first
-    super-block whose factor is not finite): (ok, F, C, y), the factors past a failure left zero."""
+def _super_forward(diag, sub1, sub2, r, early):
+    """``_factor_scan`` with LAPACK's factors and the forward substitution (``early``: stopping at
+    the first super-block whose factor is not finite): (ok, F, C, y), the factors past a failure
+    left zero."""
+    w = False
     S, T = _super_blocks(diag, sub1, sub2)
     T = put(T, 0, 0.0)  # the first super-block has no predecessor
 
@@ -260,7 +262,7 @@ def _penta_forward(diag, sub1, sub2, r, early):
     Half the arithmetic of the 2b × 2b super-blocks (whose coupling blocks are a quarter zero
     and whose factors' inverses half), the same number of square roots in sequence."""
     K, b, _ = diag.shape
-    sub1, sub2 = put(sub1, 0, 0.0), put(sub2, slice(0, 2), 0.0)  # no block before the first two
+    sub1, sub2 = put(sub1, 0, 0.0), put(sub2, slice(0, 2), 0.0)  # unused: no block before block 0, 1
 
     def body(k, carry):
         W1, W2, L1_prev, y1, y2, Ws, L1s, L2s, ys = carry  # W_{k−1}, W_{k−2}, L1_{k−1}, y_{k−1}, y_{k−2}
@@ -268,17 +270,8 @@ def _penta_forward(diag, sub1, sub2, r, early):
         L1 = _mm(sub1[k] - _mm(L2, L1_prev.T, True), W1.T, True)
         W = _inverse_cholesky(diag[k] - _mm(L2, L2.T, True) - _mm(L1, L1.T, True))
         y = W @ (r[k] - L2 @ y2 - L1 @ y1)
-        return jnp.all(jnp.isfinite(W)), (
-            W,
-            W1,
-            L1,
-            y,
-            y1,
-            _set(Ws, k, W),
-            _set(L1s, k, L1),
-            _set(L2s, k, L2),
-            _set(ys, k, y),
-        )
+        stored = tuple(_set(a, k, v) for a, v in ((Ws, W), (L1s, L1), (L2s, L2), (ys, y)))
+        return jnp.all(jnp.isfinite(W)), (W, W1, L1, y, y1, *stored)
 
     eye, zero, z = jnp.eye(b, dtype=diag.dtype), jnp.zeros((b, b), diag.dtype), jnp.zeros(b, r.dtype)
     init = (eye, eye, zero, z, z, jnp.zeros_like(diag), jnp.zeros_like(diag), jnp.zeros_like(diag), jnp.zeros_like(r))
@@ -333,7 +326,7 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None, early=False):
         ok, W, L1, L2, y = _penta_forward(diag, sub1, sub2, rhs, early)
         back = lambda: _penta_back(W, L1, L2, y)  # noqa: E731
     else:
-        ok, F, C, y = _super_forward(diag, sub1, sub2, False, _pair_rows(rhs), early)
+        ok, F, C, y = _super_forward(diag, sub1, sub2, _pair_rows(rhs), early)
         back = lambda: _back(F, C, y, K, False)  # noqa: E731
     x = jax.lax.cond(ok, back, lambda: jnp.zeros_like(rhs))
     return x, ok & jnp.all(jnp.isfinite(x))
