@@ -126,7 +126,8 @@ def _inv_t(F, B, w):
 
 
 def _super_blocks(diag, sub1, sub2):
-    """Block-tridiagonal form with 2b × 2b blocks; K is padded to even with identities."""
+    """Block-tridiagonal form with 2b × 2b blocks (S[s] = H[super s, super s], T[s] = H[super s,
+    super s − 1], T[0] = 0: the first has no predecessor); K is padded to even with identities."""
     K, b, _ = diag.shape
     if K % 2:
         eye = jnp.eye(b, dtype=diag.dtype)[None]
@@ -143,7 +144,7 @@ def _super_blocks(diag, sub1, sub2):
     T = jnp.concatenate(
         [jnp.concatenate([s2_a, s1_out], axis=2), jnp.concatenate([zero, s2_b], axis=2)], axis=1
     )  # T[s] = H[super s, super s-1]
-    return S, T
+    return S, put(T, 0, 0.0)
 
 
 def _pair_rows(rhs):
@@ -153,18 +154,21 @@ def _pair_rows(rhs):
     return r.reshape(-1, 2 * b)
 
 
+def _super_step(F_prev, S_s, T_s, w):
+    """One super-block's factor F (``_factor``'s for ``w``) and coupling C = T_s L_prev^{-T}."""
+    C = _inv(F_prev, T_s.T, w).T
+    return _factor(S_s - _mm(C, C.T, w), w), C
+
+
 def _factor_scan(diag, sub1, sub2, w):
-    """The block Cholesky factors (F, C) per super-block (F as ``_factor``'s for ``w``), in one scan."""
+    """The block Cholesky factors (F, C) per super-block (F as ``_factor``'s for ``w``), in one scan
+    (the first super-block's predecessor: an identity factor, with zero coupling)."""
     S, T = _super_blocks(diag, sub1, sub2)
 
     def step(F_prev, inp):
-        S_s, T_s = inp
-        C = _inv(F_prev, T_s.T, w).T  # T_s L_prev^{-T}
-        F = _factor(S_s - _mm(C, C.T, w), w)
+        F, C = _super_step(F_prev, *inp, w)
         return F, (F, C)
 
-    # The first super-block has no predecessor: an identity factor and zero coupling.
-    T = put(T, 0, 0.0)
     _, (F, C) = jax.lax.scan(step, jnp.eye(S.shape[-1], dtype=diag.dtype), (S, T))
     return F, C
 
@@ -236,12 +240,10 @@ def _super_forward(diag, sub1, sub2, r, early):
     left zero."""
     w = False
     S, T = _super_blocks(diag, sub1, sub2)
-    T = put(T, 0, 0.0)  # the first super-block has no predecessor
 
     def body(s, carry):
         F_prev, y_prev, Fs, Cs, ys = carry
-        C = _inv(F_prev, T[s].T, w).T  # T_s L_prev^{-T}
-        F = _factor(S[s] - _mm(C, C.T, w), w)
+        F, C = _super_step(F_prev, S[s], T[s], w)
         y = _inv(F, r[s] - C @ y_prev, w)
         return jnp.all(jnp.isfinite(F)), (F, y, _set(Fs, s, F), _set(Cs, s, C), _set(ys, s, y))
 
