@@ -10,21 +10,17 @@ import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
-#: notebooks the quick tier runs: none since the quick tier outgrew its 8 minutes (notebook 01 took
-#: 20-30 s); every notebook is a study (``-m study``: 20-50 s each, most of it their kernels'
-#: compiles), which .ci/run runs; the paper's sphere example stays in the quick tier through the demo
-QUICK = set()
 
 
 def test_there_are_notebooks():
     assert len(NOTEBOOKS) >= 4
 
 
-@pytest.mark.parametrize(
-    "path",
-    [p if p.stem in QUICK else pytest.param(p, marks=pytest.mark.study) for p in NOTEBOOKS],
-    ids=lambda p: p.stem,
-)
+# Every notebook is a study (``-m study``: 20-50 s each, most of it their kernels' compiles; .ci/run
+# runs them): notebook 01 (20-30 s) left the quick tier when it outgrew its 8 minutes, where the demo
+# command's test keeps the paper's sphere example.
+@pytest.mark.study
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_runs(path, tmp_path, monkeypatch):
     # the kernel shares the suite's persistent compilation cache (see conftest.py)
     cache = jax.config.jax_compilation_cache_dir or os.path.join(tempfile.gettempdir(), "rvplan-test-jax-cache")
