@@ -8,7 +8,7 @@ proves it clear:
 
 * an obstacle gap g that is 1-Lipschitz in the distance a constant-speed segment of length δ
   covers is ≥ (g(x_k) + g(x_{k+1}) − δ) / 2 along the whole segment
-  (``potentials.obstacles_segment_bound``);
+  (``potentials.group_segment_bounds``);
 * a pair distance along segments of lengths δ_i, δ_j is ≥ (d_0 + d_1 − δ_i − δ_j) / 2
   (``pair_segment_bound``; triangle inequality from both ends);
 * a standing cap's gap θ − r has its exact minimum along a great-circle segment in closed
@@ -16,7 +16,8 @@ proves it clear:
   straight one (``Disk.segment_minimum``), which is the bound then: where every obstacle is
   such a one (``obstacles_exact``) the obstacles are never sampled, a segment whose minimum
   is not above the rounding margin is not clear (the certificate refines it to say whether it
-  crosses).
+  crosses). The solvers' yes/no test asks only whether the minimum is above the margin
+  (``segment_clear``: a cap decides it by comparisons, without the minimum's arc tangents).
 
 The bounds are sufficient, not necessary: a segment they do not settle is sampled, so a
 path the bounds settle passes the sampled test too. Callers:
@@ -51,9 +52,9 @@ from .manifolds._numerics import safe_norm, sum_last
 from .potentials import (
     any_moving,
     group_segment_bounds,
+    group_segments_clear,
     obstacle_groups,
     obstacles_clearance,
-    obstacles_segment_bound,
     position,
 )
 from .problem import check_path, node_times, per_problem, problem_of
@@ -128,12 +129,21 @@ def obstacle_clearance(prob, points, times=None):
 
 
 def obstacles_settled(prob, path, times=None):
-    """Traceable: every segment proven clear of every obstacle by the Lipschitz bound, or
+    """Traceable: every segment proven clear of every obstacle by the Lipschitz bound (for
+    standing caps, disks and balls their exact minimum, decided by ``segment_clear``), or
     None where an obstacle has none (a general ``Obstacle``). ``times``: the nodes' (N + 1,),
     default the problem's."""
+    if not all(ob.has_bound() for ob in prob.obstacles):
+        return None
+    M, margin = prob.manifold, bound_margin(path)
     times = node_times(prob, path.dtype) if times is None else times
-    lb = obstacles_segment_bound(prob.manifold, prob.obstacles, path, times)
-    return None if lb is None else jnp.all(lb > bound_margin(path))
+    settled = jnp.asarray(True)
+    for group in obstacle_groups(prob.obstacles):
+        if group.has_segment_minimum():  # standing caps, disks, balls: decided, no minimum's value
+            settled = settled & jnp.all(group_segments_clear(M, group, path, margin))
+        else:
+            settled = settled & jnp.all(group_segment_bounds(M, group, path, times) > margin)
+    return settled
 
 
 def _obstacles_sampled(prob, path, samples, times=None):

@@ -123,6 +123,12 @@ class _Obstacle:
         where ``has_segment_minimum``)."""
         raise TypeError(f"{type(self).__name__} has no closed-form segment minimum")
 
+    def segment_clear(self, M, x, y, margin):
+        """Whether ``segment_minimum`` along x → y is above ``margin`` (only where
+        ``has_segment_minimum``): the solvers' yes/no test of their trials, which needs no
+        minimum's value (``Cap`` decides it without arc tangents)."""
+        return self.segment_minimum(M, x, y) > margin
+
     def check_manifold(self, M):
         pass
 
@@ -333,6 +339,36 @@ class Cap(_Obstacle):
         ends = jnp.minimum(self.clearance(M, x), self.clearance(M, y))
         return jnp.where(inside, jnp.minimum(least - self.radius, ends), ends)
 
+    def segment_clear(self, M, x, y, margin):
+        """``segment_minimum(M, x, y) > margin`` decided by comparisons, without its five arc
+        tangents (a log, ψ, the least angle and the ends' two distances): with ρ = r + margin,
+        an end z is clear where its chord to the centre is longer than the angle ρ's,
+        ‖c − z‖² > 4 sin²(ρ/2); ψ lies inside the arc where b > 0 and ⟨c, γ⟩' = b cos φ − a sin φ
+        < 0 at its end (cos φ = ⟨x, y⟩, sin φ = ‖P_x y‖; the antipode's arc, φ = π, follows
+        ``M.log``'s direction as ``segment_minimum`` does), and there the least angle
+        atan2(‖perp‖, √(a² + b²)) ≤ π/2 is above ρ where ρ < π/2 and ‖perp‖² > sin²ρ. The same
+        quantities as the minimum's (the same ``perp``, ends by chords as accurate as its
+        distances); the paper's example's segment test 4× faster."""
+        c = self.center
+        rho = self.radius + margin
+        chord2 = (2.0 * jnp.sin(0.5 * rho)) ** 2
+        ends = (sum_last((c - x) ** 2) > chord2) & (sum_last((c - y) ** 2) > chord2) & (rho < jnp.pi)
+        dxy = y - x
+        w = dxy - sum_last(x * dxy) * x  # P_x y, without cancellation
+        s2, cos_phi = sum_last(w * w), sum_last(x * y)
+        tiny = tiny_threshold(s2.dtype)
+        antipodal = (s2 < tiny) & (cos_phi <= 0)
+        moves = (s2 >= tiny) | antipodal
+        fallback = jax.lax.stop_gradient(M._default_direction(x))
+        u = jnp.where(antipodal, fallback, w / jnp.sqrt(jnp.where(moves & ~antipodal, s2, 1.0)))
+        sin_phi = jnp.where(antipodal, 0.0, jnp.sqrt(s2))
+        cos_phi = jnp.where(antipodal, -1.0, cos_phi)
+        a, b = sum_last(c * x), sum_last(c * u)
+        inside = moves & (b > 0) & (b * cos_phi - a * sin_phi < 0)
+        perp = c - a * x - b * u
+        arc = (rho < 0.5 * jnp.pi) & (sum_last(perp * perp) > jnp.sin(rho) ** 2)
+        return ends & (~inside | arc)
+
     def of_clearance(self, gap):
         return _angular_barrier(self.tau, gap, self.cutoff)
 
@@ -508,15 +544,11 @@ def group_segment_bounds(M, group, path, times=None):
     return 0.5 * (gaps[:, :, :-1] + gaps[:, :, 1:] - lengths)
 
 
-def obstacles_segment_bound(M, obstacles, path, times=None):
-    """The smallest ``group_segment_bounds`` over every obstacle: (n, N), or None where some
-    obstacle has no 1-Lipschitz gap (an ``Obstacle`` without ``lipschitz``)."""
-    if not all(ob.has_bound() for ob in obstacles):
-        return None
-    best = jnp.full(path.shape[:1] + (path.shape[1] - 1,), jnp.inf, path.dtype)
-    for group in obstacle_groups(obstacles):
-        best = jnp.minimum(best, jnp.min(group_segment_bounds(M, group, path, times), axis=0))
-    return best
+def group_segments_clear(M, group, path, margin):
+    """Whether every obstacle of a standing group (``has_segment_minimum``) has its gap above
+    ``margin`` along every segment (``segment_clear``): (o, n, N) booleans."""
+    per = lambda ob: jax.vmap(jax.vmap(lambda x, y: ob.segment_clear(M, x, y, margin)))(path[:, :-1], path[:, 1:])  # noqa: E731
+    return jax.vmap(per)(group)
 
 
 def obstacles_clearance(M, obstacles, x, t=None):

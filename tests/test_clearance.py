@@ -417,6 +417,47 @@ def test_a_standing_caps_segment_minimum_is_exact(dim):
     assert through.sum() >= 3
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_standing_caps_segment_verdict_is_its_minimums(dim):
+    # Cap.segment_clear (the solvers' test, by comparisons) against segment_minimum > margin
+    # (the certificate's value): the same verdict wherever the minimum is more than 1e-12 from
+    # the margin; segments of 0 … π (antipodal ones along M.log's direction), centres on the
+    # arc and at an end, radii up to beyond π/2 and π, margins 0 to 0.05
+    M = rv.Sphere(dim)
+    rng = np.random.default_rng(20 + dim)
+    K = 400
+    x = rng.normal(size=(K, dim + 1))
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    u = rng.normal(size=x.shape)
+    u -= np.sum(u * x, -1, keepdims=True) * x
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    theta = np.concatenate([[0.0, 0.0], np.geomspace(1e-9, 1e-2, 30), np.linspace(0.05, 3.1, K - 40), [np.pi] * 8])
+    y = np.cos(theta[:, None]) * x + np.sin(theta[:, None]) * u
+    y[-8:] = -x[-8:]  # exactly antipodal: the arc M.log chooses
+    c = rng.normal(size=x.shape)
+    on = np.arange(K) % 5 == 0
+    c[on] = np.cos(0.4 * theta[on, None]) * x[on] + np.sin(0.4 * theta[on, None]) * u[on]  # on the arc
+    c[1::9] = x[1::9]  # at the start
+    c /= np.linalg.norm(c, axis=-1, keepdims=True)
+    args = (jnp.asarray(c), jnp.asarray(x), jnp.asarray(y))
+    for radius in (0.05, 0.3, 1.2, 1.7, 3.2):
+        for margin in (0.0, 1e-6, 0.05):
+            cap = lambda c_: rv.Cap(c_, radius, 1.0)  # noqa: E731
+            low = jax.jit(jax.vmap(lambda c_, a, b: cap(c_).segment_minimum(M, a, b)))(*args)
+            clear = jax.jit(jax.vmap(lambda c_, a, b: cap(c_).segment_clear(M, a, b, margin)))(*args)
+            low, clear = np.asarray(low), np.asarray(clear)
+            decided = np.abs(low - margin) > 1e-12
+            np.testing.assert_array_equal(clear[decided], (low > margin)[decided])
+            if radius < 1.0:
+                assert 0 < clear.sum() < K  # both verdicts occur
+    # float32: the same verdicts away from the boundary, by float32's rounding
+    args32 = [a.astype(jnp.float32) for a in args]
+    low = np.asarray(jax.vmap(lambda c_, a, b: rv.Cap(c_, 0.3, 1.0).segment_minimum(M, a, b))(*args32))
+    clear = np.asarray(jax.vmap(lambda c_, a, b: rv.Cap(c_, 0.3, 1.0).segment_clear(M, a, b, 1e-3))(*args32))
+    decided = np.abs(low - 1e-3) > 1e-4
+    np.testing.assert_array_equal(clear[decided], (low > 1e-3)[decided])
+
+
 def test_a_standing_cap_is_decided_without_samples_and_agrees_with_the_certificate():
     # a cap grazed between the nodes: the solvers' test (exact minimum, no samples) and the
     # certificate agree on either side of tangency, at a margin of 1e-6 rad
