@@ -38,15 +38,17 @@ def pair_blocks(gx, gy, cxx, cxy, cyy):
 GRAM_PAIRS = ((1, 0), (1, 2), (0, 2))
 
 
-def gram_window_derivatives(F1, F2, X, D, T, dot):
+def gram_window_derivatives(F1, F2, X, D, TX, dot):
     """Gradient (3, m) and Hessian (3, m, 3, m) at z = 0 of F(p₀, p₁, p₂), p_k = ⟨x_a(z_a),
     x_b(z_b)⟩ for the pairs (a, b) of ``GRAM_PAIRS``, by the chain rule.
 
-    F1 (3,), F2 (3, 3): F's derivatives; X (3, *ps) the nodes, D (3, m, *ps) and
-    T (3, m, m, *ps) their first and second derivatives in their coordinates (ambient);
-    ``dot`` the ambient inner product over the trailing point axes. The nodes stay on a
-    sphere of the inner product (⟨x, x⟩ constant), so ⟨D_a, x_a⟩ = 0 and ∇_{z_a} p_k is
-    taken as ⟨D_a, x_b − x_a⟩ (no cancellation for close nodes).
+    F1 (3,), F2 (3, 3): F's derivatives; X (3, *ps) the nodes, D (3, m, *ps) their first
+    derivatives in their coordinates (ambient), ``TX(a, b)`` the (m, m) product ⟨T_a, x_b⟩ of
+    node a's second derivatives with node b; ``dot`` the ambient inner product over the
+    trailing point axes. The nodes stay on a sphere of the inner product (⟨x, x⟩ constant),
+    so ⟨D_a, x_a⟩ = 0 and ∇_{z_a} p_k is taken as ⟨D_a, x_b − x_a⟩ (no cancellation for close
+    nodes). The blocks below the diagonal are composed and those above are their transposes:
+    the banded Hessian reads only the lower ones (the solvers' programs compute no others).
     """
     m = D.shape[1]
     zero = jnp.zeros((m,), F1.dtype)
@@ -60,16 +62,15 @@ def gram_window_derivatives(F1, F2, X, D, T, dot):
     grad = jnp.sum(F1[:, None, None] * G, axis=0)
     # Σ_kl F_kl ∇p_k ∇p_lᵀ (products and sums: tiny dots under vmap are separate kernels)
     FG = jnp.sum(F2[:, :, None, None] * G[None], axis=1)  # (k, i, m): Σ_l F_kl ∇_{z_i} p_l
-    H = jnp.sum(G[:, :, :, None, None] * FG[:, None, None, :, :], axis=0)  # (i, m, j, m)
-    # + Σ_k F_k ∇²p_k: ⟨T_a, x_b⟩ on the diagonal blocks, ⟨D_a, D_bᵀ⟩ off them
-    blocks = [[jnp.zeros((m, m), F1.dtype) for _ in range(3)] for _ in range(3)]
+    blocks = {(i, j): jnp.sum(G[:, i, :, None] * FG[:, j, None, :], axis=0) for i in range(3) for j in range(i + 1)}
+    # + Σ_k F_k ∇²p_k: ⟨T_a, x_b⟩ on the diagonal blocks, ⟨D_a, D_bᵀ⟩ below them
     for k, (a, b) in enumerate(GRAM_PAIRS):
-        blocks[a][a] = blocks[a][a] + F1[k] * dot(T[a], X[b])
-        blocks[b][b] = blocks[b][b] + F1[k] * dot(T[b], X[a])
-        cross = F1[k] * dot(D[a][:, None], D[b][None])
-        blocks[a][b] = blocks[a][b] + cross
-        blocks[b][a] = blocks[b][a] + cross.T
-    return grad, H + jnp.stack([jnp.stack(row, axis=1) for row in blocks])
+        blocks[a, a] = blocks[a, a] + F1[k] * TX(a, b)
+        blocks[b, b] = blocks[b, b] + F1[k] * TX(b, a)
+        lo, hi = max(a, b), min(a, b)
+        blocks[lo, hi] = blocks[lo, hi] + F1[k] * dot(D[lo][:, None], D[hi][None])
+    rows = [[blocks[i, j] if j <= i else blocks[j, i].T for j in range(3)] for i in range(3)]
+    return grad, jnp.stack([jnp.stack(row, axis=1) for row in rows])
 
 
 class Manifold(abc.ABC):
@@ -191,12 +192,14 @@ class Manifold(abc.ABC):
         z = jnp.zeros(basis.shape[0], jnp.result_type(x, basis))
         return jnp.moveaxis(jax.jacfwd(f)(z), -1, 0), jnp.moveaxis(jax.hessian(f)(z), (-2, -1), (0, 1))
 
-    def window_derivatives(self, h, kappa, X, D, T):
+    def window_derivatives(self, h, kappa, X, D, T, free=None):
         """Gradient (3, m) and Hessian (3, m, 3, m) at z = 0 of one agent's window of J_h,
         h ½‖(log_{x₁} x₂ + log_{x₁} x₀)/h²‖² + κ/(2h) d(x₀, x₁)², in coordinates z (3, m) of
         its nodes x_i(z_i), given by the nodes X (3, *ps) and their first and second
         derivatives D (3, m, *ps), T (3, m, m, *ps) at z = 0 (``retraction_derivatives``; a
-        fixed node has zeros). Only where ``closed_form_windows``: the sphere and flat spaces."""
+        fixed node has zeros). ``T`` None: the retraction's own, masked like D by ``free``
+        (3,) of 0s and 1s, written without forming them. Only where ``closed_form_windows``:
+        the sphere and flat spaces."""
         raise NotImplementedError(f"{type(self).__name__} differentiates J_h's windows by autodiff")
 
     def start_derivatives(self, h, x0, v0, x1, D, T, kappa=0.0):

@@ -75,7 +75,7 @@ class _Flat(Manifold):
         hess = c * nx.sum_last(D[:, None, :] * (w * D)[None]) + nx.sum_last(T * u)
         return grad, hess
 
-    def window_derivatives(self, h, kappa, X, D, T):
+    def window_derivatives(self, h, kappa, X, D, T, free=None):
         # The window is a quadratic form in the nodes: |a|²_w / (2h³) + κ |b|²_w / (2h) with
         # a = (x₀ − x₁) + (x₂ − x₁), b = x₀ − x₁; its ambient gradient at node i is
         # w (α_i a / h³ + κ β_i b / h), α = (1, −2, 1), β = (1, −1, 0), its Hessian
@@ -89,9 +89,12 @@ class _Flat(Manifold):
         grad = nx.sum_last(D * ambient[:, None, :])
         C = alpha[:, None] * alpha[None] / h**3 + (kappa / h) * beta[:, None] * beta[None]
         DwD = nx.sum_last(D[:, :, None, None, :] * (w * D)[None, None])  # (i, m, j, m)
+        H = C[:, None, :, None] * DwD
+        if T is None:  # the retraction's own: zero (straight lines)
+            return grad, H
         curved = nx.sum_last(T * ambient[:, None, None, :])  # (i, m, m): a node on a curved end set
         eye = jnp.eye(3, dtype=X.dtype)
-        return grad, C[:, None, :, None] * DwD + eye[:, None, :, None] * curved[:, :, None, :]
+        return grad, H + eye[:, None, :, None] * curved[:, :, None, :]
 
     def tangent_basis(self, x):
         dtype = jnp.asarray(x).dtype

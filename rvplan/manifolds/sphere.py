@@ -107,7 +107,7 @@ class Sphere(Manifold):
         eye = jnp.eye(basis.shape[0], dtype=basis.dtype)
         return basis, -eye[:, :, None] * x
 
-    def window_derivatives(self, h, kappa, X, D, T):
+    def window_derivatives(self, h, kappa, X, D, T, free=None):
         # On the sphere log_{x₁} x_j = r(c_j) (x_j − c_j x₁), c_j = ⟨x₁, x_j⟩, r = θ/sin θ, and
         # θ² = φ(c) with φ' = −2r: the window is a function of its nodes' inner products,
         #   F = A (φ(c₀) + φ(c₂) + 2 r₀ r₂ q) + K φ(c₀),  q = e − c₀c₂, e = ⟨x₀, x₂⟩,
@@ -148,7 +148,14 @@ class Sphere(Manifold):
         # whole chain (the guarded ratios, their series) into the Hessian's contraction and
         # evaluates it again for each of its 36 entries (``_numerics.once``)
         F1, F2 = nx.once((F1, F2))
-        _, H = gram_window_derivatives(F1, F2, X, D, T, _dot)
+        if T is None:  # the retraction's T_a = −I x_a (masked): ⟨T_a, x_b⟩ = −⟨x_a, x_b⟩ I
+            eye = jnp.eye(D.shape[1], dtype=D.dtype)
+            e = _dot(x0, x2)
+            gram = {(1, 0): c0, (0, 1): c0, (1, 2): c2, (2, 1): c2, (0, 2): e, (2, 0): e}
+            TX = lambda a, b: -(free[a] * gram[a, b]) * eye  # noqa: E731
+        else:
+            TX = lambda a, b: _dot(T[a], X[b])  # noqa: E731
+        _, H = gram_window_derivatives(F1, F2, X, D, TX, _dot)
         # The gradient from the vectors: a = log_{x₁} x₀ + log_{x₁} x₂ = r₀ w₀ + r₂ w₂ first
         # (accurate: O(θ²) to eps θ), then ⟨a, ∂a/∂z⟩ / h³ with ∂L_j/∂z = r' ∇c_j w_j + r ∂x_j
         # − r c_j ∂x₁ (+ multiples of x₁, ⟂ a): the rounding of a enters the nodes through the
