@@ -159,12 +159,13 @@ def _linearised(prob, s: State) -> State:
     return s._replace(frame=fr, grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
 
 
-def _candidate(prob, s: State, newton_try, lam, scale, max_step, start, batched):
-    """The step solving (H + λ s I) p = −g, capped, tried and scored (``start``: the first
-    turn, whose trial is the iterate itself; ``newton_try``: the pure Newton step, λ = 0, and
-    where H is not positive definite, or the step is ``LONG_NEWTON`` times longer than the
-    last accepted one and λ > 0, the damped one instead, in the same turn: ``fell``; at λ = 0
-    on the ladder of ``RUNGS``); with the λ of the step solved, gᵀp and ‖p‖²."""
+def _solved(prob, s: State, newton_try, lam, scale, max_step, skip, batched):
+    """The step solving (H + λ s I) p = −g, capped (``skip``: no solve, a zero step: the first
+    turn, whose trial is the iterate itself, and an iterate the gradient test already stops at;
+    ``newton_try``: the pure Newton step, λ = 0, and where H is not positive definite, or the
+    step is ``LONG_NEWTON`` times longer than the last accepted one and λ > 0, the damped one
+    instead, in the same turn: ``fell``; at λ = 0 on the ladder of ``RUNGS``); with whether it
+    factorised, the λ of the step solved, gᵀp, ‖p‖² and the model's decrease."""
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     diag, sub1, sub2 = s.hess
     eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
@@ -198,16 +199,24 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start, batched)
         tries, p, ok, c, pp, lam_t = jax.lax.while_loop(again, attempt, init)
         return p, ok, tries, c, pp, lam_t  # lam_t: the λ of the step solved
 
-    # the first turn solves nothing (a branch; vmapped, a cond runs both sides: see ``_init``)
+    # the first turn and a converged iterate solve nothing (a branch; vmapped, a cond runs both
+    # sides: see ``_init``)
     one = jnp.ones((), s.grad.dtype)
     nothing = (jnp.zeros_like(s.grad), jnp.asarray(True), jnp.asarray(1), one, jnp.zeros_like(one), lam0)
-    p, ok, tries, c, pp, lam = jax.lax.cond(start, lambda: nothing, solve)  # lam: the λ of the step solved
-    fell = tries >= 2
+    p, ok, tries, c, pp, lam = jax.lax.cond(skip, lambda: nothing, solve)  # lam: the λ of the step solved
     gp = jnp.sum(s.grad * p)
     # p solves (H + λ s I) p = −g, so pᵀHp = −gᵀp − λ s ‖p‖²: the model's decrease at c p
     # (c ≤ 1 the cap) needs no product with H, and is a sum of two terms ≥ 0 (no cancellation)
     pred = c * (1.0 - 0.5 * c) * -gp + (0.5 * c * c * lam * scale) * pp
     p, gp, pp = c * p, c * gp, c * c * pp
+    return p, gp, pp, ok, tries >= 2, lam, pred
+
+
+def _tried(prob, s: State, p, ok, pred, start):
+    """The trial at the capped step p (at the first turn the iterate itself) scored: J_h at its
+    nodes, its segment test, ρ, whether it is usable and negligible, and whether it was
+    feasible at the nodes but crossed a barrier between them."""
+    n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     trial = driver.select(start, s.it, tg.retract(prob, s.it, s.frame, p.reshape(N + 1, n, m)))
     J_nodes = tg.energy_at(prob, trial)
     # The segment test only for a trial that could be taken: one whose node energy fails the
@@ -222,13 +231,16 @@ def _candidate(prob, s: State, newton_try, lam, scale, max_step, start, batched)
     between = ok & jnp.isfinite(J_nodes) & ~clear
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
     usable = ok & jnp.isfinite(J_t)
-    return p, gp, pp, ok, fell, lam, trial, J_t, rho, usable, negligible, between
+    return trial, J_t, rho, usable, negligible, between
 
 
 def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
     """One turn of the loop: one linear solve and one trial. The first turn linearises at the
     start and takes the start itself as its trial (no linear solve, no segment test: the start
-    is checked): J_h there (NON_FINITE where it is not finite); it is no iteration."""
+    is checked): J_h there (NON_FINITE where it is not finite); it is no iteration. The last
+    turn, which stops the loop, tries no step: where the gradient test stops it, it solves
+    nothing either (the solve serves the rounding-floor test, which the gradient test
+    overrides); the paper's example at N = 128 saved one factorisation and one trial per solve."""
     start = s.first
     s = _linearised(prob, s)
     scale = jnp.mean(jnp.abs(jnp.diagonal(s.hess[0], axis1=1, axis2=2)))
@@ -239,9 +251,8 @@ def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
     # two coincide and the Newton step is judged as the damped. At an iterate whose Newton
     # step was already judged, only damped steps (the Newton step would be the same again).
     lam = s.damping.lam
-    p, gp, pp, ok, fell, lam_solved, trial, J_t, rho, usable, negl, between = _candidate(
-        prob, s, s.newton_next, lam, scale, max_step, start, batched
-    )
+    done = s.gnorm <= tol  # (``driver.stopping``'s first test: the loop stops whatever the step)
+    p, gp, pp, ok, fell, lam_solved, pred = _solved(prob, s, s.newton_next, lam, scale, max_step, start | done, batched)
     # a Newton factorisation that failed at λ = 0 was followed in its turn by the damped one on
     # the first rung of the ladder that factorised: the damping as if that λ had been set by a
     # rejected turn before (ν doubled)
@@ -252,6 +263,11 @@ def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
     at_floor = driver.at_rounding_floor(p, gp, s.it.path, s.energy, jnp.sqrt(pp), s.last_step)
     floor = ~start & newton_try & ok & at_floor
     stop = driver.stopping(s.gnorm, tol, floor, s.iteration, max_iter)
+    # the trial only where it could be taken (or the start's J_h); a stopping turn's is unused
+    skipped = (s.it, s.energy, jnp.zeros_like(s.energy), jnp.asarray(False), jnp.asarray(False), jnp.asarray(False))
+    trial, J_t, rho, usable, negl, between = jax.lax.cond(
+        start | stop.go, lambda: _tried(prob, s, p, ok, pred, start), lambda: skipped
+    )
     take_n = ~start & stop.go & newton_try & usable & ((rho > 0.25) | negl)
     take_d = ~start & stop.go & ~take_n & (~newton_try | (lam == 0)) & usable & ((rho > 1e-4) | negl)
     accept = take_n | take_d
