@@ -35,6 +35,13 @@ and .png and prints a table.
 (``RVPLAN_SMALL_LOOPS=whole``: the solver's whole iteration loop as one kernel, ``rvplan._programs``;
 the setting is recorded in the JSON's meta.)
 
+``--one-core``: the process (every solver in it, and XLA's thread pool, sized when JAX starts)
+on one core of those it may use, set before JAX starts. On this project's 2-core machine the
+same warm rvplan program ran in one of two modes, 2.4-2.6 or 3.5-3.9 ms for the passing example
+at N = 128, switching within a process (after IPOPT's or FATROP's runs, too): the scheduler's
+placement of its threads on the two cores, not the program; on one core 2.35-2.42 ms throughout.
+IPOPT (MUMPS) and FATROP run on one thread either way.
+
 (needs the [bench] extra)
 """
 
@@ -42,9 +49,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import platform
+import sys
 import time
+
+if "--one-core" in sys.argv:  # before JAX starts (its CPU thread pool is sized then)
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
 from rvplan._programs import WHOLE_LOOP_BYTES, request_small_loops, small_loop_bytes
 
@@ -346,6 +358,7 @@ def main():
     parser.add_argument("--lbfgs-max-iter", type=int, default=20000)
     parser.add_argument("--replot", action="store_true", help="redraw the PNG from the JSON only")
     parser.add_argument("--out", default="vs_ipopt", help="results/<out>.json and .png")
+    parser.add_argument("--one-core", action="store_true", help="run every solver on one core (set at start)")
     args = parser.parse_args()
     out = pathlib.Path(__file__).parent / "results"
     if args.replot:
@@ -394,7 +407,8 @@ def main():
     out.mkdir(exist_ok=True)
     meta = dict(
         machine=platform.processor() or platform.machine(),
-        cpus=__import__("os").cpu_count(),
+        cpus=os.cpu_count(),
+        cores_used=len(os.sched_getaffinity(0)),
         jax=jax.__version__,
         casadi=ca.__version__,
         backend=jax.default_backend(),
