@@ -15,8 +15,9 @@ the whole setting, ``RVPLAN_SMALL_LOOPS=whole``), every floating input shifted b
 carries so that nothing is hoisted out of it: its cost inside a fused iteration, without the
 dispatch of a separate program; and the whole Newton solve likewise (its iterations from the
 start, ``IN_KERNEL_SOLVES`` solves in one kernel), per iteration. Times the parts' counts in a
-solve (the paper's example at N = 128: 10 Hessians, 14 factorisations, 11 trials for 9
-iterations) and they account for the whole.
+solve (the paper's example at N = 128: 10 Hessians, 13 factorisations, 10 trials for 9
+iterations; 14 and 11 before issue 19's stop 44, whose stopping turn solves and tries nothing) and
+they account for the whole.
 
 Problems (N = 128 unless ``--steps``): the paper's S² example (``sphere_example``) and two agents
 passing beside a polar cap (``passing_example``: κ = 0.1, σ = 0.5, τ = 1e-3), the issue's two.

@@ -363,7 +363,7 @@ def main():
     out = pathlib.Path(__file__).parent / "results"
     if args.replot:
         saved = json.loads((out / f"{args.out}.json").read_text())
-        plot(saved["rows"], out, args.out, saved["meta"].get("small_loop_bytes", 0))
+        plot(saved["rows"], out, args.out, saved["meta"].get("small_loop_bytes", 0), saved["meta"].get("cores_used"))
         return
     rows = []
     for name in args.problems:
@@ -415,10 +415,10 @@ def main():
         small_loop_bytes=small_loop_bytes(),
     )
     (out / f"{args.out}.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=2))
-    plot(rows, out, args.out, small_loop_bytes())
+    plot(rows, out, args.out, small_loop_bytes(), meta["cores_used"])
 
 
-def plot(rows, out, stem="vs_ipopt", loop_bytes=0):
+def plot(rows, out, stem="vs_ipopt", loop_bytes=0, cores=None):
     import matplotlib
     from _plotting import label_ticks
 
@@ -455,7 +455,8 @@ def plot(rows, out, stem="vs_ipopt", loop_bytes=0):
         ax.legend()
         label_ticks(ax, Ns)
     whole = " (rvplan: a whole solve as one kernel, RVPLAN_SMALL_LOOPS=whole)" if loop_bytes >= WHOLE_LOOP_BYTES else ""
-    fig.suptitle("Same J_h, same start, each solver built once" + whole)
+    one = ", every solver on one core" if cores == 1 else ""
+    fig.suptitle("Same J_h, same start, each solver built once" + whole + one)
     fig.savefig(out / f"{stem}.png", dpi=110)
     print(f"wrote {out / stem}.json and {stem}.png")
 

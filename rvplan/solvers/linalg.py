@@ -307,7 +307,7 @@ def banded_solve(diag, sub1, sub2, rhs, written_out=None, early=False):
     LAPACK the super-blocks (half the library calls). Either way the factorisation and the
     forward substitution run in one loop (the right-hand side is known when the factors are
     formed), with ``early`` stopping at the first block that fails to factorise (the damped
-    Newton's ladder: 4 of the paper's example's 14 factorisations at N = 128 fail, near the
+    Newton's ladder: 4 of the paper's example's 13 factorisations at N = 128 fail, near the
     middle; not under ``vmap``, where the loop would select all its factors at every step),
     then the back substitution, only where none failed: two sequential loops, not three
     (measured in one process, alternating, with LAPACK's factors: K = 129 blocks of b = 4,
