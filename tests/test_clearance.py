@@ -339,6 +339,15 @@ def test_profile_matches_numpy_geometry():
     np.testing.assert_allclose(np.asarray(profile.pair_distance)[0], pair, atol=1e-9)
 
 
+def points_and_directions(rng, K, dim):
+    """K random points of S^dim (K, dim + 1) and a random unit tangent at each."""
+    x = rng.normal(size=(K, dim + 1))
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    u = rng.normal(size=x.shape)
+    u -= np.sum(u * x, -1, keepdims=True) * x
+    return x, u / np.linalg.norm(u, axis=-1, keepdims=True)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_sphere_segment_motions_in_closed_form_are_the_logs(dim):
     # segment_motion's end log and the listed test's pieces' motions come from the segment's
@@ -347,11 +356,7 @@ def test_sphere_segment_motions_in_closed_form_are_the_logs(dim):
     cl = sys.modules["rvplan.clearance"]  # (rvplan.clearance the function shadows the module)
     M = rv.Sphere(dim)
     rng = np.random.default_rng(dim)
-    x = rng.normal(size=(64, dim + 1))
-    x /= np.linalg.norm(x, axis=-1, keepdims=True)
-    u = rng.normal(size=x.shape)
-    u -= np.sum(u * x, -1, keepdims=True) * x
-    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    x, u = points_and_directions(rng, 64, dim)
     theta = np.concatenate([np.geomspace(1e-9, 1.0, 32), np.linspace(1.0, 3.0, 32)])[:, None]
     y = np.cos(theta) * x + np.sin(theta) * u
     x, y = jnp.asarray(x), jnp.asarray(y)
@@ -387,11 +392,7 @@ def test_a_standing_caps_segment_minimum_is_exact(dim):
     M = rv.Sphere(dim)
     rng = np.random.default_rng(10 + dim)
     K = 96
-    x = rng.normal(size=(K, dim + 1))
-    x /= np.linalg.norm(x, axis=-1, keepdims=True)
-    u = rng.normal(size=x.shape)
-    u -= np.sum(u * x, -1, keepdims=True) * x
-    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    x, u = points_and_directions(rng, K, dim)
     theta = np.concatenate([np.geomspace(1e-9, 1e-2, 16), np.linspace(0.05, 3.0, K - 16)])[:, None]
     y = np.cos(theta) * x + np.sin(theta) * u
     c = rng.normal(size=x.shape)
@@ -426,11 +427,7 @@ def test_a_standing_caps_segment_verdict_is_its_minimums(dim):
     M = rv.Sphere(dim)
     rng = np.random.default_rng(20 + dim)
     K = 400
-    x = rng.normal(size=(K, dim + 1))
-    x /= np.linalg.norm(x, axis=-1, keepdims=True)
-    u = rng.normal(size=x.shape)
-    u -= np.sum(u * x, -1, keepdims=True) * x
-    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    x, u = points_and_directions(rng, K, dim)
     theta = np.concatenate([[0.0, 0.0], np.geomspace(1e-9, 1e-2, 30), np.linspace(0.05, 3.1, K - 40), [np.pi] * 8])
     y = np.cos(theta[:, None]) * x + np.sin(theta[:, None]) * u
     y[-8:] = -x[-8:]  # exactly antipodal: the arc M.log chooses
