@@ -98,10 +98,15 @@ class Stop(NamedTuple):
         return self.done | self.floor | self.limit
 
 
+def converged(gnorm, tol):
+    """The gradient test, ``stopping``'s first: it stops the loop whatever the step."""
+    return gnorm <= tol
+
+
 def stopping(gnorm, tol, floor, iteration, max_iter) -> Stop:
     """The stop tests, checked after the linearisation at the iterate (so that the final
     gradient is always the one at the returned iterate)."""
-    done = gnorm <= tol
+    done = converged(gnorm, tol)
     floor = ~done & floor
     limit = ~done & ~floor & (iteration >= max_iter)
     return Stop(done, floor, limit, ~done & ~floor & ~limit)

@@ -76,7 +76,7 @@ def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None, memory: int 
     J0 = tg.energy_at(prob, it0)
     gn0 = tg.node_gradient_norm(prob, g0)
     status0 = jnp.where(jnp.isfinite(J0) & jnp.isfinite(gn0), RUNNING, NON_FINITE)
-    status0 = jnp.where((status0 == RUNNING) & (gn0 <= tol), CONVERGED, status0)
+    status0 = jnp.where((status0 == RUNNING) & driver.converged(gn0, tol), CONVERGED, status0)
     history = driver.write(jnp.full((max_iter + 1, 3), jnp.nan, dtype), 0, jnp.stack([J0, gn0, jnp.zeros_like(J0)]))
     zeros = jnp.zeros((memory, K, b), dtype)
     state = State(
@@ -156,7 +156,7 @@ def lbfgs(prob, it0: tg.Iterate, tol, max_iter: int, max_step=None, memory: int 
         g = jnp.where(ok, g_t, s.grad)
         gn = tg.node_gradient_norm(prob, g)
         k = s.iteration + 1
-        status = jnp.where(gn <= tol, CONVERGED, RUNNING)
+        status = jnp.where(driver.converged(gn, tol), CONVERGED, RUNNING)
         status = jnp.where(~(jnp.isfinite(J) & jnp.isfinite(gn)), NON_FINITE, status)
         # a failed line search whose last trial was feasible at the nodes but not between them
         between = jnp.isfinite(tg.energy_at(prob, trial)) & ~segments_clear(prob, trial.path)

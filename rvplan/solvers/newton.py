@@ -251,7 +251,7 @@ def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
     # two coincide and the Newton step is judged as the damped. At an iterate whose Newton
     # step was already judged, only damped steps (the Newton step would be the same again).
     lam = s.damping.lam
-    done = s.gnorm <= tol  # (``driver.stopping``'s first test: the loop stops whatever the step)
+    done = driver.converged(s.gnorm, tol)  # the loop stops whatever the step
     p, gp, pp, ok, fell, lam_solved, pred = _solved(prob, s, s.newton_next, lam, scale, max_step, start | done, batched)
     # a Newton factorisation that failed at λ = 0 was followed in its turn by the damped one on
     # the first rung of the ladder that factorised: the damping as if that λ had been set by a
