@@ -3,8 +3,9 @@ and timed at a converged solution, beside the whole iteration.
 
 Parts, as the Newton program runs them once per iteration (``rvplan/solvers/newton.py``):
 frame (tangent bases), gradient and banded Hessian (the windows, node potentials, a_0 and the
-end window, ``tangent.gradient_and_hessian``), banded Cholesky factorisation and solve,
-retraction of the step, J_h at the trial's nodes, the segment test of the trial
+end window, ``tangent.gradient_and_hessian``, given the windows' scalars of the trial's J_h),
+banded Cholesky factorisation and solve, retraction of the step, J_h at the trial's nodes with
+the windows' scalars (``tangent.window_values``), the segment test of the trial
 (``clearance.segments_clear``). Each is its own jitted program here, so the sum of the parts
 carries one dispatch per part that the fused iteration does not; "iteration" is the solver's own
 ``solve_time / iterations`` (median over repeats, after a warm-up). Per part: median time, the
@@ -17,7 +18,8 @@ dispatch of a separate program; and the whole Newton solve likewise (its iterati
 start, ``IN_KERNEL_SOLVES`` solves in one kernel), per iteration. Times the parts' counts in a
 solve (the paper's example at N = 128: 10 Hessians, 13 factorisations, 10 trials for 9
 iterations; 14 and 11 before issue 19's stop 44, whose stopping turn solves and tries nothing) and
-they account for the whole.
+they account for the whole. (Since stop 45 a trial's J_h is ``window_values``, whose ratios the
+Hessian of a taken trial reuses: J_h by ``log`` and the Hessian's own ratios are no longer run.)
 
 Problems (N = 128 unless ``--steps``): the paper's S² example (``sphere_example``) and two agents
 passing beside a polar cap (``passing_example``: κ = 0.1, σ = 0.5, τ = 1e-3), the issue's two.
@@ -113,15 +115,16 @@ def profile(name, prob, init, repeats):
     fr = tg.frame(prob, it)
     _, H, _ = tg.gradient_and_hessian(prob, it, fr)
     g = tg.gradient(prob, it, fr)
+    scalars = tg.window_values(prob, it)[1]
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     Z = 1e-3 * jnp.ones((N + 1, n, m), sol.path.dtype)
     trial = tg.retract(prob, it, fr, Z)
     parts = {
         "frame": (lambda p, i: tg.frame(p, i), (prob, it)),
-        "gradient + Hessian": (lambda p, i, f: tg.gradient_and_hessian(p, i, f), (prob, it, fr)),
+        "gradient + Hessian": (lambda p, i, f, s: tg.gradient_and_hessian(p, i, f, scalars=s), (prob, it, fr, scalars)),
         "factorise + solve": (lambda h, r: banded_solve(*h, r, early=True), (H, g)),
         "retract": (lambda p, i, f, z: tg.retract(p, i, f, z), (prob, it, fr, Z)),
-        "J_h at the trial's nodes": (lambda p, i: tg.energy_at(p, i), (prob, trial)),
+        "J_h at the trial's nodes": (lambda p, i: tg.window_values(p, i), (prob, trial)),
         "segment test": (lambda p, x: segments_clear(p, x), (prob, trial.path)),
     }
     rows = {}

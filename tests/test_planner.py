@@ -97,7 +97,7 @@ def test_case_4_with_an_end_alone_converges_to_its_natural_cubic():
 # -- structure of the Newton system -------------------------------------------------------
 
 
-def two_agents_on_sphere(case, N=10):
+def two_agents_on_sphere(case, N=10, **options):
     M = rv.Sphere(2)
     agents = []
     for phi in (0.0, np.pi):
@@ -122,6 +122,7 @@ def two_agents_on_sphere(case, N=10):
         kappa=0.5,
         obstacles=[rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.3, 0.01)],
         collision=rv.Collision(sigma=0.5),
+        **options,
     )
 
 
@@ -159,6 +160,38 @@ def test_banded_hessian_matches_finite_differences_and_dense_autodiff(case):
     if case == 3:  # the dense autodiff Hessian agrees to rounding
         H_dense = np.asarray(jax.jit(jax.hessian(f))(z0))[u][:, u]
         np.testing.assert_allclose(H, H_dense, atol=1e-9 * np.abs(H_dense).max())
+
+
+def test_window_values_are_J_h_and_their_scalars_the_hessians():
+    # The Newton trials are scored by ``window_values`` (the windows written out) and their
+    # linearisation reuses its scalars: J_h to rounding in every case, with a V(X, t), on
+    # SE(2), and with a segment of exactly antipodal nodes (log's fallback direction); the
+    # same gradient and bands as without the scalars.
+    sphere = [two_agents_on_sphere(case, N=6) for case in (1, 2, 3, 4)]
+    timed = two_agents_on_sphere(1, N=6, potential=lambda X, t: 0.2 * t * jnp.sum(X[:, 2]))
+    from rvplan.examples import se2_example
+
+    plane = se2_example(steps=6)  # SE(2): a flat space with a weighted metric, disks
+    both = jax.jit(lambda p, i: (tg.window_values(p, i), tg.energy_at(p, i)))
+    for k, prob in enumerate([*sphere, timed, plane]):
+        it = perturbed_start(prob, seed=k, size=0.02)
+        paths = [it.path]
+        if isinstance(prob.manifold, rv.Sphere):  # node 3 of agent 0 at the antipode of node 2
+            paths.append(it.path.at[0, 3].set(-it.path[0, 2]))
+        for path in paths:
+            (J, _), J_h = both(prob, it._replace(path=path))
+            assert np.isfinite(float(J_h))
+            np.testing.assert_allclose(float(J), float(J_h), rtol=1e-13, err_msg=f"problem {k}")
+    for prob in (sphere[0], sphere[2]):  # the end node fixed, on S (the windows' two forms)
+        it = perturbed_start(prob, seed=5, size=0.02)
+        fr = tg.frame(prob, it)
+        values = jax.jit(lambda p, i: tg.window_values(p, i))
+        _, scalars = values(prob, it)
+        with_scalars = jax.jit(lambda p, i, f, s: tg.gradient_and_hessian(p, i, f, scalars=s))(prob, it, fr, scalars)
+        plain = jax.jit(tg.gradient_and_hessian)(prob, it, fr)
+        scale = float(jnp.max(jnp.abs(plain[1][0])))
+        for a, b in zip(jax.tree.leaves(with_scalars), jax.tree.leaves(plain)):
+            np.testing.assert_allclose(a, b, atol=1e-13 * scale)
 
 
 def _window_by_autodiff(M, h, kappa, X, B, free):

@@ -192,14 +192,23 @@ class Manifold(abc.ABC):
         z = jnp.zeros(basis.shape[0], jnp.result_type(x, basis))
         return jnp.moveaxis(jax.jacfwd(f)(z), -1, 0), jnp.moveaxis(jax.hessian(f)(z), (-2, -1), (0, 1))
 
-    def window_derivatives(self, h, kappa, X, D, T, free=None):
+    def window_scalars(self, h, kappa, X):
+        """One agent's window of J_h at its nodes X (3, *ps) (``window_derivatives``'), and the
+        scalars its derivatives reuse there (``window_derivatives(..., scalars=)``; None:
+        none); the value NaN where it is not written out (the caller then evaluates J_h by
+        ``log``). A Newton trial scored by the values passes the scalars to its linearisation
+        where it is taken. Only where ``closed_form_windows``."""
+        raise NotImplementedError(f"{type(self).__name__} differentiates J_h's windows by autodiff")
+
+    def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None):
         """Gradient (3, m) and Hessian (3, m, 3, m) at z = 0 of one agent's window of J_h,
         h ½‖(log_{x₁} x₂ + log_{x₁} x₀)/h²‖² + κ/(2h) d(x₀, x₁)², in coordinates z (3, m) of
         its nodes x_i(z_i), given by the nodes X (3, *ps) and their first and second
         derivatives D (3, m, *ps), T (3, m, m, *ps) at z = 0 (``retraction_derivatives``; a
         fixed node has zeros). ``T`` None: the retraction's own, masked like D by ``free``
-        (3,) of 0s and 1s, written without forming them. Only where ``closed_form_windows``:
-        the sphere and flat spaces."""
+        (3,) of 0s and 1s, written without forming them. ``scalars``: ``window_scalars``' at
+        X, or None (computed here). Only where ``closed_form_windows``: the sphere and flat
+        spaces."""
         raise NotImplementedError(f"{type(self).__name__} differentiates J_h's windows by autodiff")
 
     def start_derivatives(self, h, x0, v0, x1, D, T, kappa=0.0):

@@ -75,7 +75,13 @@ class _Flat(Manifold):
         hess = c * nx.sum_last(D[:, None, :] * (w * D)[None]) + nx.sum_last(T * u)
         return grad, hess
 
-    def window_derivatives(self, h, kappa, X, D, T, free=None):
+    def window_scalars(self, h, kappa, X):
+        w = self._w(X)
+        b = X[0] - X[1]
+        a = b + (X[2] - X[1])
+        return nx.sum_last(w * a * a) / (2.0 * h**3) + (kappa / (2.0 * h)) * nx.sum_last(w * b * b), None
+
+    def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None):
         # The window is a quadratic form in the nodes: |a|²_w / (2h³) + κ |b|²_w / (2h) with
         # a = (x₀ − x₁) + (x₂ − x₁), b = x₀ − x₁; its ambient gradient at node i is
         # w (α_i a / h³ + κ β_i b / h), α = (1, −2, 1), β = (1, −1, 0), its Hessian

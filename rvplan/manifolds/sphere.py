@@ -14,6 +14,13 @@ _PHI2 = (2.0 / 3, 4.0 / 15, 16.0 / 105, 32.0 / 315)
 _R2 = (4.0 / 15, 6.0 / 35, 5.0 / 42, 35.0 / 396)
 
 
+def _projected(x, y):
+    """P_x y (written with y − x: no cancellation for y near x) and its squared norm sin²θ."""
+    dxy = y - x
+    w = dxy - _dot(x, dxy) * x
+    return w, _dot(w, w)
+
+
 def _dot(u, v):
     # An elementwise product and a sum, not ``jnp.dot``: under vmap and autodiff a dot of
     # short vectors becomes a batched dot_general, a separate kernel on CPU; products and
@@ -107,7 +114,23 @@ class Sphere(Manifold):
         eye = jnp.eye(basis.shape[0], dtype=basis.dtype)
         return basis, -eye[:, :, None] * x
 
-    def window_derivatives(self, h, kappa, X, D, T, free=None):
+    def window_scalars(self, h, kappa, X):
+        # ‖a‖² / (2h³) + κ/(2h) θ₀², a = log_{x₁} x₀ + log_{x₁} x₂ (= r₀ w₀ + r₂ w₂ but at an
+        # antipode, where ``log``'s fallback direction is taken), and the ratios r, r', r'' of
+        # both sides: all of the derivatives' transcendental work
+        x0, x1, x2 = X
+        (w0, s0), (w2, s2) = _projected(x1, x0), _projected(x1, x2)
+        c0, c2 = _dot(x1, x0), _dot(x1, x2)
+        (r0, d0, dd0), (r2, d2, dd2) = self._theta_over_sin(s0, c0), self._theta_over_sin(s2, c2)
+        tiny = nx.tiny_threshold(s0.dtype)
+        far0, far2 = (s0 < tiny) & (c0 <= 0), (s2 < tiny) & (c2 <= 0)
+        fallback = jnp.pi * self._default_direction(x1)
+        a = jnp.where(far0, fallback, r0 * w0) + jnp.where(far2, fallback, r2 * w2)
+        theta0_sq = jnp.where(far0, jnp.pi**2, r0 * r0 * s0)
+        value = _dot(a, a) / (2.0 * h**3) + (kappa / (2.0 * h)) * theta0_sq
+        return value, (r0, d0, dd0, r2, d2, dd2)
+
+    def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None):
         # On the sphere log_{x₁} x_j = r(c_j) (x_j − c_j x₁), c_j = ⟨x₁, x_j⟩, r = θ/sin θ, and
         # θ² = φ(c) with φ' = −2r: the window is a function of its nodes' inner products,
         #   F = A (φ(c₀) + φ(c₂) + 2 r₀ r₂ q) + K φ(c₀),  q = e − c₀c₂, e = ⟨x₀, x₂⟩,
@@ -117,18 +140,12 @@ class Sphere(Manifold):
         # q = ⟨P x₀, P x₂⟩ (P the projection onto T_{x₁}) and sin²θ are computed without
         # cancellation.
         x0, x1, x2 = X
-
-        def projected(y):
-            dxy = y - x1
-            w = dxy - _dot(x1, dxy) * x1
-            return w, _dot(w, w)
-
-        w0, s0 = projected(x0)
-        w2, s2 = projected(x2)
+        (w0, s0), (w2, s2) = _projected(x1, x0), _projected(x1, x2)
         c0, c2 = _dot(x1, x0), _dot(x1, x2)
         q = _dot(w0, w2)
-        r0, d0, dd0 = self._theta_over_sin(s0, c0)
-        r2, d2, dd2 = self._theta_over_sin(s2, c2)
+        if scalars is None:
+            scalars = (*self._theta_over_sin(s0, c0), *self._theta_over_sin(s2, c2))
+        r0, d0, dd0, r2, d2, dd2 = scalars
         A, K = 1.0 / (2.0 * h**3), kappa / (2.0 * h)
         F1 = jnp.stack([
             A * (-2.0 * r0 + 2.0 * d0 * r2 * q - 2.0 * r0 * r2 * c2) - 2.0 * K * r0,

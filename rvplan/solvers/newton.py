@@ -23,9 +23,14 @@ and a failed damped factorisation raises λ by Nielsen's factor, not to that flo
 The tail
 is quadratic however large λ grew far from the solution. When
 the Newton step and its decrement are at the rounding level the iterate is the minimiser
-to working precision and the loop stops (status AT_FLOOR). The gradient and Hessian are
-formed at one place in the program, after accepted steps only. The whole loop is one
-``lax.while_loop``.
+to working precision and the loop stops (status AT_FLOOR). A trial is scored by J_h with its
+windows written out (``tangent.window_values``), and where it is taken the turn linearises
+there (frame, gradient, Hessian: the next turn's), reusing those windows' ratios (θ / sin θ
+and its derivatives on the sphere), not at the start of the next turn from scratch; a
+rejected trial costs its J_h only. The gradient and Hessian are formed at one place in the
+program. (Forming them with every trial, J_h as their by-product, spent the passing
+example's two rejected trials' Hessians: 2-4 % slower there at N = 128, 4-8 % faster on the
+paper's.) The whole loop is one ``lax.while_loop``.
 """
 
 from __future__ import annotations
@@ -105,8 +110,7 @@ class State(NamedTuple):
     iteration: jax.Array
     status: jax.Array
     history: jax.Array  # (max_iter + 1, 3): energy, gradient measure, step length
-    fresh: jax.Array  # the iterate changed: frame, gradient and Hessian must be formed again
-    frame: tg.Frame  # tangent bases at ``it``
+    frame: tg.Frame  # tangent bases at ``it`` (``grad``, ``hess``: J_h's there; zeros before the first turn)
     blocked: jax.Array  # the last trials were feasible at the nodes but crossed a barrier between them
     newton_next: jax.Array  # the next turn is at a new iterate: it tries the pure Newton step first
     between_newton: jax.Array  # the Newton trial at this iterate crossed a barrier between nodes
@@ -114,49 +118,49 @@ class State(NamedTuple):
     last_step: jax.Array  # the length of the last accepted step (inf before the first)
 
 
-def _linearise(prob, it):
+def _linearise(prob, it, scalars):
+    """Frame, gradient, bands and gradient measure at ``it`` (``scalars``: the windows' from
+    ``tangent.window_values`` there)."""
     fr = tg.frame(prob, it)
-    g, H, _ = tg.gradient_and_hessian(prob, it, fr)
-    return fr, g, H
+    g, H, _ = tg.gradient_and_hessian(prob, it, fr, scalars=scalars)
+    return fr, g, H, tg.node_gradient_norm(prob, g)
 
 
 def _init(prob, it0: tg.Iterate, max_iter: int, batched: bool) -> State:
-    """The state before the first turn. J_h at the start is the first turn's to evaluate, with
-    the trial's code (``_step``), so that the program holds one copy of J_h, not a second one
-    for the start; where the program is ``batched`` (vmapped over problems) it is evaluated
-    here: under vmap every cond computes both branches, and that first turn would cost a whole
-    iteration (a batch of 64 passing problems: 3-5 % of its time)."""
+    """The state before the first turn. J_h and the linearisation at the start are the first
+    turn's to form, as its trial's (``_step``), so that the program holds one copy of them;
+    where the program is ``batched`` (vmapped over problems) they are formed here: under vmap
+    every cond computes both branches, and that first turn would cost a whole iteration (a
+    batch of 64 passing problems: 3-5 % of its time)."""
     dtype = it0.path.dtype
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     K, b = N + 1, n * m
-    J0 = tg.energy_at(prob, it0) if batched else jnp.asarray(jnp.nan, dtype)
+    history = jnp.full((max_iter + 1, 3), jnp.nan, dtype)
+    if batched:
+        J0, scalars = tg.window_values(prob, it0)
+        fr, g, H, gn = _linearise(prob, it0, scalars)
+        history = driver.record(history, 0, J0, gn)
+    else:
+        fr = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda it: tg.frame(prob, it), it0))
+        J0, g, H = jnp.asarray(jnp.nan, dtype), jnp.zeros((K, b), dtype), (jnp.zeros((K, b, b), dtype),) * 3
+        gn = jnp.asarray(jnp.inf, dtype)
     return State(
         it=it0,
         energy=J0,
-        grad=jnp.zeros((K, b), dtype),
-        hess=(jnp.zeros((K, b, b), dtype),) * 3,
-        gnorm=jnp.asarray(jnp.inf, dtype),
+        grad=g,
+        hess=H,
+        gnorm=gn,
         damping=Damping(jnp.zeros((), dtype), jnp.asarray(2.0, dtype)),
         iteration=jnp.asarray(0),
         status=jnp.where(jnp.isfinite(J0) if batched else True, RUNNING, NON_FINITE),
-        history=jnp.full((max_iter + 1, 3), jnp.nan, dtype),
-        fresh=jnp.asarray(True),
-        frame=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda it: tg.frame(prob, it), it0)),
+        history=history,
+        frame=fr,
         blocked=jnp.asarray(False),
         newton_next=jnp.asarray(True),
         between_newton=jnp.asarray(False),
         first=jnp.asarray(not batched),
         last_step=jnp.asarray(jnp.inf, dtype),
     )
-
-
-def _linearised(prob, s: State) -> State:
-    """The state with frame, gradient, Hessian and gradient measure at its iterate; the one
-    place in the program where the Hessian is formed (only after an accepted step)."""
-    fr, g, H = jax.lax.cond(s.fresh, lambda _: _linearise(prob, s.it), lambda _: (s.frame, s.grad, s.hess), None)
-    gn = tg.node_gradient_norm(prob, g)
-    history = driver.record(s.history, s.iteration, s.energy, gn)
-    return s._replace(frame=fr, grad=g, hess=H, gnorm=gn, history=history, fresh=jnp.asarray(False))
 
 
 def _solved(prob, s: State, newton_try, lam, scale, max_step, skip, batched):
@@ -212,13 +216,24 @@ def _solved(prob, s: State, newton_try, lam, scale, max_step, skip, batched):
     return p, gp, pp, ok, tries >= 2, lam, pred
 
 
-def _tried(prob, s: State, p, ok, pred, start):
+def _accepts(newton_try, lam, rho, usable, negligible):
+    """Whether a trial is taken (in a turn that tries one): the pure Newton step where it is
+    good (ρ > 1/4), the damped one (or the Newton step at λ = 0) where ρ > 1e-4; either where
+    the step is negligible."""
+    take_n = newton_try & usable & ((rho > 0.25) | negligible)
+    take_d = (~newton_try | (lam == 0)) & usable & ((rho > 1e-4) | negligible)
+    return take_n | take_d
+
+
+def _tried(prob, s: State, p, ok, pred, start, newton_try, lam):
     """The trial at the capped step p (at the first turn the iterate itself) scored: J_h at its
-    nodes, its segment test, ρ, whether it is usable and negligible, and whether it was
-    feasible at the nodes but crossed a barrier between them."""
+    nodes (``tangent.window_values``), its segment test, ρ, whether it is usable and negligible,
+    whether it was feasible at the nodes but crossed a barrier between them, and, where it is
+    taken (``_accepts``), its linearisation (frame, gradient, Hessian, gradient measure: the
+    next turn's), formed from the windows' scalars of its J_h."""
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     trial = driver.select(start, s.it, tg.retract(prob, s.it, s.frame, p.reshape(N + 1, n, m)))
-    J_nodes = tg.energy_at(prob, trial)
+    J_nodes, scalars = tg.window_values(prob, trial)
     # The segment test only for a trial that could be taken: one whose node energy fails the
     # weakest acceptance test (ρ > 1e-4, or a negligible step) is rejected whatever its
     # segments, and a failed factorisation has no trial (the verdicts are the same; what a
@@ -231,7 +246,10 @@ def _tried(prob, s: State, p, ok, pred, start):
     between = ok & jnp.isfinite(J_nodes) & ~clear
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
     usable = ok & jnp.isfinite(J_t)
-    return trial, J_t, rho, usable, negligible, between
+    taken = start | _accepts(newton_try, lam, rho, usable, negligible)
+    kept = (s.frame, s.grad, s.hess, s.gnorm)
+    lin = jax.lax.cond(taken, lambda: _linearise(prob, trial, scalars), lambda: kept)
+    return trial, lin, J_t, rho, usable, negligible, between
 
 
 def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
@@ -242,7 +260,6 @@ def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
     nothing either (the solve serves the rounding-floor test, which the gradient test
     overrides); the paper's example at N = 128 saved one factorisation and one trial per solve."""
     start = s.first
-    s = _linearised(prob, s)
     scale = jnp.mean(jnp.abs(jnp.diagonal(s.hess[0], axis1=1, axis2=2)))
     # One trial per turn. At a new iterate the pure Newton step (λ = 0), taken whenever it
     # is good (ρ > 1/4), which makes convergence quadratic however large λ became; when it
@@ -263,36 +280,41 @@ def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
     at_floor = driver.at_rounding_floor(p, gp, s.it.path, s.energy, jnp.sqrt(pp), s.last_step)
     floor = ~start & newton_try & ok & at_floor
     stop = driver.stopping(s.gnorm, tol, floor, s.iteration, max_iter)
-    # the trial only where it could be taken (or the start's J_h); a stopping turn's is unused
-    skipped = (s.it, s.energy, jnp.zeros_like(s.energy), jnp.asarray(False), jnp.asarray(False), jnp.asarray(False))
-    trial, J_t, rho, usable, negl, between = jax.lax.cond(
-        start | stop.go, lambda: _tried(prob, s, p, ok, pred, start), lambda: skipped
+    # the trial only where it could be taken (or the start's linearisation): a stopping turn's
+    # is unused, and a failed factorisation has none (its verdicts: the skipped ones)
+    no = jnp.asarray(False)
+    kept = (s.frame, s.grad, s.hess, s.gnorm)
+    skipped = (s.it, kept, s.energy, jnp.zeros_like(s.energy), no, no, no)
+    trial, lin, J_t, rho, usable, negl, between = jax.lax.cond(
+        start | (stop.go & ok), lambda: _tried(prob, s, p, ok, pred, start, newton_try, lam), lambda: skipped
     )
-    take_n = ~start & stop.go & newton_try & usable & ((rho > 0.25) | negl)
-    take_d = ~start & stop.go & ~take_n & (~newton_try | (lam == 0)) & usable & ((rho > 1e-4) | negl)
-    accept = take_n | take_d
+    accept = ~start & stop.go & _accepts(newton_try, lam, rho, usable, negl)
     fall_through = ~start & stop.go & ~accept & newton_try & (lam > 0)  # the damped step next turn
     decided = ~start & stop.go & ~fall_through
     damping = _damped(before, rho, accept, decided, _restart(s.grad, pp, ok, scale), ok)
     J = jnp.where(accept | start, J_t, s.energy)
+    fr, g, H, gnorm = lin  # the trial's where it is taken (or the start's), else the iterate's
     # Either trial of this iteration was feasible at the nodes but crossed a barrier between
     # them: when the solve then stalls (λ runs away, or max_iter), that is the reason.
     between_iter = between | (~newton_try & s.between_newton)
     blocked = jnp.where(decided, between_iter, s.blocked)
-    status = driver.next_status(stop, s.gnorm, damping.lam > 1e12, blocked)
+    status = driver.next_status(stop, gnorm, damping.lam > 1e12, blocked)  # the gradient measure at the next iterate
     step_len = jnp.where(accept, jnp.sqrt(pp), 0.0)
     status = jnp.where(start & ~jnp.isfinite(J_t), NON_FINITE, status)
     hold = start | stop.any | fall_through
-    k, history = driver.advance(s.iteration, s.history, hold, jnp.stack([J, jnp.nan, step_len]))
-    history = driver.write(history, s.iteration, (J,), columns=(0,), where=start)  # the start's row
+    k, history = driver.advance(s.iteration, s.history, hold, jnp.stack([J, gnorm, step_len]))
+    history = driver.write(history, s.iteration, (J, gnorm), columns=(0, 1), where=start)  # the start's row
     return s._replace(
         it=driver.select(accept, trial, s.it),
         energy=J,
+        frame=fr,
+        grad=g,
+        hess=H,
+        gnorm=gnorm,
         damping=damping,
         iteration=k,
         status=status,
         history=history,
-        fresh=accept,
         blocked=blocked,
         newton_next=accept | start,
         # the Newton trial's at this iterate (a failed factorisation has none)

@@ -37,7 +37,7 @@ from ..energy import (
 )
 from ..manifolds._numerics import put
 from ..potentials import obstacle_groups
-from ..problem import flag_array, flag_axis, interior_times, pick
+from ..problem import flag_array, flag_axis, interior_times, node_times, pick
 from ..sets import Mixed
 
 
@@ -215,22 +215,22 @@ def _windows_autodiff(prob, xs, bs, free, on_set, fr):
     return jax.vmap(agent, in_axes=(*window_axes(prob), 0, 0))(xs, bs, free, on_set, prob.end_set, fr.end)
 
 
-def _windows_closed_form(prob, xs, bs, free, on_set, fr):
+def _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars=None):
     """Every agent's window gradients (n, N − 1, 3, m) and Hessians (n, N − 1, 3, m, 3, m)
     from the manifold's closed form (``Manifold.window_derivatives``): the nodes' derivatives
     from the retraction (zero for a fixed node) and, for an end node free on S, from autodiff
     of its projection (one point per agent). Without such an end node every node's second
     derivatives are the retraction's own, which the manifold writes without forming them
     (on Sⁿ T = −I x, an (m, m, n + 1) array per node: the paper's example's Hessian at N = 128
-    11 % faster)."""
+    11 % faster). ``scalars``: ``window_values``' (n, N − 1) per window, or None."""
     M, N = prob.manifold, prob.steps
     D, T = jax.vmap(jax.vmap(jax.vmap(M.retraction_derivatives)))(xs, bs)  # (N − 1, 3, n, m, [m,] *ps)
     lift = lambda f, a: f.reshape(f.shape + (1,) * (a.ndim - f.ndim))  # noqa: E731
     D = D * lift(free, D)
     on_end = prob.agents_in(3, 4)
     if on_end is False:
-        windows = jax.vmap(lambda X, D_, f: M.window_derivatives(prob.h, prob.kappa, X, D_, None, f))
-        return jax.vmap(windows, in_axes=(2, 2, 2 if free.ndim == 3 else None))(xs, D, free)
+        windows = jax.vmap(lambda X, D_, f, S: M.window_derivatives(prob.h, prob.kappa, X, D_, None, f, S))
+        return jax.vmap(windows, in_axes=(2, 2, 2 if free.ndim == 3 else None, 0))(xs, D, free, scalars)
     T = T * lift(free, T)
     m = M.dim
 
@@ -243,8 +243,8 @@ def _windows_closed_form(prob, xs, bs, free, on_set, fr):
     D = D.at[N - 2, 2].set(pick(on_end, D_end, D[N - 2, 2]))
     T = T.at[N - 2, 2].set(pick(on_end, T_end, T[N - 2, 2]))
     del on_set  # the end node's window is the last one (``window_data``)
-    windows = jax.vmap(lambda X, D_, T_: M.window_derivatives(prob.h, prob.kappa, X, D_, T_))
-    return jax.vmap(windows, in_axes=(2, 2, 2))(xs, D, T)
+    windows = jax.vmap(lambda X, D_, T_, S: M.window_derivatives(prob.h, prob.kappa, X, D_, T_, scalars=S))
+    return jax.vmap(windows, in_axes=(2, 2, 2, 0))(xs, D, T, scalars)
 
 
 def _potential_derivatives(prob, X, B, t=None):
@@ -331,7 +331,7 @@ def _place(blocks, before, after):
     return jnp.pad(blocks, [(before, after)] + [(0, 0)] * (blocks.ndim - 1))
 
 
-def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
+def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True, scalars=None):
     """Gradient (K, b) and block-pentadiagonal Hessian of J_h at Z = 0.
 
     J_h is split by structure (DESIGN.md §2): each agent's share of window c depends on its
@@ -349,6 +349,7 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     autodiff through log), and without a user potential the interior nodes' potentials are
     composed from the clearances' and gaps' derivatives (``_potential_derivatives``);
     ``closed_form=False`` differentiates all of them by autodiff (the tests' oracle).
+    ``scalars``: the windows' ``window_values`` at ``it`` (their ratios), or None.
     """
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     b = n * m
@@ -356,8 +357,10 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True):
     xs, bs, free, on_set = window_data(prob, it, fr)
 
     # (n, N − 1, 3, m) and (n, N − 1, 3, m, 3, m)
-    windows = _windows_closed_form if closed_form and prob.manifold.closed_form_windows else _windows_autodiff
-    g_a, H_a = windows(prob, xs, bs, free, on_set, fr)
+    if closed_form and prob.manifold.closed_form_windows:
+        g_a, H_a = _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars)
+    else:
+        g_a, H_a = _windows_autodiff(prob, xs, bs, free, on_set, fr)
     eye_n = jnp.eye(n, dtype=dtype)
 
     def blockdiag(i, j):  # window blocks (i, j) of all agents: (N − 1, b, b)
@@ -436,6 +439,34 @@ def gradient(prob, it: Iterate, fr: Frame):
 
 def energy_at(prob, it: Iterate):
     return energy_of_path(prob, it.path, it.v_end)
+
+
+def window_values(prob, it: Iterate):
+    """J_h at ``it`` with the windows c = 1 … N − 1 written out (``Manifold.window_scalars``), and
+    their scalars (n, N − 1) for ``gradient_and_hessian`` at ``it`` to reuse; ``energy_at`` and
+    None where the manifold has no closed-form windows. The same J_h to rounding: a Newton
+    trial scored by it passes the windows' transcendental work (on the sphere θ / sin θ and
+    its derivatives, two of each window's logs) to its linearisation, where it is taken."""
+    M, N, h = prob.manifold, prob.steps, prob.h
+    if not M.closed_form_windows:
+        return energy_at(prob, it), None
+    nodes = jnp.moveaxis(it.path, 1, 0)  # (N + 1, n, *ps)
+    c = jnp.arange(1, N)
+    xs = jnp.stack([nodes[c - 1], nodes[c], nodes[c + 1]], axis=1)  # as ``window_data``'s
+    F, scalars = jax.vmap(jax.vmap(lambda X: M.window_scalars(h, prob.kappa, X)), in_axes=2)(xs)
+    starts = jax.vmap(lambda x0, v0, x1: agent_start(M, h, x0, v0, x1))(prob.start, prob.start_velocity, nodes[1])
+    J = jnp.sum(F) + jnp.sum(starts)
+    J = J + end_window(prob, nodes[N - 1], nodes[N], it.v_end)  # with w_N V(X_N, T)
+    if has_potential(prob):  # w_k V(X_k, t_k), k < N
+        times = node_times(prob, it.path.dtype)
+        w = jnp.asarray(np.concatenate([[0.5], np.ones(N - 1)]) * h, it.path.dtype)
+        first = jnp.concatenate([prob.start[None].astype(it.path.dtype), nodes[1:N]])
+        if times is None:
+            V = jax.vmap(lambda X: node_potential(prob, X))(first)
+        else:
+            V = jax.vmap(lambda X, t: node_potential(prob, X, t=t))(first, times[:N])
+        J = J + jnp.sum(w * V)
+    return J, scalars
 
 
 def clear_where_feasible(prob, path, J):
