@@ -225,12 +225,15 @@ def _accepts(newton_try, lam, rho, usable, negligible):
     return take_n | take_d
 
 
-def _tried(prob, s: State, p, ok, pred, start, newton_try, lam):
+def _tried(prob, s: State, p, ok, pred, start, newton_try, lam, batched):
     """The trial at the capped step p (at the first turn the iterate itself) scored: J_h at its
     nodes (``tangent.window_values``), its segment test, ρ, whether it is usable and negligible,
     whether it was feasible at the nodes but crossed a barrier between them, and, where it is
     taken (``_accepts``), its linearisation (frame, gradient, Hessian, gradient measure: the
-    next turn's), formed from the windows' scalars of its J_h."""
+    next turn's), formed from the windows' scalars of its J_h. ``batched``: the linearisation
+    whether taken or not, and whether it is (the caller selects it once: under vmap a cond
+    runs both branches and selects, and the Hessian selected twice a turn made a batch of 64
+    passing problems 5-10 % slower)."""
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     trial = driver.select(start, s.it, tg.retract(prob, s.it, s.frame, p.reshape(N + 1, n, m)))
     J_nodes, scalars = tg.window_values(prob, trial)
@@ -247,9 +250,16 @@ def _tried(prob, s: State, p, ok, pred, start, newton_try, lam):
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)
     usable = ok & jnp.isfinite(J_t)
     taken = start | _accepts(newton_try, lam, rho, usable, negligible)
-    kept = (s.frame, s.grad, s.hess, s.gnorm)
-    lin = jax.lax.cond(taken, lambda: _linearise(prob, trial, scalars), lambda: kept)
-    return trial, lin, J_t, rho, usable, negligible, between
+    if batched:
+        lin = _linearise(prob, trial, scalars)
+    else:
+        lin = jax.lax.cond(taken, lambda: _linearise(prob, trial, scalars), lambda: _kept(s))
+    return trial, lin, taken, J_t, rho, usable, negligible, between
+
+
+def _kept(s: State):
+    """The linearisation at the iterate (``_linearise``'s outputs)."""
+    return s.frame, s.grad, s.hess, s.gnorm
 
 
 def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
@@ -282,12 +292,17 @@ def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
     stop = driver.stopping(s.gnorm, tol, floor, s.iteration, max_iter)
     # the trial only where it could be taken (or the start's linearisation): a stopping turn's
     # is unused, and a failed factorisation has none (its verdicts: the skipped ones)
-    no = jnp.asarray(False)
-    kept = (s.frame, s.grad, s.hess, s.gnorm)
-    skipped = (s.it, kept, s.energy, jnp.zeros_like(s.energy), no, no, no)
-    trial, lin, J_t, rho, usable, negl, between = jax.lax.cond(
-        start | (stop.go & ok), lambda: _tried(prob, s, p, ok, pred, start, newton_try, lam), lambda: skipped
-    )
+    tries = start | (stop.go & ok)
+    if batched:  # both sides would run: the verdicts masked, the linearisation selected once
+        trial, lin, taken, J_t, rho, usable, negl, between = _tried(prob, s, p, ok, pred, start, newton_try, lam, True)
+        usable, between = usable & tries, between & tries
+        lin = driver.select(taken & tries, lin, _kept(s))
+    else:
+        no = jnp.asarray(False)
+        skipped = (s.it, _kept(s), no, s.energy, jnp.zeros_like(s.energy), no, no, no)
+        trial, lin, _, J_t, rho, usable, negl, between = jax.lax.cond(
+            tries, lambda: _tried(prob, s, p, ok, pred, start, newton_try, lam, False), lambda: skipped
+        )
     accept = ~start & stop.go & _accepts(newton_try, lam, rho, usable, negl)
     fall_through = ~start & stop.go & ~accept & newton_try & (lam > 0)  # the damped step next turn
     decided = ~start & stop.go & ~fall_through
