@@ -345,3 +345,39 @@ def test_the_antipodes_fallback_direction_is_the_projected_smallest_axis(n):
     want /= np.linalg.norm(want, axis=-1, keepdims=True)
     np.testing.assert_allclose(got, want, atol=1e-15)
     np.testing.assert_allclose(np.sum(got * X, -1), 0.0, atol=1e-15)
+
+
+def test_sphere_window_ratios_series_agree_with_the_exact_forms():
+    # θ / sin θ and its c-derivatives r', r'' (the windows' Hessian) from their series where
+    # sin²θ < SHORT: the 4-term series to rounding at θ < 0.005 (its truncation ~1e-18 there),
+    # the exact forms r' = −(1 − c r) / s, r'' = (r + 3 c r') / s where their cancellation is
+    # small (θ ≥ 0.1, to eps / s² ~ 1e-12), and both forms on either side of the switch.
+    from rvplan.manifolds import sphere as sph
+
+    def at(theta):
+        return jnp.sin(theta) ** 2, jnp.cos(theta)
+
+    small = jnp.asarray(np.geomspace(1e-8, 5e-3, 50))
+    series = sph._short_ratios(*at(small))
+    four = sph.Sphere._theta_over_sin(*at(small), series=False)  # the 4-term series there
+    for a, b in zip(series, four):
+        np.testing.assert_allclose(a, b, rtol=2e-15)
+    wide = jnp.asarray(np.linspace(0.1, np.arcsin(np.sqrt(sph.SHORT)) * (1 - 1e-9), 50))
+    exact = sph.Sphere._theta_over_sin(*at(wide), series=False)
+    for a, b, tol in zip(sph._short_ratios(*at(wide)), exact, (1e-15, 1e-13, 1e-11)):
+        np.testing.assert_allclose(a, b, rtol=tol)
+    # the elementwise choice and the windows' array-wide branch give the same ratios
+    both = jnp.concatenate([small, wide, jnp.asarray([0.3, 1.0, 2.5])])
+    chosen = sph.Sphere._theta_over_sin(*at(both))
+    M = rv.Sphere(2)
+    x1 = jnp.array([0.0, 0.0, 1.0])
+    X = jnp.stack(
+        [
+            jnp.stack([jnp.array([jnp.sin(t), 0.0, jnp.cos(t)]), x1, jnp.array([0.0, jnp.sin(t), jnp.cos(t)])])
+            for t in both
+        ]
+    )
+    for part in (slice(0, 100), slice(None)):  # all short (the series' branch), and not
+        _, ratios = jax.jit(lambda X: M.window_scalars(0.1, 0.5, X))(X[part])
+        for a, b in zip(ratios[:3], chosen):
+            np.testing.assert_allclose(a, b[part], rtol=1e-15)

@@ -193,11 +193,11 @@ class Manifold(abc.ABC):
         return jnp.moveaxis(jax.jacfwd(f)(z), -1, 0), jnp.moveaxis(jax.hessian(f)(z), (-2, -1), (0, 1))
 
     def window_scalars(self, h, kappa, X):
-        """One agent's window of J_h at its nodes X (3, *ps) (``window_derivatives``'), and the
-        scalars its derivatives reuse there (``window_derivatives(..., scalars=)``; None:
-        none); the value NaN where it is not written out (the caller then evaluates J_h by
-        ``log``). A Newton trial scored by the values passes the scalars to its linearisation
-        where it is taken. Only where ``closed_form_windows``."""
+        """Windows of J_h (one agent's each, ``window_derivatives``') at their nodes X (…, 3, *ps),
+        every leading axis a window, and the scalars their derivatives reuse there
+        (``window_derivatives(..., scalars=)``, one window's slice each; None: none). A Newton
+        trial scored by the values passes the scalars to its linearisation where it is taken.
+        Only where ``closed_form_windows``."""
         raise NotImplementedError(f"{type(self).__name__} differentiates J_h's windows by autodiff")
 
     def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None):

@@ -77,8 +77,8 @@ class _Flat(Manifold):
 
     def window_scalars(self, h, kappa, X):
         w = self._w(X)
-        b = X[0] - X[1]
-        a = b + (X[2] - X[1])
+        b = X[..., 0, :] - X[..., 1, :]
+        a = b + (X[..., 2, :] - X[..., 1, :])
         return nx.sum_last(w * a * a) / (2.0 * h**3) + (kappa / (2.0 * h)) * nx.sum_last(w * b * b), None
 
     def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None):

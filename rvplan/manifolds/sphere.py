@@ -10,8 +10,39 @@ from .base import Manifold, gram_window_derivatives, pair_blocks
 
 #: 2 (1 − cos θ · θ / sin θ) / sin²θ in powers of sin²θ
 _PHI2 = (2.0 / 3, 4.0 / 15, 16.0 / 105, 32.0 / 315)
+
 #: d²(θ / sin θ) / d(cos θ)² in powers of sin²θ
 _R2 = (4.0 / 15, 6.0 / 35, 5.0 / 42, 35.0 / 396)
+
+#: sin²θ below which (with cos θ > 0, θ < 0.201) every side of an array of windows takes θ / sin θ
+#: and its c-derivatives from the series below (``Sphere.window_scalars``): no arc tangent, no
+#: division, and no cancellation in 1 − c r. The windows of the paper's and the passing example
+#: at N ≥ 64 are all shorter (N = 32: 9°, 6°).
+SHORT = 0.04
+
+
+def _series(terms):
+    """θ / sin θ = Σ a_k s^k (s = sin²θ, cos θ > 0), a_k = (2k)! / (4^k (k!)² (2k + 1)), and the
+    coefficients of its first two s-derivatives: (a_k), ((k + 1) a_{k+1}), ((k + 2)(k + 1) a_{k+2})."""
+    a = [1.0]
+    for k in range(1, terms + 2):
+        a.append(a[-1] * (2 * k - 1) ** 2 / ((2 * k) * (2 * k + 1)))
+    return (
+        tuple(a[:terms]),
+        tuple((k + 1) * a[k + 1] for k in range(terms)),
+        tuple((k + 2) * (k + 1) * a[k + 2] for k in range(terms - 1)),
+    )
+
+
+#: 15 terms: the last, a_14 s^14 ≤ 1.5e-21 at s = SHORT (the second derivative's ≤ 4e-17)
+_SHORT_SERIES = _series(15)
+
+
+def _short_ratios(s2, c):
+    """θ / sin θ and its first two derivatives in c = cos θ from their series in s = sin²θ
+    (s < ``SHORT``, c > 0): r = R(s), r' = −2c R'(s), r'' = −2R'(s) + 4c² R''(s)."""
+    R0, R1, R2 = (nx.poly(s2, coeffs) for coeffs in _SHORT_SERIES)
+    return R0, -2.0 * c * R1, 4.0 * c * c * R2 - 2.0 * R1
 
 
 def _projected(x, y):
@@ -117,18 +148,35 @@ class Sphere(Manifold):
     def window_scalars(self, h, kappa, X):
         # ‖a‖² / (2h³) + κ/(2h) θ₀², a = log_{x₁} x₀ + log_{x₁} x₂ (= r₀ w₀ + r₂ w₂ but at an
         # antipode, where ``log``'s fallback direction is taken), and the ratios r, r', r'' of
-        # both sides: all of the derivatives' transcendental work
-        x0, x1, x2 = X
-        (w0, s0), (w2, s2) = _projected(x1, x0), _projected(x1, x2)
-        c0, c2 = _dot(x1, x0), _dot(x1, x2)
-        (r0, d0, dd0), (r2, d2, dd2) = self._theta_over_sin(s0, c0), self._theta_over_sin(s2, c2)
-        tiny = nx.tiny_threshold(s0.dtype)
-        far0, far2 = (s0 < tiny) & (c0 <= 0), (s2 < tiny) & (c2 <= 0)
-        fallback = jnp.pi * self._default_direction(x1)
-        a = jnp.where(far0, fallback, r0 * w0) + jnp.where(far2, fallback, r2 * w2)
-        theta0_sq = jnp.where(far0, jnp.pi**2, r0 * r0 * s0)
-        value = _dot(a, a) / (2.0 * h**3) + (kappa / (2.0 * h)) * theta0_sq
-        return value, (r0, d0, dd0, r2, d2, dd2)
+        # both sides: all of the derivatives' transcendental work. Where every side of the
+        # array is short (``SHORT``) the ratios come from their series, in one branch for the
+        # whole array (an elementwise choice would evaluate both): the paper's example's
+        # trial J_h at N = 128 0.054 -> 0.042 ms inside a kernel (θ / sin θ alone).
+        lead = X.shape[:-2]
+        flat = X.reshape((-1, *X.shape[-2:]))
+
+        def sides(x):  # one window's projections, sin²θ and cos θ of both sides
+            (w0, s0), (w2, s2) = _projected(x[1], x[0]), _projected(x[1], x[2])
+            return w0, s0, w2, s2, _dot(x[1], x[0]), _dot(x[1], x[2])
+
+        w0, s0, w2, s2, c0, c2 = jax.vmap(sides)(flat)
+        short = jnp.all((s0 < SHORT) & (s2 < SHORT) & (c0 > 0) & (c2 > 0))
+        ratios = jax.lax.cond(
+            short,
+            lambda: (*_short_ratios(s0, c0), *_short_ratios(s2, c2)),
+            lambda: (*self._theta_over_sin(s0, c0), *self._theta_over_sin(s2, c2)),
+        )
+
+        def value(x, w0, s0, w2, s2, c0, c2, r0, r2):
+            tiny = nx.tiny_threshold(s0.dtype)
+            far0, far2 = (s0 < tiny) & (c0 <= 0), (s2 < tiny) & (c2 <= 0)
+            fallback = jnp.pi * self._default_direction(x[1])
+            a = jnp.where(far0, fallback, r0 * w0) + jnp.where(far2, fallback, r2 * w2)
+            theta0_sq = jnp.where(far0, jnp.pi**2, r0 * r0 * s0)
+            return _dot(a, a) / (2.0 * h**3) + (kappa / (2.0 * h)) * theta0_sq
+
+        F = jax.vmap(value)(flat, w0, s0, w2, s2, c0, c2, ratios[0], ratios[3])
+        return F.reshape(lead), tuple(r.reshape(lead) for r in ratios)
 
     def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None):
         # On the sphere log_{x₁} x_j = r(c_j) (x_j − c_j x₁), c_j = ⟨x₁, x_j⟩, r = θ/sin θ, and
@@ -197,7 +245,7 @@ class Sphere(Manifold):
         s2, c = _dot(w, w), _dot(x0, x1)
         p = _dot(w, v0)  # g − c ⟨x₀, v₀⟩
         k = _dot(x0, v0)
-        r, d, dd = self._theta_over_sin(s2, c)
+        r, d, dd = self._theta_over_sin(s2, c, series=False)
         a, K = 1.0 / h**3, kappa / (2.0 * h)
         fc = a * (-2.0 * r - 2.0 * h * (d * p - r * k)) - 2.0 * K * r
         fg = a * (-2.0 * h * r)
@@ -210,14 +258,22 @@ class Sphere(Manifold):
         return grad, hess
 
     @classmethod
-    def _theta_over_sin(cls, s2, c):
+    def _theta_over_sin(cls, s2, c, series=True):
         """r = θ / sin θ (``_ratio``) and its first two derivatives in c = cos θ, from sin²θ
         and cos θ: r' = −(1 − c r) / sin²θ, r'' = (r + 3 c r') / sin²θ (series in sin²θ near
         θ = 0; finite at the antipode)."""
         near, _, safe, r = cls._ratio(s2, c)
-        d = jnp.where(near, -0.5 * nx.poly(s2, _PHI2), -(1.0 - c * r) / safe)
-        dd = jnp.where(near, nx.poly(s2, _R2), (r + 3.0 * c * d) / safe)
-        return r, d, dd
+        if not series:
+            d = jnp.where(near, -0.5 * nx.poly(s2, _PHI2), -(1.0 - c * r) / safe)
+            return r, d, jnp.where(near, nx.poly(s2, _R2), (r + 3.0 * c * d) / safe)
+        d = -(1.0 - c * r) / safe
+        dd = (r + 3.0 * c * d) / safe
+        # where short, their series (``SHORT``): 1 − c r cancels, to eps / sin²θ relative in r'
+        # and eps / sin⁴θ in r'' (4e-8 at θ = 0.012, where the 4-term series of θ < 0.011
+        # ended: against 6e-16 from these)
+        short = (s2 < SHORT) & (c > 0)
+        R0, R1, R2 = _short_ratios(s2, c)
+        return jnp.where(short, R0, r), jnp.where(short, R1, d), jnp.where(short, R2, dd)
 
     def sqdist_derivatives(self, x, bx, y, by):
         # θ² = φ(c), c = ⟨a, b⟩ of the retracted points a = x + bxᵀ z₀ − ½|z₀|² x + O(3), b alike:

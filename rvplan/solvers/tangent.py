@@ -452,8 +452,9 @@ def window_values(prob, it: Iterate):
         return energy_at(prob, it), None
     nodes = jnp.moveaxis(it.path, 1, 0)  # (N + 1, n, *ps)
     c = jnp.arange(1, N)
-    xs = jnp.stack([nodes[c - 1], nodes[c], nodes[c + 1]], axis=1)  # as ``window_data``'s
-    F, scalars = jax.vmap(jax.vmap(lambda X: M.window_scalars(h, prob.kappa, X)), in_axes=2)(xs)
+    xs = jnp.stack([nodes[c - 1], nodes[c], nodes[c + 1]], axis=2)  # (N − 1, n, 3, *ps)
+    F, scalars = M.window_scalars(h, prob.kappa, xs)  # all windows at once
+    scalars = jax.tree.map(lambda a: a.T, scalars)  # (n, N − 1), as the windows' vmaps
     starts = jax.vmap(lambda x0, v0, x1: agent_start(M, h, x0, v0, x1))(prob.start, prob.start_velocity, nodes[1])
     J = jnp.sum(F) + jnp.sum(starts)
     J = J + end_window(prob, nodes[N - 1], nodes[N], it.v_end)  # with w_N V(X_N, T)
