@@ -454,9 +454,9 @@ def plot(rows, out, stem="vs_ipopt", loop_bytes=0, cores=None):
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
         label_ticks(ax, Ns)
-    whole = " (rvplan: a whole solve as one kernel, RVPLAN_SMALL_LOOPS=whole)" if loop_bytes >= WHOLE_LOOP_BYTES else ""
+    whole = "\nrvplan: a whole solve as one kernel (RVPLAN_SMALL_LOOPS=whole)" if loop_bytes >= WHOLE_LOOP_BYTES else ""
     one = ", every solver on one core" if cores == 1 else ""
-    fig.suptitle("Same J_h, same start, each solver built once" + whole + one)
+    fig.suptitle("Same J_h, same start, each solver built once" + one + whole)  # (two lines: the long one was cut)
     fig.savefig(out / f"{stem}.png", dpi=110)
     print(f"wrote {out / stem}.json and {stem}.png")
 
