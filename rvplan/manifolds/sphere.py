@@ -151,7 +151,7 @@ class Sphere(Manifold):
         # both sides: all of the derivatives' transcendental work. Where every side of the
         # array is short (``SHORT``) the ratios come from their series, in one branch for the
         # whole array (an elementwise choice would evaluate both): the paper's example's
-        # trial J_h at N = 128 0.054 -> 0.042 ms inside a kernel (θ / sin θ alone).
+        # trial J_h at N = 128 0.0355 -> 0.0282 ms inside a kernel.
         lead = X.shape[:-2]
         flat = X.reshape((-1, *X.shape[-2:]))
 
