@@ -27,6 +27,8 @@ from .manifolds import SO3, FlatProduct, Manifold, Sphere
 from .manifolds._numerics import safe_norm as _safe_norm
 from .manifolds._numerics import sum_last, tiny_threshold
 from .manifolds.euclidean import quadratic_pair_derivatives
+from .manifolds.sphere import antipodal as sphere_antipodal
+from .manifolds.sphere import projected as sphere_projected
 
 
 def barrier_potential(weight, b):
@@ -353,12 +355,10 @@ class Cap(_Obstacle):
         rho = self.radius + margin
         chord2 = (2.0 * jnp.sin(0.5 * rho)) ** 2
         ends = (sum_last((c - x) ** 2) > chord2) & (sum_last((c - y) ** 2) > chord2) & (rho < jnp.pi)
-        dxy = y - x
-        w = dxy - sum_last(x * dxy) * x  # P_x y, without cancellation
-        s2, cos_phi = sum_last(w * w), sum_last(x * y)
-        tiny = tiny_threshold(s2.dtype)
-        antipodal = (s2 < tiny) & (cos_phi <= 0)
-        moves = (s2 >= tiny) | antipodal
+        w, s2 = sphere_projected(x, y)  # P_x y, without cancellation
+        cos_phi = sum_last(x * y)
+        antipodal = sphere_antipodal(s2, cos_phi)
+        moves = (s2 >= tiny_threshold(s2.dtype)) | antipodal
         fallback = jax.lax.stop_gradient(M._default_direction(x))
         u = jnp.where(antipodal, fallback, w / jnp.sqrt(jnp.where(moves & ~antipodal, s2, 1.0)))
         sin_phi = jnp.where(antipodal, 0.0, jnp.sqrt(s2))

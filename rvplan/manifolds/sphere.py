@@ -45,11 +45,17 @@ def _short_ratios(s2, c):
     return R0, -2.0 * c * R1, 4.0 * c * c * R2 - 2.0 * R1
 
 
-def _projected(x, y):
+def projected(x, y):
     """P_x y (written with y − x: no cancellation for y near x) and its squared norm sin²θ."""
     dxy = y - x
     w = dxy - _dot(x, dxy) * x
     return w, _dot(w, w)
+
+
+def antipodal(s2, c):
+    """Whether y is x's antipode to rounding, from sin²θ = |P_x y|² and cos θ = ⟨x, y⟩: there
+    ``Sphere.log`` takes its fallback direction (``_default_direction``)."""
+    return (s2 < nx.tiny_threshold(s2.dtype)) & (c <= 0)
 
 
 def _dot(u, v):
@@ -108,24 +114,22 @@ class Sphere(Manifold):
 
     def log(self, x, y):
         # P_x(y) written with y − x: no cancellation when y is close to x.
-        w, s2, c, near, antipodal, safe, theta_over_s = self._angle_parts(x, y)
+        w, s2, c, near, far, safe, theta_over_s = self._angle_parts(x, y)
         v = theta_over_s * w
         # log is not differentiable at the antipode; the fallback direction is a constant
         # (stop_gradient spares autodiff from differentiating it everywhere else).
-        return jnp.where(antipodal, jnp.pi * jax.lax.stop_gradient(self._default_direction(x)), v)
+        return jnp.where(far, jnp.pi * jax.lax.stop_gradient(self._default_direction(x)), v)
 
     def sqdist(self, x, y):
         # ‖log_x y‖² = (θ / sin θ)² sin²θ, without forming the tangent vector or the
         # antipode's fallback direction (a collision term evaluates it for every listed pair)
-        _, s2, c, _, antipodal, _, r = self._angle_parts(x, y)
-        return jnp.where(antipodal, jnp.asarray(jnp.pi**2, s2.dtype), r * r * s2)
+        _, s2, c, _, far, _, r = self._angle_parts(x, y)
+        return jnp.where(far, jnp.asarray(jnp.pi**2, s2.dtype), r * r * s2)
 
     def _angle_parts(self, x, y):
         """P_x y (written with y − x: accurate for y near x), sin²θ = |P_x y|², cos θ, and
         ``_ratio``'s masks, safe sin²θ and θ / sin θ."""
-        dxy = y - x
-        w = dxy - _dot(x, dxy) * x
-        s2 = _dot(w, w)
+        w, s2 = projected(x, y)
         c = _dot(x, y)
         return (w, s2, c, *self._ratio(s2, c))
 
@@ -135,10 +139,10 @@ class Sphere(Manifold):
         antipode (where the caller chooses). Returns the series mask, the antipode mask, sin²θ
         with 1 where either holds (safe to divide by) and the ratio."""
         near = (s2 < nx.series_threshold(s2.dtype)) & (c > 0)
-        antipodal = (s2 < nx.tiny_threshold(s2.dtype)) & (c <= 0)
-        safe = jnp.where(near | antipodal, jnp.ones_like(s2), s2)
+        far = antipodal(s2, c)
+        safe = jnp.where(near | far, jnp.ones_like(s2), s2)
         r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) / jnp.sqrt(safe))
-        return near, antipodal, safe, r
+        return near, far, safe, r
 
     def retraction_derivatives(self, x, basis):
         # (x + v)/|x + v| = x + v − ½|v|² x + O(|v|³), the basis orthonormal
@@ -156,7 +160,7 @@ class Sphere(Manifold):
         flat = X.reshape((-1, *X.shape[-2:]))
 
         def sides(x):  # one window's projections, sin²θ and cos θ of both sides
-            (w0, s0), (w2, s2) = _projected(x[1], x[0]), _projected(x[1], x[2])
+            (w0, s0), (w2, s2) = projected(x[1], x[0]), projected(x[1], x[2])
             return w0, s0, w2, s2, _dot(x[1], x[0]), _dot(x[1], x[2])
 
         w0, s0, w2, s2, c0, c2 = jax.vmap(sides)(flat)
@@ -168,8 +172,7 @@ class Sphere(Manifold):
         )
 
         def value(x, w0, s0, w2, s2, c0, c2, r0, r2):
-            tiny = nx.tiny_threshold(s0.dtype)
-            far0, far2 = (s0 < tiny) & (c0 <= 0), (s2 < tiny) & (c2 <= 0)
+            far0, far2 = antipodal(s0, c0), antipodal(s2, c2)
             fallback = jnp.pi * self._default_direction(x[1])
             a = jnp.where(far0, fallback, r0 * w0) + jnp.where(far2, fallback, r2 * w2)
             theta0_sq = jnp.where(far0, jnp.pi**2, r0 * r0 * s0)
@@ -188,7 +191,7 @@ class Sphere(Manifold):
         # q = ⟨P x₀, P x₂⟩ (P the projection onto T_{x₁}) and sin²θ are computed without
         # cancellation.
         x0, x1, x2 = X
-        (w0, s0), (w2, s2) = _projected(x1, x0), _projected(x1, x2)
+        (w0, s0), (w2, s2) = projected(x1, x0), projected(x1, x2)
         c0, c2 = _dot(x1, x0), _dot(x1, x2)
         q = _dot(w0, w2)
         if scalars is None:
@@ -240,9 +243,8 @@ class Sphere(Manifold):
         # ‖log_{x₀} x₁ − h v₀‖² = φ(c) − 2h r(c) ⟨x₁ − c x₀, v₀⟩ + h²‖v₀‖², c = ⟨x₀, x₁⟩: a
         # function S(c, g) of c and g = ⟨x₁, v₀⟩ (the term is S / h³ + K φ(c), K = κ/(2h)),
         # composed as the windows.
-        dxy = x1 - x0
-        w = dxy - _dot(x0, dxy) * x0  # P_{x₀} x₁, without cancellation
-        s2, c = _dot(w, w), _dot(x0, x1)
+        w, s2 = projected(x0, x1)  # P_{x₀} x₁, without cancellation
+        c = _dot(x0, x1)
         p = _dot(w, v0)  # g − c ⟨x₀, v₀⟩
         k = _dot(x0, v0)
         r, d, dd = self._theta_over_sin(s2, c, series=False)
@@ -291,9 +293,7 @@ class Sphere(Manifold):
         return pair_blocks(p1 * dcx, p1 * dcy, cxx, p2 * dcx[:, None] * dcy[None] + p1 * cxy, cyy)
 
     def dist(self, x, y):
-        dxy = y - x
-        w = dxy - _dot(x, dxy) * x
-        return jnp.arctan2(nx.safe_norm(_dot(w, w)), _dot(x, y))
+        return jnp.arctan2(nx.safe_norm(projected(x, y)[1]), _dot(x, y))
 
     def inner(self, x, u, v):
         return _dot(u, v)
