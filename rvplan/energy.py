@@ -119,14 +119,19 @@ def end_acceleration(prob):
     return prob.agents_in(1, 2, 3)
 
 
-def end_window(prob, Xp, X, V, pairs=None):
-    """Window N: the agents' shares + w_N V(X_N, T)."""
+def end_kinetic(prob, Xp, X, V):
+    """Window N's kinetic terms: the agents' shares (``agent_end``)."""
     M, h = prob.manifold, prob.h
     acc = end_acceleration(prob)
     kin = jax.vmap(lambda a, b, v, f: agent_end(M, h, prob.kappa, a, b, v, f), in_axes=(0, 0, 0, flag_axis(acc)))(
         Xp, X, V, acc
     )
-    return jnp.sum(kin) + 0.5 * h * node_potential(prob, X, pairs, t=prob.horizon)
+    return jnp.sum(kin)
+
+
+def end_window(prob, Xp, X, V, pairs=None):
+    """Window N: the agents' shares + w_N V(X_N, T)."""
+    return end_kinetic(prob, Xp, X, V) + 0.5 * prob.h * node_potential(prob, X, pairs, t=prob.horizon)
 
 
 def has_potential(prob) -> bool:
@@ -172,6 +177,13 @@ def energy_of_path(prob, path, v_end, nb=None, collisions=True):
     J = kinetic(prob, path, v_end)
     if not has_potential(prob):
         return J
+    return J + potential_sum(prob, path, nb, collisions)
+
+
+def potential_sum(prob, path, nb=None, collisions=True):
+    """The trapezoid sum Σ_k w_k V(x_{·,k}, t_k) of J_h over a path's nodes (V at the fixed
+    start X_0 from ``prob.start``), one vmapped expression; ``nb`` and ``collisions`` as
+    ``energy_of_path``'s."""
     nodes = jnp.concatenate([prob.start[None], jnp.moveaxis(path, 1, 0)[1:]])  # (N + 1, n, *ps)
     w = trapezoid_weights(prob, path.dtype)
     times = node_times(prob, path.dtype)
@@ -179,7 +191,7 @@ def energy_of_path(prob, path, v_end, nb=None, collisions=True):
         V = jax.vmap(lambda X, t: node_potential(prob, X, collisions=collisions, t=t))(nodes, times)
     else:
         V = jax.vmap(lambda X, q, v, t: node_potential(prob, X, (q, v), collisions, t))(nodes, nb.nbr, nb.valid, times)
-    return J + jnp.sum(w * V)
+    return jnp.sum(w * V)
 
 
 def energy(prob, path, end_velocity=None):

@@ -29,15 +29,17 @@ from ..clearance import segments_clear
 from ..energy import (
     agent_start,
     agent_window,
+    end_kinetic,
     end_velocity_of,
     end_window,
     energy_of_path,
     has_potential,
     node_potential,
+    potential_sum,
 )
 from ..manifolds._numerics import put
 from ..potentials import obstacle_groups
-from ..problem import flag_array, flag_axis, interior_times, node_times, pick
+from ..problem import flag_array, flag_axis, interior_times, pick
 from ..sets import Mixed
 
 
@@ -457,16 +459,9 @@ def window_values(prob, it: Iterate):
     scalars = jax.tree.map(lambda a: a.T, scalars)  # (n, N − 1), as the windows' vmaps
     starts = jax.vmap(lambda x0, v0, x1: agent_start(M, h, x0, v0, x1))(prob.start, prob.start_velocity, nodes[1])
     J = jnp.sum(F) + jnp.sum(starts)
-    J = J + end_window(prob, nodes[N - 1], nodes[N], it.v_end)  # with w_N V(X_N, T)
-    if has_potential(prob):  # w_k V(X_k, t_k), k < N
-        times = node_times(prob, it.path.dtype)
-        w = jnp.asarray(np.concatenate([[0.5], np.ones(N - 1)]) * h, it.path.dtype)
-        first = jnp.concatenate([prob.start[None].astype(it.path.dtype), nodes[1:N]])
-        if times is None:
-            V = jax.vmap(lambda X: node_potential(prob, X))(first)
-        else:
-            V = jax.vmap(lambda X, t: node_potential(prob, X, t=t))(first, times[:N])
-        J = J + jnp.sum(w * V)
+    J = J + end_kinetic(prob, nodes[N - 1], nodes[N], it.v_end)
+    if has_potential(prob):
+        J = J + potential_sum(prob, it.path)
     return J, scalars
 
 
