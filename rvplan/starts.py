@@ -36,6 +36,7 @@ from .clearance import (
     listed_segments_clear,
     obstacle_clearance,
     obstacles_clear,
+    segments_clear,
 )
 from .energy import agent_kinetic, end_acceleration, end_velocity_of, energy_of_path, trapezoid_weights
 from .manifolds import SE2, Euclidean, FlatProduct
@@ -190,22 +191,59 @@ def _detour_paths(prob, it: Iterate):
     return jax.vmap(candidate)(w, which)
 
 
-def _scores(prob, paths, v_ends, first_suffices):
+def _scores(prob, paths, v_ends, first_suffices, best=False):
     """J_h of each candidate (C, n, N + 1, *ps), +∞ where it is not finite or a segment is not
     clear (``segments_clear``); with ``first_suffices`` the others are skipped (+∞) where the
     first is clear. One candidate at a time, in a loop: the program holds one copy of the
-    segment test and of J_h, not one per use (their compile time is most of a start's)."""
-    count = paths.shape[0]
+    segment test and of J_h, not one per use (their compile time is most of a start's).
 
-    def score(i, J):
-        return J.at[i].set(_score(prob, paths[i], v_ends[i]))
+    ``best`` (with ``first_suffices``): only the first candidate where it is clear, else the
+    lowest-energy clear one, keeps its J_h, the others +∞: the first is tested, then, where it
+    is not clear, J_h at every candidate's nodes and the segments tested in ascending order of
+    it (ties by index, as ``argmin``) until one is clear, so the same candidate is found. A
+    segment test that cannot prove a candidate clear runs all its refinement rounds: on the
+    paper's example at N = 128, 4 of its 32 detours (nodes clear, the agents passing too close
+    between them) took 3-11 ms each, 28 of the start's 32 ms; tested in order of J_h, none of
+    them is reached."""
+    count = paths.shape[0]
+    if not best:
+
+        def score(i, J):
+            return J.at[i].set(_score(prob, paths[i], v_ends[i]))
+
+        def more(carry):
+            i, J = carry
+            return (i < count) & ~(first_suffices & (i == 1) & jnp.isfinite(J[0]))
+
+        J0 = jnp.full(count, jnp.inf, paths.dtype)
+        return jax.lax.while_loop(more, lambda c: (c[0] + 1, score(c[0], c[1])), (0, J0))[1]
+
+    # One loop of 2 · count steps (one copy of J_h and of the segment test in the program):
+    # steps k < count take J_h at candidate k's nodes, step 0 tests the first candidate's
+    # segments too; the steps after test the others in ascending order of J_h, until one is
+    # clear or the next is not finite at its nodes.
+    def ranked(nodes):  # the first, then the others in ascending order of J_h
+        return jnp.argsort(jnp.where(jnp.arange(count) == 0, -jnp.inf, nodes), stable=True)
+
+    def step(carry):
+        k, _, J, nodes, order = carry
+        first = k < count
+        E = jax.lax.cond(first, lambda: energy_of_path(prob, paths[k % count], v_ends[k % count]), lambda: nodes[0])
+        nodes = jnp.where(first & (jnp.arange(count) == k), jnp.where(jnp.isfinite(E), E, jnp.inf), nodes)
+        order = jax.lax.cond(k == count - 1, ranked, lambda _: order, nodes)
+        i = jnp.where(first, 0, order[jnp.clip(k - count + 1, 0, count - 1)])
+        tried = ((k == 0) | ~first) & jnp.isfinite(nodes[i])
+        clear = jax.lax.cond(tried, lambda: segments_clear(prob, paths[i]), lambda: jnp.asarray(False))
+        return k + 1, clear, jnp.where(clear & (jnp.arange(count) == i), nodes[i], J), nodes, order
 
     def more(carry):
-        i, J = carry
-        return (i < count) & ~(first_suffices & (i == 1) & jnp.isfinite(J[0]))
+        k, found, _, nodes, order = carry
+        ahead = jnp.isfinite(nodes[order[jnp.clip(k - count + 1, 0, count - 1)]])  # the next to test
+        return ~found & ((k < count) | ((k < 2 * count - 1) & ahead))
 
-    J0 = jnp.full(count, jnp.inf, paths.dtype)
-    return jax.lax.while_loop(more, lambda c: (c[0] + 1, score(c[0], c[1])), (0, J0))[1]
+    inf = jnp.full(count, jnp.inf, paths.dtype)
+    init = (jnp.asarray(0), jnp.asarray(False), inf, inf, jnp.arange(count))
+    return jax.lax.while_loop(more, step, init)[2]
 
 
 @program
@@ -277,10 +315,13 @@ def _clear(prob, path, v_end):
 def _candidates(prob, always=False):
     """Every start ``feasible_start`` chooses from, in one program: the geodesic start,
     whether it is feasible, and the detours with their J_h (+∞ where not feasible), the
-    detours scored only where the geodesic start is not feasible (unless ``always``)."""
+    detours scored only where the geodesic start is not feasible; unless ``always`` (every
+    feasible detour's J_h, for a multistart) only the lowest-energy feasible one keeps its J_h
+    (``_scores``' ``best``)."""
     it = geodesic_start(prob)
     paths, v_ends = _detour_paths(prob, it)
-    J = _scores(prob, jnp.concatenate([it.path[None], paths]), jnp.concatenate([it.v_end[None], v_ends]), not always)
+    candidates = (jnp.concatenate([it.path[None], paths]), jnp.concatenate([it.v_end[None], v_ends]))
+    J = _scores(prob, *candidates, not always, best=not always)
     return it, jnp.isfinite(J[0]), (paths, v_ends, J[1:])
 
 

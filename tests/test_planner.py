@@ -7,7 +7,9 @@ import pytest
 from exact import fitted_order, geodesic_problem, harmonic_problem, latitude_problem
 
 import rvplan as rv
-from rvplan.energy import agent_start, agent_window
+from rvplan import starts
+from rvplan.energy import agent_start, agent_window, energy_of_path
+from rvplan.examples import sphere_example
 from rvplan.solvers import tangent as tg
 from rvplan.solvers.linalg import banded_to_dense
 from rvplan.starts import feasible_start
@@ -572,6 +574,38 @@ def test_infeasible_geodesic_start_is_bent_around_the_obstacle():
     assert sol.converged
     theta = jnp.arccos(jnp.clip(sol.path[..., 2], -1, 1))
     assert float(jnp.min(theta)) > 0.3
+
+
+def test_the_start_search_tests_segments_in_order_of_energy_and_finds_the_lowest_clear_one():
+    """``feasible_start`` scores its candidates with ``_scores(best=True)``: the first (the
+    geodesic start) tested, then J_h at every candidate's nodes and the segments tested in
+    ascending order of it until one is clear. Against scoring every candidate
+    on the paper's detours (``_candidates(always=True)``: each detour's J_h where it is
+    clear), rearranged so that the lowest at the nodes is not clear (the agents
+    pass too close between nodes) and the first clear one by index is not the lowest clear."""
+    prob = sphere_example(steps=16)
+    it, ok, (paths, v_ends, J) = starts._candidates(prob, always=True)
+    nodes = np.asarray(jax.vmap(lambda x, v: energy_of_path(prob, x, v))(paths, v_ends))
+    J = np.asarray(J)
+    assert not bool(ok)
+    unclear = np.flatnonzero(np.isfinite(nodes) & ~np.isfinite(J))
+    assert len(unclear) > 0
+    lowest_unclear = nodes[unclear].min()
+    clear = [i for i in np.flatnonzero(np.isfinite(J)) if nodes[i] > lowest_unclear]
+    clear = sorted(clear, key=lambda i: -nodes[i])  # the first clear one by index is the highest
+    assert len(clear) >= 2 and nodes[clear[0]] > nodes[clear[-1]]
+    picked = [int(i) for i in [*clear, *unclear, *np.flatnonzero(~np.isfinite(nodes))[:3]]]
+    cand_paths = jnp.concatenate([it.path[None], paths[np.asarray(picked)]])
+    cand_v = jnp.concatenate([it.v_end[None], v_ends[np.asarray(picked)]])
+    every = np.concatenate([[np.inf], J[np.asarray(picked)]])  # every candidate scored (the geodesic: not clear)
+    best = np.asarray(jax.jit(lambda p, x, v: starts._scores(p, x, v, True, best=True))(prob, cand_paths, cand_v))
+    assert np.isinf(every[0]) and np.isfinite(every).sum() == len(clear)
+    k = int(np.argmin(every))
+    assert k == len(clear)  # the lowest clear, the last of them in the list
+    assert np.isfinite(best[k]) and abs(best[k] - every[k]) <= 1e-13 * every[k]  # (another program)
+    assert np.isinf(np.delete(best, k)).all()
+    # (another program: the same candidate to rounding)
+    np.testing.assert_allclose(feasible_start(prob).path, paths[int(np.argmin(J))], rtol=0, atol=1e-14)
 
 
 def test_se2_bodies_around_disks_to_a_circle():

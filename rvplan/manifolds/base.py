@@ -49,6 +49,13 @@ def gram_window_derivatives(F1, F2, X, D, TX, dot):
     so ⟨D_a, x_a⟩ = 0 and ∇_{z_a} p_k is taken as ⟨D_a, x_b − x_a⟩ (no cancellation for close
     nodes). The blocks below the diagonal are composed and those above are their transposes:
     the banded Hessian reads only the lower ones (the solvers' programs compute no others).
+
+    Tried and not kept: the contraction written for the two nodes of each pair only (here a
+    third of the terms of ``G`` are zeros, multiplied through): the windows alone 0.069 ->
+    0.049 ms and gradient + Hessian 0.144 -> 0.139 ms inside a kernel (the paper's example at
+    N = 128), but the whole Newton solve inside one kernel 1.07-1.09× (paper) and 1.10×
+    (passing) the time, and warm solves 1.05-1.10× (three processes): in the solver's program
+    XLA fused it otherwise (277 kernels against 274).
     """
     m = D.shape[1]
     zero = jnp.zeros((m,), F1.dtype)

@@ -32,7 +32,13 @@ Tried and not kept: block cyclic reduction (odd-even elimination of the super-bl
 levels of batched arithmetic instead of a loop over them): the preconditioner's factorisation
 0.4 against the scan's 0.7 ms and a solve 0.27 against 0.28 ms (128 agents, 65 nodes of S²,
 written-out scan), but its unrolled levels took Newton–CG's program from 8,176 to 13,613 StableHLO
-ops and its compile from 5.3 to 8.4 s.
+ops and its compile from 5.3 to 8.4 s. A twisted ("burn at both ends") ``banded_solve``: the
+written-out recurrences run from both ends at once (the reversed matrix's blocks as a second
+chain of the same loop, (2, b, b) arrays per step), half the steps, a 2b × 2b middle system
+between them (built and checked against the dense solve): 1.20× (stopping early) and 1.26× the
+time of the one chain inside a kernel (the paper's example's Hessian at N = 128, K = 129, b =
+4): a step of the loop costs its fused kernels, not the latency of its arithmetic, and the
+two chains' step costs about twice one's.
 """
 
 from __future__ import annotations
