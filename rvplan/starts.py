@@ -358,7 +358,8 @@ def feasible_start(prob) -> Iterate:
     several amplitudes and several side patterns (all left, all right, alternating); among
     the feasible ones the one with the lowest J_h is returned, which keeps the start away
     from the barriers (a start that only just clears them makes the first Newton steps tiny).
-    All candidates are built and evaluated in one compiled, vmapped program. Many agents
+    All candidates are built and scored in one compiled program, the segments tested in
+    ascending order of the nodes' J_h until one is clear (``_scores``' ``best``). Many agents
     (and a last resort for few): every agent its own best detour (``agent_detours``).
     """
     tried = 0
