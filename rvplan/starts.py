@@ -218,7 +218,10 @@ def _scores(prob, paths, v_ends, first_suffices, best=False):
         J0 = jnp.full(count, jnp.inf, paths.dtype)
         return jax.lax.while_loop(more, lambda c: (c[0] + 1, score(c[0], c[1])), (0, J0))[1]
 
-    # One loop of 2 · count steps (one copy of J_h and of the segment test in the program):
+    if not first_suffices:
+        raise ValueError("_scores: best=True tests the first candidate first (first_suffices=True)")
+
+    # One loop of at most 2 · count − 1 steps (one copy of J_h and of the segment test in the program):
     # steps k < count take J_h at candidate k's nodes, step 0 tests the first candidate's
     # segments too; the steps after test the others in ascending order of J_h, until one is
     # clear or the next is not finite at its nodes.
