@@ -36,13 +36,12 @@ from .clearance import (
     listed_segments_clear,
     obstacle_clearance,
     obstacles_clear,
-    segments_clear,
 )
 from .energy import agent_kinetic, end_acceleration, end_velocity_of, energy_of_path, trapezoid_weights
 from .manifolds import SE2, Euclidean, FlatProduct
 from .potentials import obstacles_value
 from .problem import check_path, flag_axis, node_times, per_problem, pick
-from .solvers.tangent import Iterate, trial_energy
+from .solvers.tangent import Iterate, clear_where_feasible, trial_energy
 
 #: detour amplitudes (× the bump scale: 1 on curved spaces, the start–end distance on flat ones)
 AMPLITUDES = (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.4)
@@ -191,40 +190,30 @@ def _detour_paths(prob, it: Iterate):
     return jax.vmap(candidate)(w, which)
 
 
-def _scores(prob, paths, v_ends, first_suffices, best=False):
+def _scores(prob, paths, v_ends, best=False):
     """J_h of each candidate (C, n, N + 1, *ps), +∞ where it is not finite or a segment is not
-    clear (``segments_clear``); with ``first_suffices`` the others are skipped (+∞) where the
-    first is clear. One candidate at a time, in a loop: the program holds one copy of the
-    segment test and of J_h, not one per use (their compile time is most of a start's).
+    clear (``segments_clear``). One candidate at a time, in a loop: the program holds one copy
+    of the segment test and of J_h, not one per use (their compile time is most of a start's).
 
-    ``best`` (with ``first_suffices``): only the first candidate where it is clear, else the
-    lowest-energy clear one, keeps its J_h, the others +∞: the first is tested, then, where it
-    is not clear, J_h at every candidate's nodes and the segments tested in ascending order of
-    it (ties by index, as ``argmin``) until one is clear, so the same candidate is found. A
-    segment test that cannot prove a candidate clear runs all its refinement rounds: on the
-    paper's example at N = 128, 4 of its 32 detours (nodes clear, the agents passing too close
-    between them) took 3-11 ms each, 28 of the start's 32 ms; tested in order of J_h, none of
-    them is reached."""
+    ``best``: only the first candidate where it is clear, else the lowest-energy clear one,
+    keeps its J_h, the others +∞: the first is tested, then, where it is not clear, J_h at
+    every candidate's nodes and the segments tested in ascending order of it (ties by index,
+    as ``argmin``) until one is clear, so the same candidate is found. A segment test that
+    cannot prove a candidate clear runs all its refinement rounds: on the paper's example at
+    N = 128, 4 of its 32 detours (nodes clear, the agents passing too close between them) took
+    3-11 ms each, 28 of the start's 32 ms; tested in order of J_h, none of them is reached."""
     count = paths.shape[0]
     if not best:
 
         def score(i, J):
             return J.at[i].set(_score(prob, paths[i], v_ends[i]))
 
-        def more(carry):
-            i, J = carry
-            return (i < count) & ~(first_suffices & (i == 1) & jnp.isfinite(J[0]))
+        return jax.lax.fori_loop(0, count, score, jnp.full(count, jnp.inf, paths.dtype))
 
-        J0 = jnp.full(count, jnp.inf, paths.dtype)
-        return jax.lax.while_loop(more, lambda c: (c[0] + 1, score(c[0], c[1])), (0, J0))[1]
-
-    if not first_suffices:
-        raise ValueError("_scores: best=True tests the first candidate first (first_suffices=True)")
-
-    # One loop of at most 2 · count − 1 steps (one copy of J_h and of the segment test in the program):
-    # steps k < count take J_h at candidate k's nodes, step 0 tests the first candidate's
-    # segments too; the steps after test the others in ascending order of J_h, until one is
-    # clear or the next is not finite at its nodes.
+    # One loop of at most 2 · count − 1 steps (one copy of J_h and of the segment test in the
+    # program): steps k < count take J_h at candidate k's nodes, step 0 tests the first
+    # candidate's segments too; the steps after test the others in ascending order of J_h,
+    # until one is clear or the next is not finite at its nodes.
     def ranked(nodes):  # the first, then the others in ascending order of J_h
         return jnp.argsort(jnp.where(jnp.arange(count) == 0, -jnp.inf, nodes), stable=True)
 
@@ -235,8 +224,8 @@ def _scores(prob, paths, v_ends, first_suffices, best=False):
         nodes = jnp.where(first & (jnp.arange(count) == k), jnp.where(jnp.isfinite(E), E, jnp.inf), nodes)
         order = jax.lax.cond(k == count - 1, ranked, lambda _: order, nodes)
         i = jnp.where(first, 0, order[jnp.clip(k - count + 1, 0, count - 1)])
-        tried = ((k == 0) | ~first) & jnp.isfinite(nodes[i])
-        clear = jax.lax.cond(tried, lambda: segments_clear(prob, paths[i]), lambda: jnp.asarray(False))
+        tested = jnp.where((k == 0) | ~first, nodes[i], jnp.inf)  # a step k in 1 … count − 1 tests nothing
+        clear = clear_where_feasible(prob, paths[i], tested)
         return k + 1, clear, jnp.where(clear & (jnp.arange(count) == i), nodes[i], J), nodes, order
 
     def more(carry):
@@ -255,7 +244,7 @@ def detours(prob, it: Iterate):
     not clear): paths (C, n, N + 1, *ps), end velocities (C, n, *ps), energies (C,); C runs
     over amplitudes (slow) and side patterns (fast)."""
     paths, v_ends = _detour_paths(prob, it)
-    return paths, v_ends, _scores(prob, paths, v_ends, False)
+    return paths, v_ends, _scores(prob, paths, v_ends)
 
 
 @program
@@ -324,7 +313,7 @@ def _candidates(prob, always=False):
     it = geodesic_start(prob)
     paths, v_ends = _detour_paths(prob, it)
     candidates = (jnp.concatenate([it.path[None], paths]), jnp.concatenate([it.v_end[None], v_ends]))
-    J = _scores(prob, *candidates, not always, best=not always)
+    J = _scores(prob, *candidates, best=not always)
     return it, jnp.isfinite(J[0]), (paths, v_ends, J[1:])
 
 

@@ -598,7 +598,7 @@ def test_the_start_search_tests_segments_in_order_of_energy_and_finds_the_lowest
     cand_paths = jnp.concatenate([it.path[None], paths[np.asarray(picked)]])
     cand_v = jnp.concatenate([it.v_end[None], v_ends[np.asarray(picked)]])
     every = np.concatenate([[np.inf], J[np.asarray(picked)]])  # every candidate scored (the geodesic: not clear)
-    best = np.asarray(jax.jit(lambda p, x, v: starts._scores(p, x, v, True, best=True))(prob, cand_paths, cand_v))
+    best = np.asarray(jax.jit(lambda p, x, v: starts._scores(p, x, v, best=True))(prob, cand_paths, cand_v))
     assert np.isinf(every[0]) and np.isfinite(every).sum() == len(clear)
     k = int(np.argmin(every))
     assert k == len(clear)  # the lowest clear, the last of them in the list
