@@ -24,8 +24,8 @@ import jax.numpy as jnp
 from . import _pytree
 from ._pytree import pytree_dataclass, stack, static_field
 from .manifolds import SO3, FlatProduct, Manifold, Sphere
+from .manifolds._numerics import atan2, inv_sqrt, sum_last, tiny_threshold
 from .manifolds._numerics import safe_norm as _safe_norm
-from .manifolds._numerics import sum_last, tiny_threshold
 from .manifolds.euclidean import quadratic_pair_derivatives
 from .manifolds.sphere import antipodal as sphere_antipodal
 from .manifolds.sphere import projected as sphere_projected
@@ -306,11 +306,11 @@ class Cap(_Obstacle):
         s2 = sum_last(w * w)
         p = sum_last(x * self.center)
         safe = jnp.where(s2 < tiny_threshold(s2.dtype), jnp.ones_like(s2), s2)
-        sin = jnp.sqrt(safe)
-        t1, t2 = -1.0 / sin, -p / (safe * sin)
+        inv_sin = inv_sqrt(safe)
+        t1, t2 = -inv_sin, -p * inv_sin / safe
         gp = sum_last(D * d)
         hp = sum_last(T * self.center)
-        theta = jnp.arctan2(jnp.sqrt(s2), p)
+        theta = jnp.arctan2(jnp.sqrt(s2), p)  # XLA's: see ``Sphere._ratio``
         return theta - self.radius, t1 * gp, t2 * gp[:, None] * gp[None] + t1 * hp
 
     @staticmethod
@@ -331,13 +331,14 @@ class Cap(_Obstacle):
         v = M.log(x, y)
         phi2 = sum_last(v * v)
         moves = phi2 > tiny_threshold(phi2.dtype)
-        phi = jnp.sqrt(jnp.where(moves, phi2, 1.0))
-        u = v / phi
+        phi2 = jnp.where(moves, phi2, 1.0)
+        phi = jnp.sqrt(phi2)
+        u = v * inv_sqrt(phi2)
         a, b = sum_last(c * x), sum_last(c * u)
-        psi = jnp.arctan2(b, a)
+        psi = atan2(b, a)
         perp = c - a * x - b * u
         inside = moves & (psi > 0) & (psi < phi)
-        least = jnp.arctan2(_safe_norm(sum_last(perp * perp)), _safe_norm(a * a + b * b))
+        least = atan2(_safe_norm(sum_last(perp * perp)), _safe_norm(a * a + b * b))
         ends = jnp.minimum(self.clearance(M, x), self.clearance(M, y))
         return jnp.where(inside, jnp.minimum(least - self.radius, ends), ends)
 
@@ -360,7 +361,7 @@ class Cap(_Obstacle):
         antipodal = sphere_antipodal(s2, cos_phi)
         moves = (s2 >= tiny_threshold(s2.dtype)) | antipodal
         fallback = jax.lax.stop_gradient(M._default_direction(x))
-        u = jnp.where(antipodal, fallback, w / jnp.sqrt(jnp.where(moves & ~antipodal, s2, 1.0)))
+        u = jnp.where(antipodal, fallback, w * inv_sqrt(jnp.where(moves & ~antipodal, s2, 1.0)))
         sin_phi = jnp.where(antipodal, 0.0, jnp.sqrt(s2))
         cos_phi = jnp.where(antipodal, -1.0, cos_phi)
         a, b = sum_last(c * x), sum_last(c * u)
@@ -410,7 +411,7 @@ class Cone(_Obstacle):
         u = _rotation(M, x) @ self.boresight
         cross = jnp.cross(u, self.direction)
         # θ by atan2 of |u × s| and u · s: accurate near 0 and π, a finite gradient at both
-        return jnp.arctan2(_safe_norm(sum_last(cross * cross)), sum_last(u * self.direction)) - self.half_angle
+        return atan2(_safe_norm(sum_last(cross * cross)), sum_last(u * self.direction)) - self.half_angle
 
     def lipschitz_gap(self, M, x):
         return self.clearance(M, x)

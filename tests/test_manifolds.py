@@ -351,7 +351,9 @@ def test_sphere_window_ratios_series_agree_with_the_exact_forms():
     # θ / sin θ and its c-derivatives r', r'' (the windows' Hessian) from their series where
     # sin²θ < SHORT: the 4-term series to rounding at θ < 0.005 (its truncation ~1e-18 there),
     # the exact forms r' = −(1 − c r) / s, r'' = (r + 3 c r') / s where their cancellation is
-    # small (θ ≥ 0.1, to eps / s² ~ 1e-12), and both forms on either side of the switch.
+    # small (θ ≥ 0.1: r's rounding δ ≈ 2e-16 grows to ~3δ / s in r' and ~9δ / s² in r'', 1e-11
+    # at θ = 0.125, s = 0.0155; the series are within 6e-16 of mpmath's there), and both forms
+    # on either side of the switch.
     from rvplan.manifolds import sphere as sph
 
     def at(theta):
@@ -364,7 +366,7 @@ def test_sphere_window_ratios_series_agree_with_the_exact_forms():
         np.testing.assert_allclose(a, b, rtol=2e-15)
     wide = jnp.asarray(np.linspace(0.1, np.arcsin(np.sqrt(sph.SHORT)) * (1 - 1e-9), 50))
     exact = sph.Sphere._theta_over_sin(*at(wide), series=False)
-    for a, b, tol in zip(sph._short_ratios(*at(wide)), exact, (1e-15, 1e-13, 1e-11)):
+    for a, b, tol in zip(sph._short_ratios(*at(wide)), exact, (1e-15, 1e-13, 3e-11)):
         np.testing.assert_allclose(a, b, rtol=tol)
     # the elementwise choice and the windows' array-wide branch give the same ratios
     both = jnp.concatenate([small, wide, jnp.asarray([0.3, 1.0, 2.5])])
