@@ -48,7 +48,7 @@ import numpy as np
 from . import neighbors as nbm
 from ._programs import program, stacked
 from .manifolds import Sphere
-from .manifolds._numerics import safe_norm, sin_cos, sum_last
+from .manifolds._numerics import safe_norm, sum_last
 from .potentials import (
     any_moving,
     group_segment_bounds,
@@ -215,8 +215,7 @@ def segment_motion(M, col, x, y):
 def _velocity(x, v, t):
     """γ'(t) of the unit sphere's geodesic γ(t) = exp_x(t v): −θ sin(tθ) x + cos(tθ) v, θ = |v|."""
     theta = jnp.sqrt(jnp.maximum(sum_last(v * v)[..., None], 0.0))
-    sin, cos = sin_cos(t * theta)
-    return -theta * sin * x + cos * v
+    return -theta * jnp.sin(t * theta) * x + jnp.cos(t * theta) * v
 
 
 def _end_log(x, v):

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from . import _pytree
 from ._pytree import pytree_dataclass, stack, static_field
 from .manifolds import SO3, FlatProduct, Manifold, Sphere
-from .manifolds._numerics import atan2, inv_sqrt, sum_last, tiny_threshold
+from .manifolds._numerics import inv_sqrt, sum_last, tiny_threshold
 from .manifolds._numerics import safe_norm as _safe_norm
 from .manifolds.euclidean import quadratic_pair_derivatives
 from .manifolds.sphere import antipodal as sphere_antipodal
@@ -310,7 +310,7 @@ class Cap(_Obstacle):
         t1, t2 = -inv_sin, -p * inv_sin / safe
         gp = sum_last(D * d)
         hp = sum_last(T * self.center)
-        theta = jnp.arctan2(jnp.sqrt(s2), p)  # XLA's: see ``Sphere._ratio``
+        theta = jnp.arctan2(jnp.sqrt(s2), p)
         return theta - self.radius, t1 * gp, t2 * gp[:, None] * gp[None] + t1 * hp
 
     @staticmethod
@@ -335,10 +335,10 @@ class Cap(_Obstacle):
         phi = jnp.sqrt(phi2)
         u = v * inv_sqrt(phi2)
         a, b = sum_last(c * x), sum_last(c * u)
-        psi = atan2(b, a)
+        psi = jnp.arctan2(b, a)
         perp = c - a * x - b * u
         inside = moves & (psi > 0) & (psi < phi)
-        least = atan2(_safe_norm(sum_last(perp * perp)), _safe_norm(a * a + b * b))
+        least = jnp.arctan2(_safe_norm(sum_last(perp * perp)), _safe_norm(a * a + b * b))
         ends = jnp.minimum(self.clearance(M, x), self.clearance(M, y))
         return jnp.where(inside, jnp.minimum(least - self.radius, ends), ends)
 
@@ -411,7 +411,7 @@ class Cone(_Obstacle):
         u = _rotation(M, x) @ self.boresight
         cross = jnp.cross(u, self.direction)
         # θ by atan2 of |u × s| and u · s: accurate near 0 and π, a finite gradient at both
-        return atan2(_safe_norm(sum_last(cross * cross)), sum_last(u * self.direction)) - self.half_angle
+        return jnp.arctan2(_safe_norm(sum_last(cross * cross)), sum_last(u * self.direction)) - self.half_angle
 
     def lipschitz_gap(self, M, x):
         return self.clearance(M, x)

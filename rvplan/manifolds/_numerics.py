@@ -82,7 +82,19 @@ def inv_sqrt(a):
     XLA:CPU's float64 ``rsqrt`` is not vectorised: 5.3 ns an element against 1.0 for √a / a
     (4096 elements inside a kernel, this machine, jax 0.10.2), whose two roundings keep it
     within 1.5 ulp. Its derivative is written in the same form (autodiff's of √a / a would
-    divide by √a again)."""
+    divide by √a again). The sphere's maps and the cap's clearance use it: warm Newton solves
+    of the paper's example and the passing one at N = 128 0.88-0.93× as long (three
+    processes, one core, the whole setting; the small-loops setting even), and none of the
+    solver's program's 26 ``rsqrt`` left in its loop.
+
+    Tried and not kept: float64 ``atan2``, ``sin`` and ``cos``, which XLA:CPU also evaluates an
+    element at a time (17.6, 11.5, 11.2 ns an element), written out (Cephes' rational
+    arctangent and sine / cosine polynomials, selects of floats: 2.6 and 2.3 ns an element,
+    within 1 ulp): warm solves a further 2-3 % faster (atan2 only outside the Hessian's sites:
+    inside them XLA fused it into its consumers, the gradient + Hessian 1.10-1.18× slower),
+    but the first ``rv.solve`` of the paper's example at N = 64 in a fresh process 14.6 → 19.5 s
+    (medians of 9-10; sine and cosine alone +1 s): more instructions in every fusion that
+    holds them, in every program."""
     return jnp.sqrt(a) / a
 
 
@@ -93,131 +105,17 @@ def _inv_sqrt_jvp(primals, tangents):
     return r, (-0.5 * r / a) * da
 
 
-# Written-out float64 arctangent and sine / cosine. XLA:CPU evaluates float64 ``atan2``,
-# ``sin`` and ``cos`` an element at a time (17.6, 11.5 and 11.2 ns an element inside a kernel on
-# this machine, jax 0.10.2, against 2.4 for ``exp`` and 2.6 for ``log``, which it vectorises);
-# written with selects, products and divisions they vectorise like the rest of a fusion. Cephes'
-# (S. L. Moshier's) approximations: the arctangent's rational function of degree 4/5 on
-# [0, 0.66] (peak relative error 2.6e-18), sine and cosine's polynomials on [−π/4, π/4].
-# float32 and other dtypes keep XLA's own functions.
-_ATAN_P = (-8.750608600031904122785e-1, -1.615753718733365076637e1, -7.500855792314704667340e1,
-           -1.228866684490136173410e2, -6.485021904942025371773e1)  # fmt: skip
-_ATAN_Q = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.328810604912902668951e2,
-           4.853903996359136964868e2, 1.945506571482613964425e2)  # fmt: skip
-#: π/4 in two parts: the nearest double (three trailing zero bits: j · it is exact for j ≤ 4) and
-#: the rest (mpmath, 200 bits)
-_QUARTER = (0.7853981633974483, 3.061616997868383e-17)
-_SIN = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
-        -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)  # fmt: skip
-_COS = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
-        2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)  # fmt: skip
-#: π/2 in three parts, the first two of 24 and 26 significant bits: n · part is exact for n < 2²⁹
-_HALF_PI = (1.57079625129699707031e0, 7.54978941586159635335e-8, 5.39030285815811905290e-15)
-
-
-def _written_out(*xs) -> bool:
-    return jnp.result_type(*xs) == jnp.float64
-
-
-def _horner(z, coeffs):
-    out = coeffs[0] * z + coeffs[1]
-    for c in coeffs[2:]:
-        out = out * z + c
-    return out
-
-
-@jax.custom_jvp
-def atan2(y, x):
-    """``jnp.arctan2(y, x)``, written out in float64 (within 1 ulp of the exact angle, as XLA's;
-    the same values at zeros of either sign, where one argument is infinite and where both
-    are; NaN where either is): with mn, mx = min, max(|x|, |y|), the angle is j π/4 ± atan(u)
-    for a whole j from 0 to 4, u = mn / mx or, above tan(π/8), (mn − mx) / (mx + mn); j π/4 in
-    two parts, so that the result takes one rounding after the arctangent's own. Selects of
-    floats only (an integer octant, ``jnp.select`` or NaN tests kept XLA:CPU from vectorising
-    it: 10.4 against 2.6 ns an element). Its derivative (x dy − y dx) / (x² + y²) (0 at the
-    origin)."""
-    if not _written_out(y, x):
-        return jnp.arctan2(y, x)
-    ay, ax = jnp.abs(y), jnp.abs(x)
-    swap = ay > ax
-    mx, mn = jnp.where(swap, ay, ax), jnp.where(swap, ax, ay)
-    big = mn > 0.41421356237309503 * mx  # tan(π/8)
-    same = (mn == mx) & (mx > 0)  # atan(1), both infinite too
-    num, den = jnp.where(big, mn - mx, mn), jnp.where(big, mx + mn, mx)
-    none = same | (mx == 0)  # u = 0
-    u = jnp.where(none, 0.0, num / jnp.where(none, 1.0, den))
-    z = u * u
-    a = u + u * z * (_horner(z, _ATAN_P) / _horner(z, (1.0, *_ATAN_Q)))
-    b = jnp.where(big | same, 1.0, 0.0)
-    left = jnp.signbit(x)
-    # θ = j π/4 + s a: j = b, 2 − b, 4 − b, 2 + b (the octants of x ≥ 0 and x < 0, |y| ≤ |x| or not)
-    j = jnp.where(left, jnp.where(swap, 2.0 + b, 4.0 - b), jnp.where(swap, 2.0 - b, b))
-    s = jnp.where(left != swap, -1.0, 1.0)
-    return jnp.copysign(j * _QUARTER[0] + (j * _QUARTER[1] + s * a), y)
-
-
-@atan2.defjvp
-def _atan2_jvp(primals, tangents):
-    (y, x), (dy, dx) = primals, tangents
-    r2 = x * x + y * y
-    d = (x * dy - y * dx) / jnp.where(r2 == 0, 1.0, r2)
-    return atan2(y, x), jnp.where(r2 == 0, 0.0, d)
-
-
-def sin_cos(t):
-    """``(jnp.sin(t), jnp.cos(t))``, written out in float64: t − n π/2 (n the nearest whole
-    number to 2t/π, π/2 in three parts) in [−π/4, π/4], its sine and cosine from their
-    polynomials, swapped and signed by n mod 4. Within 1-2 ulp of XLA's for |t| < 2²⁹ π/2;
-    beyond, n · π/2 rounds, by the order of t's own rounding. Differentiable (the same
-    functions of t again)."""
-    if not _written_out(t):
-        return jnp.sin(t), jnp.cos(t)
-    return _sin_cos(t)
-
-
-@jax.custom_jvp
-def _sin_cos(t):
-    n = jnp.round(t * (2.0 / np.pi))
-    r = ((t - n * _HALF_PI[0]) - n * _HALF_PI[1]) - n * _HALF_PI[2]
-    z = r * r
-    s = r + r * z * _horner(z, _SIN)
-    c = 1.0 - 0.5 * z + z * z * _horner(z, _COS)
-    q = n - 4.0 * jnp.floor(0.25 * n)  # n mod 4
-    odd = (q == 1.0) | (q == 3.0)
-    sin, cos = jnp.where(odd, c, s), jnp.where(odd, s, c)
-    sin = jnp.where(q >= 2.0, -sin, sin)
-    cos = jnp.where((q == 1.0) | (q == 2.0), -cos, cos)
-    sin = jnp.where(t == 0, t, sin)  # sin(−0) = −0
-    bad = ~jnp.isfinite(t)
-    return jnp.where(bad, jnp.nan, sin), jnp.where(bad, jnp.nan, cos)
-
-
-@_sin_cos.defjvp
-def _sin_cos_jvp(primals, tangents):
-    (t,), (dt,) = primals, tangents
-    s, c = _sin_cos(t)
-    return (s, c), (c * dt, -s * dt)
-
-
-def sin(t):
-    return sin_cos(t)[0]
-
-
-def cos(t):
-    return sin_cos(t)[1]
-
-
 def sin_over_t(t2):
-    return guarded(t2, lambda a: sin(jnp.sqrt(a)) * inv_sqrt(a), SIN_OVER_T)
+    return guarded(t2, lambda a: jnp.sin(jnp.sqrt(a)) * inv_sqrt(a), SIN_OVER_T)
 
 
 def cos_sqrt(t2):
-    return guarded(t2, lambda a: cos(jnp.sqrt(a)), COS)
+    return guarded(t2, lambda a: jnp.cos(jnp.sqrt(a)), COS)
 
 
 def one_minus_cos_over_t2(t2):
     # 2 sin^2(t/2) / t^2 avoids the cancellation of 1 - cos t for moderate t.
-    return guarded(t2, lambda a: 2.0 * sin(0.5 * jnp.sqrt(a)) ** 2 / a, ONE_MINUS_COS_OVER_T2)
+    return guarded(t2, lambda a: 2.0 * jnp.sin(0.5 * jnp.sqrt(a)) ** 2 / a, ONE_MINUS_COS_OVER_T2)
 
 
 def sinh_over_t(t2):

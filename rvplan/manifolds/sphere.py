@@ -126,25 +126,22 @@ class Sphere(Manifold):
         _, s2, c, _, far, _, r = self._angle_parts(x, y)
         return jnp.where(far, jnp.asarray(jnp.pi**2, s2.dtype), r * r * s2)
 
-    def _angle_parts(self, x, y, atan2=nx.atan2):
+    def _angle_parts(self, x, y):
         """P_x y (written with y − x: accurate for y near x), sin²θ = |P_x y|², cos θ, and
         ``_ratio``'s masks, safe sin²θ and θ / sin θ."""
         w, s2 = projected(x, y)
         c = _dot(x, y)
-        return (w, s2, c, *self._ratio(s2, c, atan2))
+        return (w, s2, c, *self._ratio(s2, c))
 
     @staticmethod
-    def _ratio(s2, c, atan2=nx.atan2):
+    def _ratio(s2, c):
         """θ / sin θ from sin²θ and cos θ, guarded: the series near θ = 0, finite at the
         antipode (where the caller chooses). Returns the series mask, the antipode mask, sin²θ
-        with 1 where either holds (safe to divide by) and the ratio. ``atan2``: the written-out
-        one (``_numerics.atan2``) or, where a Hessian's entries consume the ratio, XLA's
-        (``sqdist_derivatives``, ``_theta_over_sin``: there XLA:CPU fused the written-out one
-        into its consumers, and the paper's example's gradient + Hessian took 1.10× as long)."""
+        with 1 where either holds (safe to divide by) and the ratio."""
         near = (s2 < nx.series_threshold(s2.dtype)) & (c > 0)
         far = antipodal(s2, c)
         safe = jnp.where(near | far, jnp.ones_like(s2), s2)
-        r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), atan2(jnp.sqrt(safe), c) * nx.inv_sqrt(safe))
+        r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) * nx.inv_sqrt(safe))
         return near, far, safe, r
 
     def retraction_derivatives(self, x, basis):
@@ -267,7 +264,7 @@ class Sphere(Manifold):
         """r = θ / sin θ (``_ratio``) and its first two derivatives in c = cos θ, from sin²θ
         and cos θ: r' = −(1 − c r) / sin²θ, r'' = (r + 3 c r') / sin²θ (series in sin²θ near
         θ = 0; finite at the antipode)."""
-        near, _, safe, r = cls._ratio(s2, c, jnp.arctan2)
+        near, _, safe, r = cls._ratio(s2, c)
         if not series:
             d = jnp.where(near, -0.5 * nx.poly(s2, _PHI2), -(1.0 - c * r) / safe)
             return r, d, jnp.where(near, nx.poly(s2, _R2), (r + 3.0 * c * d) / safe)
@@ -284,7 +281,7 @@ class Sphere(Manifold):
         # θ² = φ(c), c = ⟨a, b⟩ of the retracted points a = x + bxᵀ z₀ − ½|z₀|² x + O(3), b alike:
         # ∇c = (bx y, by x), ∇²c = [[−c I, bx byᵀ], [by bxᵀ, −c I]], φ' = −2 θ/sin θ and
         # φ'' = 2 (1 − c θ/sin θ) / sin²θ, both smooth in sin²θ (series near θ = 0).
-        _, s2, c, near, _, safe, r = self._angle_parts(x, y, jnp.arctan2)  # at the antipode: finite values
+        _, s2, c, near, _, safe, r = self._angle_parts(x, y)  # at the antipode: finite values
         dtype = s2.dtype
         p1 = -2.0 * r
         p2 = jnp.where(near, nx.poly(s2, _PHI2), 2.0 * (1.0 - c * r) / safe)
@@ -296,7 +293,7 @@ class Sphere(Manifold):
         return pair_blocks(p1 * dcx, p1 * dcy, cxx, p2 * dcx[:, None] * dcy[None] + p1 * cxy, cyy)
 
     def dist(self, x, y):
-        return nx.atan2(nx.safe_norm(projected(x, y)[1]), _dot(x, y))
+        return jnp.arctan2(nx.safe_norm(projected(x, y)[1]), _dot(x, y))
 
     def inner(self, x, u, v):
         return _dot(u, v)
