@@ -270,7 +270,8 @@ def _step(prob, tol, max_iter: int, max_step, batched: bool, s: State) -> State:
     nothing either (the solve serves the rounding-floor test, which the gradient test
     overrides); the paper's example at N = 128 saved one factorisation and one trial per solve."""
     start = s.first
-    scale = jnp.mean(jnp.abs(jnp.diagonal(s.hess[0], axis1=1, axis2=2)))
+    diag = s.hess[0]  # the mean |H_ii|, without ``jnp.diagonal``'s gather
+    scale = jnp.sum(jnp.abs(diag * jnp.eye(diag.shape[-1], dtype=diag.dtype))) / (diag.shape[0] * diag.shape[-1])
     # One trial per turn. At a new iterate the pure Newton step (λ = 0), taken whenever it
     # is good (ρ > 1/4), which makes convergence quadratic however large λ became; when it
     # is not and λ > 0, the damped step at the same iterate in the next turn (same

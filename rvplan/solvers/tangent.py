@@ -136,6 +136,12 @@ def retract(prob, it: Iterate, fr: Frame, Z) -> Iterate:
     return Iterate(jnp.moveaxis(path, 0, 1), v)
 
 
+def _shifted(a, N):
+    """Blocks c − 1, c and c + 1 of ``a`` for c = 1 … N − 1, as slices (indexing with an
+    ``arange`` compiles to XLA gathers: nine per turn of the banded Newton)."""
+    return a[: N - 1], a[1:N], a[2 : N + 1]
+
+
 def window_data(prob, it: Iterate, fr: Frame):
     """Per-window data of the windows c = 1 … N − 1 (blocks c − 1, c, c + 1).
 
@@ -146,9 +152,8 @@ def window_data(prob, it: Iterate, fr: Frame):
     """
     N, n = prob.steps, prob.n_agents
     nodes = jnp.moveaxis(it.path, 1, 0)
-    c = jnp.arange(1, N)
-    xs = jnp.stack([nodes[c - 1], nodes[c], nodes[c + 1]], axis=1)  # (N − 1, 3, n, *ps)
-    bs = jnp.stack([fr.nodes[c - 1], fr.nodes[c], fr.nodes[c + 1]], axis=1)
+    xs = jnp.stack(_shifted(nodes, N), axis=1)  # (N − 1, 3, n, *ps)
+    bs = jnp.stack(_shifted(fr.nodes, N), axis=1)
     fixed_end, on_end = prob.agents_in(1, 2), prob.agents_in(3, 4)
     if prob.case is None:
         free = put(jnp.ones((N - 1, 3, n), it.path.dtype), (0, 0), 0.0)
@@ -453,8 +458,7 @@ def window_values(prob, it: Iterate):
     if not M.closed_form_windows:
         return energy_at(prob, it), None
     nodes = jnp.moveaxis(it.path, 1, 0)  # (N + 1, n, *ps)
-    c = jnp.arange(1, N)
-    xs = jnp.stack([nodes[c - 1], nodes[c], nodes[c + 1]], axis=2)  # (N − 1, n, 3, *ps)
+    xs = jnp.stack(_shifted(nodes, N), axis=2)  # (N − 1, n, 3, *ps)
     F, scalars = M.window_scalars(h, prob.kappa, xs)  # all windows at once
     scalars = jax.tree.map(lambda a: a.T, scalars)  # (n, N − 1), as the windows' vmaps
     starts = jax.vmap(lambda x0, v0, x1: agent_start(M, h, x0, v0, x1))(prob.start, prob.start_velocity, nodes[1])
