@@ -83,9 +83,9 @@ def inv_sqrt(a):
     (4096 elements inside a kernel, this machine, jax 0.10.2), whose two roundings keep it
     within 1.5 ulp. Its derivative is written in the same form (autodiff's of √a / a would
     divide by √a again). The sphere's maps and the cap's clearance use it: warm Newton solves
-    of the paper's example and the passing one at N = 128 0.88-0.93× as long (three
+    of the paper's example and the passing one at N = 128 0.91-0.97× as long (four
     processes, one core, the whole setting; the small-loops setting even), and none of the
-    solver's program's 26 ``rsqrt`` left in its loop.
+    solver's program's 26 ``rsqrt`` left in its loop. 0 gives NaN (0 / 0), not ∞.
 
     Tried and not kept: float64 ``atan2``, ``sin`` and ``cos``, which XLA:CPU also evaluates an
     element at a time (17.6, 11.5, 11.2 ns an element), written out (Cephes' rational
