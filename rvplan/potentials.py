@@ -91,16 +91,18 @@ class _Obstacle:
     def value(self, M, x):
         return self.of_clearance(self.clearance(M, x))
 
-    def clearance_derivatives(self, M, x, B, D, T):
+    def clearance_derivatives(self, M, x, B, D, T, clearance=None):
         """The clearance at x and its gradient (m,) and Hessian (m, m) at z = 0 in the
         coordinates z of R(x, Σ z_k B_k) (R the retraction; D (m, *ps), T (m, m, *ps) its
-        derivatives there). Autodiff here; ``Disk`` and ``Cap`` write them out."""
+        derivatives there). Autodiff here; ``Disk`` and ``Cap`` write them out. ``clearance``:
+        its value at x where the caller has it (J_h's), returned as it is, or None."""
 
         def f(z):
             return self.clearance(M, M.retraction(x, jnp.tensordot(z, B, axes=1)))
 
         z = jnp.zeros(B.shape[0], jnp.result_type(x, B))
-        return self.clearance(M, x), jax.grad(f)(z), jax.hessian(f)(z)
+        s = self.clearance(M, x) if clearance is None else clearance
+        return s, jax.grad(f)(z), jax.hessian(f)(z)
 
     def barrier_derivatives(self, b):
         """V and its first two derivatives as functions of the clearance, at b."""
@@ -218,14 +220,15 @@ class Disk(_Obstacle):
         q = position(M, x) - self.center
         return sum_last(q * q) - (self.agent_radius + self.radius) ** 2
 
-    def clearance_derivatives(self, M, x, B, D, T):
+    def clearance_derivatives(self, M, x, B, D, T, clearance=None):
         # ‖q − c‖² − R² with q the position: ∇ = 2 ⟨D_q, q − c⟩, ∇² = 2 D_q D_qᵀ + 2 ⟨T_q, q − c⟩
         k = jnp.size(self.center)
         u = position(M, x) - self.center
         Dq, Tq = D[..., :k], T[..., :k]
         grad = 2.0 * sum_last(Dq * u)
         hess = 2.0 * sum_last(Dq[:, None, :] * Dq[None]) + 2.0 * sum_last(Tq * u)
-        return sum_last(u * u) - (self.agent_radius + self.radius) ** 2, grad, hess
+        s = sum_last(u * u) - (self.agent_radius + self.radius) ** 2 if clearance is None else clearance
+        return s, grad, hess
 
     def lipschitz_gap(self, M, x):
         """‖q − c‖ − (d + r): positive exactly where ``clearance`` is, 1-Lipschitz in q."""
@@ -296,11 +299,12 @@ class Cap(_Obstacle):
         """θ − r itself: 1-Lipschitz in the geodesic distance."""
         return self.clearance(M, x)
 
-    def clearance_derivatives(self, M, x, B, D, T):
+    def clearance_derivatives(self, M, x, B, D, T, clearance=None):
         # θ = arccos p, p = ⟨x, c⟩: θ' = −1/sin θ, θ'' = −cos θ/sin³θ; ∇p = ⟨D, c − x⟩
         # (⟨D, x⟩ = 0), ∇²p = ⟨T, c⟩; sin θ = ‖P_x c‖ without cancellation. At the centre
         # and its antipode θ is not smooth: finite values there (a node at the centre is
-        # inside the cap).
+        # inside the cap). With the clearance given (J_h's) θ's arctangent is not taken
+        # (XLA:CPU's float64 atan2 runs an element at a time, 17.6 ns).
         d = self.center - x
         w = d - sum_last(x * d) * x
         s2 = sum_last(w * w)
@@ -310,8 +314,8 @@ class Cap(_Obstacle):
         t1, t2 = -inv_sin, -p * inv_sin / safe
         gp = sum_last(D * d)
         hp = sum_last(T * self.center)
-        theta = jnp.arctan2(jnp.sqrt(s2), p)
-        return theta - self.radius, t1 * gp, t2 * gp[:, None] * gp[None] + t1 * hp
+        s = jnp.arctan2(jnp.sqrt(s2), p) - self.radius if clearance is None else clearance
+        return s, t1 * gp, t2 * gp[:, None] * gp[None] + t1 * hp
 
     @staticmethod
     def segment_length(M, x, y):
@@ -464,16 +468,21 @@ class Collision:
 
     def gap(self, M, x, y):
         """d_ij² − (2d)²: positive when the pair is apart."""
-        return self.sqdist(M, x, y) - (2.0 * self.radius) ** 2
+        return self.gap_of_sqdist(self.sqdist(M, x, y))
 
-    def gap_derivatives(self, M, x, bx, y, by):
+    def gap_of_sqdist(self, sq):
+        """The gap of a pair d_ij² = sq apart."""
+        return sq - (2.0 * self.radius) ** 2
+
+    def gap_derivatives(self, M, x, bx, y, by, sqdist=None):
         """The gap's gradient (2, m) and Hessian (2, m, 2, m) in the pair's tangent coordinates
-        (``Manifold.sqdist_derivatives``; on SE(2) those of the plane distance)."""
+        (``Manifold.sqdist_derivatives``; on SE(2) those of the plane distance). ``sqdist``:
+        the pair's ``sqdist`` where the caller has it (J_h's), or None."""
         if _positions_only(M):  # positions move linearly in the flat coordinates (SE(2), SE(3))
             k, D = M.position_size, M.point_shape[0]
             w = jnp.asarray([1.0] * k + [0.0] * (D - k), dtype=jnp.result_type(x, bx))
             return quadratic_pair_derivatives(x, bx, y, by, w)
-        return M.sqdist_derivatives(x, bx, y, by)
+        return M.sqdist_derivatives(x, bx, y, by, sqdist=sqdist)
 
     def _profile(self, s):
         ok = s > 0

@@ -166,16 +166,23 @@ def test_banded_hessian_matches_finite_differences_and_dense_autodiff(case):
 
 def test_window_values_are_J_h_and_their_scalars_the_hessians():
     # The Newton trials are scored by ``window_values`` (the windows written out) and their
-    # linearisation reuses its scalars: J_h to rounding in every case, with a V(X, t), on
-    # SE(2), and with a segment of exactly antipodal nodes (log's fallback direction); the
-    # same gradient and bands as without the scalars.
+    # linearisation reuses its scalars (the windows', the nodes' clearances and pair
+    # distances): J_h to rounding in every case, with a V(X, t), on SE(2), and with a segment
+    # of exactly antipodal nodes (log's fallback direction); the same gradient and bands as
+    # without the scalars, with caps and pairs on S² (also a moving cap and three agents) and
+    # disks and pairs on SE(2).
     sphere = [two_agents_on_sphere(case, N=6) for case in (1, 2, 3, 4)]
     timed = two_agents_on_sphere(1, N=6, potential=lambda X, t: 0.2 * t * jnp.sum(X[:, 2]))
-    from rvplan.examples import se2_example
+    from rvplan.examples import ring_example, se2_example
 
     plane = se2_example(steps=6)  # SE(2): a flat space with a weighted metric, disks
+    # three agents (three pairs, a collision cut-off) beside a moving cap
+    cap = rv.Cap(jnp.array([0.0, 0.0, 1.0]), 0.3, 0.01, velocity=jnp.array([0.2, 0.0, 0.0]))
+    three = ring_example(n_agents=3, steps=6).replace(
+        obstacles=[cap], collision=rv.Collision(sigma=0.01, radius=0.05, cutoff=1.0)
+    )
     both = jax.jit(lambda p, i: (tg.window_values(p, i), tg.energy_at(p, i)))
-    for k, prob in enumerate([*sphere, timed, plane]):
+    for k, prob in enumerate([*sphere, timed, plane, three]):
         it = perturbed_start(prob, seed=k, size=0.02)
         paths = [it.path]
         if isinstance(prob.manifold, rv.Sphere):  # node 3 of agent 0 at the antipode of node 2
@@ -184,11 +191,14 @@ def test_window_values_are_J_h_and_their_scalars_the_hessians():
             (J, _), J_h = both(prob, it._replace(path=path))
             assert np.isfinite(float(J_h))
             np.testing.assert_allclose(float(J), float(J_h), rtol=1e-13, err_msg=f"problem {k}")
-    for prob in (sphere[0], sphere[2]):  # the end node fixed, on S (the windows' two forms)
+    assert tg.window_values(timed, perturbed_start(timed))[1].nodes is None  # a user V: autodiff
+    # the end node fixed, on S (the windows' two forms), three agents, SE(2)
+    for prob in (sphere[0], sphere[2], three, plane):
         it = perturbed_start(prob, seed=5, size=0.02)
         fr = tg.frame(prob, it)
         values = jax.jit(lambda p, i: tg.window_values(p, i))
         _, scalars = values(prob, it)
+        assert scalars.nodes is not None
         with_scalars = jax.jit(lambda p, i, f, s: tg.gradient_and_hessian(p, i, f, scalars=s))(prob, it, fr, scalars)
         plain = jax.jit(tg.gradient_and_hessian)(prob, it, fr)
         scale = float(jnp.max(jnp.abs(plain[1][0])))

@@ -176,11 +176,12 @@ class Manifold(abc.ABC):
         v = self.log(x, y)
         return self.inner(x, v, v)
 
-    def sqdist_derivatives(self, x, bx, y, by):
+    def sqdist_derivatives(self, x, bx, y, by, sqdist=None):
         """Gradient (2, m) and Hessian (2, m, 2, m) at z = 0 of
         d(R(x, Σ z₀ₖ bxₖ), R(y, Σ z₁ₖ byₖ))² (bx, by: orthonormal tangent bases (m, *ps) at x
         and y, R the retraction): a pair term's derivatives in its nodes' tangent
-        coordinates (Newton–CG). Autodiff here; flat spaces and the sphere write it out."""
+        coordinates (Newton–CG). Autodiff here; flat spaces and the sphere write it out.
+        ``sqdist``: d(x, y)² where the caller has it (a closed form may reuse it), or None."""
 
         def f(z):
             a = self.retraction(x, jnp.tensordot(z[0], bx, axes=1))

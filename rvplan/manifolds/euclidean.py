@@ -60,7 +60,7 @@ class _Flat(Manifold):
     def egrad_to_rgrad(self, x, g):
         return g / self._w(g)
 
-    def sqdist_derivatives(self, x, bx, y, by):
+    def sqdist_derivatives(self, x, bx, y, by, sqdist=None):
         return quadratic_pair_derivatives(x, bx, y, by, self._w(x))
 
     def retraction_derivatives(self, x, basis):

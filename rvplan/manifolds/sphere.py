@@ -134,14 +134,16 @@ class Sphere(Manifold):
         return (w, s2, c, *self._ratio(s2, c))
 
     @staticmethod
-    def _ratio(s2, c):
+    def _ratio(s2, c, theta2=None):
         """θ / sin θ from sin²θ and cos θ, guarded: the series near θ = 0, finite at the
         antipode (where the caller chooses). Returns the series mask, the antipode mask, sin²θ
-        with 1 where either holds (safe to divide by) and the ratio."""
+        with 1 where either holds (safe to divide by) and the ratio. ``theta2``: θ² where the
+        caller has it (``sqdist``'s), which spares the arctangent."""
         near = (s2 < nx.series_threshold(s2.dtype)) & (c > 0)
         far = antipodal(s2, c)
         safe = jnp.where(near | far, jnp.ones_like(s2), s2)
-        r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), jnp.arctan2(jnp.sqrt(safe), c) * nx.inv_sqrt(safe))
+        theta = jnp.arctan2(jnp.sqrt(safe), c) if theta2 is None else jnp.sqrt(theta2)
+        r = jnp.where(near, nx.poly(s2, nx.ASIN_OVER_S), theta * nx.inv_sqrt(safe))
         return near, far, safe, r
 
     def retraction_derivatives(self, x, basis):
@@ -277,11 +279,14 @@ class Sphere(Manifold):
         R0, R1, R2 = _short_ratios(s2, c)
         return jnp.where(short, R0, r), jnp.where(short, R1, d), jnp.where(short, R2, dd)
 
-    def sqdist_derivatives(self, x, bx, y, by):
+    def sqdist_derivatives(self, x, bx, y, by, sqdist=None):
         # θ² = φ(c), c = ⟨a, b⟩ of the retracted points a = x + bxᵀ z₀ − ½|z₀|² x + O(3), b alike:
         # ∇c = (bx y, by x), ∇²c = [[−c I, bx byᵀ], [by bxᵀ, −c I]], φ' = −2 θ/sin θ and
-        # φ'' = 2 (1 − c θ/sin θ) / sin²θ, both smooth in sin²θ (series near θ = 0).
-        _, s2, c, near, _, safe, r = self._angle_parts(x, y)  # at the antipode: finite values
+        # φ'' = 2 (1 − c θ/sin θ) / sin²θ, both smooth in sin²θ (series near θ = 0). With θ²
+        # given (``sqdist``) θ/sin θ is √θ² / sin θ: no arctangent (XLA:CPU's float64 atan2
+        # runs an element at a time, 17.6 ns).
+        s2, c = projected(x, y)[1], _dot(x, y)
+        near, _, safe, r = self._ratio(s2, c, sqdist)  # at the antipode: finite values
         dtype = s2.dtype
         p1 = -2.0 * r
         p2 = jnp.where(near, nx.poly(s2, _PHI2), 2.0 * (1.0 - c * r) / safe)

@@ -36,10 +36,11 @@ from ..energy import (
     has_potential,
     node_potential,
     potential_sum,
+    trapezoid_weights,
 )
 from ..manifolds._numerics import put
 from ..potentials import obstacle_groups
-from ..problem import flag_array, flag_axis, interior_times, pick
+from ..problem import flag_array, flag_axis, interior_times, node_times, pick
 from ..sets import Mixed
 
 
@@ -48,6 +49,16 @@ class Iterate(NamedTuple):
 
     path: jax.Array  # (n, N + 1, *ps)
     v_end: jax.Array  # (n, *ps)
+
+
+class Scalars(NamedTuple):
+    """What ``window_values`` hands a linearisation at the same iterate: the windows' scalars
+    (``Manifold.window_scalars``', (n, N − 1) each) and the interior nodes' clearances and
+    pair distances (``node_gaps``', node axis first; None without obstacles and pairs or
+    with a user V)."""
+
+    windows: object
+    nodes: object
 
 
 class Frame(NamedTuple):
@@ -254,37 +265,68 @@ def _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars=None):
     return jax.vmap(windows, in_axes=(2, 2, 2, 0))(xs, D, T, scalars)
 
 
-def _potential_derivatives(prob, X, B, t=None):
+def node_gaps(prob, X, t=None):
+    """One node's clearances (an (o, n) array for each of ``obstacle_groups``) and its pairs'
+    squared distances (P,) (the pairs i < j; None without pairs): its V is a function of
+    them (``gaps_value``), and ``_potential_derivatives`` reuses them."""
+    M = prob.manifold
+    clear = tuple(
+        jax.vmap(lambda ob: jax.vmap(lambda x: ob.at(M, t).clearance(M, x))(X))(group)
+        for group in obstacle_groups(prob.obstacles)
+    )
+    col, n = prob.collision, X.shape[0]
+    if col is None or n < 2:
+        return clear, None
+    i, j = np.triu_indices(n, 1)
+    return clear, jax.vmap(lambda a, b: col.sqdist(M, a, b))(X[i], X[j])
+
+
+def gaps_value(prob, gaps):
+    """V (no user V) at one node from its ``node_gaps``: ``node_potential``'s to rounding."""
+    clear, sq = gaps
+    groups = obstacle_groups(prob.obstacles)
+    V = sum(jnp.sum(jax.vmap(lambda ob, c: ob.of_clearance(c))(g, c)) for g, c in zip(groups, clear))
+    if sq is not None:
+        V = V + jnp.sum(prob.collision.of_gap(prob.collision.gap_of_sqdist(sq)))
+    return V
+
+
+def _potential_derivatives(prob, X, B, t=None, gaps=None):
     """h V at one node (time t): gradient (n, m) and Hessian (n, m, n, m) in the agents' tangent
     coordinates, V = Σ obstacles G(s(x_i)) + Σ_{i<j} G(s(x_i, x_j)) composed by the chain rule
     from the clearances' and gaps' derivatives (``clearance_derivatives``, the collision's
     ``gap_derivatives``; written out for the built-in shapes and spaces) and the barriers'
-    scalar derivatives (no user potential: that is differentiated by autodiff)."""
+    scalar derivatives (no user potential: that is differentiated by autodiff). ``gaps``: the
+    node's ``node_gaps`` where the caller has them (J_h's at the same nodes), or None: on the
+    sphere they spare the caps' and the pairs' arctangents."""
     M, h = prob.manifold, prob.h
     n, m = B.shape[0], M.dim
     D, T = jax.vmap(M.retraction_derivatives)(X, B)
     g = jnp.zeros((n, m), X.dtype)
     diag = jnp.zeros((n, m, m), X.dtype)
-    for group in obstacle_groups(prob.obstacles):
+    groups = obstacle_groups(prob.obstacles)
+    clear, sq = (None, None) if gaps is None else gaps
+    clear = [None] * len(groups) if clear is None else clear
+    for group, known in zip(groups, clear):
 
-        def one(ob, x, b, d, t2):
-            s, gs, Hs = ob.clearance_derivatives(M, x, b, d, t2)
+        def one(ob, x, b, d, t2, s):
+            s, gs, Hs = ob.clearance_derivatives(M, x, b, d, t2, clearance=s)
             _, G1, G2 = ob.barrier_derivatives(s)
             return G1 * gs, G2 * gs[:, None] * gs[None] + G1 * Hs
 
-        per = jax.vmap(lambda ob: jax.vmap(lambda *a: one(ob.at(M, t), *a))(X, B, D, T))(group)
+        per = jax.vmap(lambda ob, s: jax.vmap(lambda *a: one(ob.at(M, t), *a))(X, B, D, T, s))(group, known)
         g, diag = g + jnp.sum(per[0], axis=0), diag + jnp.sum(per[1], axis=0)
     H = _per_agent(diag)
     col = prob.collision
     if col is not None and n > 1:
         i, j = np.triu_indices(n, 1)
 
-        def pair(xa, ba, xb, bb):
-            gs, Hs = col.gap_derivatives(M, xa, ba, xb, bb)
-            _, G1, G2 = col.barrier_derivatives(col.gap(M, xa, xb))
+        def pair(xa, ba, xb, bb, q):
+            gs, Hs = col.gap_derivatives(M, xa, ba, xb, bb, sqdist=q)
+            _, G1, G2 = col.barrier_derivatives(col.gap(M, xa, xb) if q is None else col.gap_of_sqdist(q))
             return G1 * gs, G2 * gs[:, :, None, None] * gs[None, None] + G1 * Hs
 
-        gp, Hp = jax.vmap(pair)(X[i], B[i], X[j], B[j])  # (P, 2, m), (P, 2, m, 2, m)
+        gp, Hp = jax.vmap(pair)(X[i], B[i], X[j], B[j], sq)  # (P, 2, m), (P, 2, m, 2, m)
         eye = jnp.eye(n, dtype=X.dtype)
         E = jnp.stack([eye[i], eye[j]], axis=1)  # (P, 2, n): the pair's agents, one-hot
         g = g + jnp.sum(E[:, :, :, None] * gp[:, :, None, :], axis=(0, 1))
@@ -356,16 +398,17 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True, scalars
     autodiff through log), and without a user potential the interior nodes' potentials are
     composed from the clearances' and gaps' derivatives (``_potential_derivatives``);
     ``closed_form=False`` differentiates all of them by autodiff (the tests' oracle).
-    ``scalars``: the windows' ``window_values`` at ``it`` (their ratios), or None.
+    ``scalars``: ``window_values``' at ``it`` (``Scalars``), or None.
     """
     n, N, m = prob.n_agents, prob.steps, prob.manifold.dim
     b = n * m
     dtype = it.path.dtype
     xs, bs, free, on_set = window_data(prob, it, fr)
+    scalars = Scalars(None, None) if scalars is None else scalars
 
     # (n, N − 1, 3, m) and (n, N − 1, 3, m, 3, m)
     if closed_form and prob.manifold.closed_form_windows:
-        g_a, H_a = _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars)
+        g_a, H_a = _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars.windows)
     else:
         g_a, H_a = _windows_autodiff(prob, xs, bs, free, on_set, fr)
     eye_n = jnp.eye(n, dtype=dtype)
@@ -378,7 +421,9 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True, scalars
     nodes = jnp.moveaxis(it.path, 1, 0)
     times = interior_times(prob, dtype)
     if has_potential(prob) and closed_form and prob.potential is None:
-        g_p, H_p = jax.vmap(lambda x, B, t: _potential_derivatives(prob, x, B, t))(nodes[1:N], fr.nodes[1:N], times)
+        g_p, H_p = jax.vmap(lambda x, B, t, q: _potential_derivatives(prob, x, B, t, q))(
+            nodes[1:N], fr.nodes[1:N], times, scalars.nodes
+        )
         g_w = put(g_w, (slice(None), 1), g_p.reshape(N - 1, b), add=True)
         H_w[1, 1] = H_w[1, 1] + H_p.reshape(N - 1, b, b)
     elif has_potential(prob):
@@ -450,10 +495,12 @@ def energy_at(prob, it: Iterate):
 
 def window_values(prob, it: Iterate):
     """J_h at ``it`` with the windows c = 1 … N − 1 written out (``Manifold.window_scalars``), and
-    their scalars (n, N − 1) for ``gradient_and_hessian`` at ``it`` to reuse; ``energy_at`` and
-    None where the manifold has no closed-form windows. The same J_h to rounding: a Newton
-    trial scored by it passes the windows' transcendental work (on the sphere θ / sin θ and
-    its derivatives, two of each window's logs) to its linearisation, where it is taken."""
+    the ``Scalars`` for ``gradient_and_hessian`` at ``it`` to reuse; ``energy_at`` and None
+    where the manifold has no closed-form windows. The same J_h to rounding: a Newton trial
+    scored by it passes the windows' transcendental work (on the sphere θ / sin θ and its
+    derivatives, two of each window's logs) and, without a user V, the nodes' clearances and
+    pair distances (``node_gaps``: on the sphere the caps' and pairs' arctangents) to its
+    linearisation, where it is taken."""
     M, N, h = prob.manifold, prob.steps, prob.h
     if not M.closed_form_windows:
         return energy_at(prob, it), None
@@ -464,9 +511,15 @@ def window_values(prob, it: Iterate):
     starts = jax.vmap(lambda x0, v0, x1: agent_start(M, h, x0, v0, x1))(prob.start, prob.start_velocity, nodes[1])
     J = jnp.sum(F) + jnp.sum(starts)
     J = J + end_kinetic(prob, nodes[N - 1], nodes[N], it.v_end)
-    if has_potential(prob):
+    gaps = None
+    if has_potential(prob) and prob.potential is None:  # potential_sum's, through the gaps
+        at = jnp.concatenate([prob.start[None], nodes[1:]])
+        every = jax.vmap(lambda X, t: node_gaps(prob, X, t))(at, node_times(prob, it.path.dtype))
+        J = J + jnp.sum(trapezoid_weights(prob, it.path.dtype) * jax.vmap(lambda q: gaps_value(prob, q))(every))
+        gaps = jax.tree.map(lambda a: a[1:N], every)
+    elif has_potential(prob):
         J = J + potential_sum(prob, it.path)
-    return J, scalars
+    return J, Scalars(scalars, gaps)
 
 
 def clear_where_feasible(prob, path, J):
