@@ -3,7 +3,7 @@ and timed at a converged solution, beside the whole iteration.
 
 Parts, as the Newton program runs them once per iteration (``rvplan/solvers/newton.py``):
 frame (tangent bases), gradient and banded Hessian (the windows, node potentials, a_0 and the
-end window, ``tangent.gradient_and_hessian``, given the windows' scalars of the trial's J_h),
+end window, ``tangent.gradient_and_hessian``, given the scalars of the trial's J_h: ``tangent.Scalars``),
 banded Cholesky factorisation and solve, retraction of the step, J_h at the trial's nodes with
 the windows' scalars (``tangent.window_values``), the segment test of the trial
 (``clearance.segments_clear``). Each is its own jitted program here, so the sum of the parts
@@ -19,7 +19,8 @@ start, ``IN_KERNEL_SOLVES`` solves in one kernel), per iteration. Times the part
 solve (the paper's example at N = 128: 10 Hessians, 13 factorisations, 10 trials for 9
 iterations; 14 and 11 before issue 19's stop 44, whose stopping turn solves and tries nothing) and
 they account for the whole. (Since stop 45 a trial's J_h is ``window_values``, whose ratios the
-Hessian of a taken trial reuses: J_h by ``log`` and the Hessian's own ratios are no longer run.)
+Hessian of a taken trial reuses: J_h by ``log`` and the Hessian's own ratios are no longer run;
+since stop 47 its nodes' clearances and pair distances too, ``tangent.node_gaps``.)
 
 Problems (N = 128 unless ``--steps``): the paper's S² example (``sphere_example``) and two agents
 passing beside a polar cap (``passing_example``: κ = 0.1, σ = 0.5, τ = 1e-3), the issue's two.

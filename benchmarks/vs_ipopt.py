@@ -24,7 +24,10 @@ Solvers, each minimising the same discrete energy J_h (DESIGN.md §2) from the s
   parametrised as y/‖y‖ (the first-order baseline).
 
 Times are medians over ``--repeats`` warm runs after a first one (compile/setup time reported
-apart). Final J_h of every solver is evaluated by ``rv.energy`` on its path (IPOPT's nodes
+apart), the solvers' runs interleaved round by round (rvplan, IPOPT, FATROP, again): each median
+samples the same minutes of the host, whose speed moves in stretches of seconds (a solver's 31
+repeats run back to back fell in one stretch or the other: the medians of two runs minutes apart
+moved by up to 1.6×). Final J_h of every solver is evaluated by ``rv.energy`` on its path (IPOPT's nodes
 projected onto the sphere), and the table prints each baseline's |ΔJ|/J against rvplan's and
 rvplan's speed-up against the faster of IPOPT and FATROP. Writes benchmarks/results/vs_ipopt.json
 and .png and prints a table.
@@ -259,21 +262,28 @@ def fatrop_solver(prob, constrained):
     return solve, guesses, path_of
 
 
-def _warm(call, repeats):
-    """``call()`` once, then ``repeats`` more times: (its last result, the median time of the
-    warm repeats)."""
-    times, out = [], None
-    for _ in range(repeats + 1):
-        t0 = time.perf_counter()
-        out = call()
-        times.append(time.perf_counter() - t0)
-    return out, float(np.median(times[1:]))
+def _interleaved(solvers, repeats):
+    """Every solver's call once (a warm-up), then ``repeats`` rounds of one timed call of each
+    in turn. ``solvers``: name -> (call, seconds(result, wall time)). Returns name -> (its last
+    result, the median of its timed calls)."""
+    last = {name: call() for name, (call, _) in solvers.items()}
+    times = {name: [] for name in solvers}
+    for _ in range(repeats):
+        for name, (call, seconds) in solvers.items():
+            t0 = time.perf_counter()
+            last[name] = call()
+            times[name].append(seconds(last[name], time.perf_counter() - t0))
+    return {name: (last[name], float(np.median(times[name]))) for name in solvers}
 
 
-def _ipopt(prob, init, repeats, constrained):
-    """CasADi + IPOPT on the problem's J_h from ``init`` (built once, then re-solved warm):
-    the row's dict. ``constrained``: the barriers one-sided (``one_sided``), for a hard start
-    beside a barrier whose inside IPOPT would otherwise enter."""
+def _wall(result, wall):
+    return wall
+
+
+def _ipopt(prob, init, constrained):
+    """CasADi + IPOPT on the problem's J_h from ``init``, built once: (a warm solve, the row's
+    dict from its result and time). ``constrained``: the barriers one-sided (``one_sided``),
+    for a hard start beside a barrier whose inside IPOPT would otherwise enter."""
     N = prob.steps
     t0 = time.perf_counter()
     Z, J, g = casadi_problem(prob)
@@ -284,39 +294,45 @@ def _ipopt(prob, init, repeats, constrained):
     solver = ca.nlpsol("ipopt", "ipopt", {"x": Z, "f": J, "g": g}, opts)
     setup = time.perf_counter() - t0
     z0 = init[:, 1:-1].reshape(-1)
-    res, solve_s = _warm(lambda: solver(x0=z0, lbg=lbg, ubg=ubg), repeats)
-    stats = solver.stats()
-    zs = np.asarray(res["x"]).reshape(prob.n_agents, N - 1, 3)
-    zs = zs / np.linalg.norm(zs, axis=-1, keepdims=True)
-    path = init.copy()
-    path[:, 1:-1] = zs
-    return dict(
-        status=stats["return_status"],
-        iterations=int(stats["iter_count"]),
-        energy=float(rv.energy(prob, path)),
-        setup_s=setup,
-        solve_s=solve_s,
-    )
+
+    def row(res, solve_s):
+        stats = solver.stats()  # the last solve's
+        zs = np.asarray(res["x"]).reshape(prob.n_agents, N - 1, 3)
+        zs = zs / np.linalg.norm(zs, axis=-1, keepdims=True)
+        path = init.copy()
+        path[:, 1:-1] = zs
+        return dict(
+            status=stats["return_status"],
+            iterations=int(stats["iter_count"]),
+            energy=float(rv.energy(prob, path)),
+            setup_s=setup,
+            solve_s=solve_s,
+        )
+
+    return (lambda: solver(x0=z0, lbg=lbg, ubg=ubg)), row
 
 
-def _fatrop(prob, init, repeats, constrained):
-    """FATROP on the problem's J_h from ``init`` (``fatrop_solver``, built once, re-solved warm):
-    the row's dict."""
+def _fatrop(prob, init, constrained):
+    """FATROP on the problem's J_h from ``init`` (``fatrop_solver``), built once: (a warm solve,
+    the row's dict from its result and time)."""
     t0 = time.perf_counter()
     solve, guesses, path_of = fatrop_solver(prob, constrained)
     setup = time.perf_counter() - t0
     g = guesses(init)
-    out, solve_s = _warm(lambda: solve(*g), repeats)
-    stats = solve.stats()
-    path = path_of(out)
-    path = path / np.linalg.norm(path, axis=-1, keepdims=True)
-    return dict(
-        status=f"{stats.get('unified_return_status')} (return_status {stats.get('return_status')})",
-        iterations=int(stats.get("iter_count", -1)),
-        energy=float(rv.energy(prob, path)),
-        setup_s=setup,
-        solve_s=solve_s,
-    )
+
+    def row(out, solve_s):
+        stats = solve.stats()  # the last solve's
+        path = path_of(out)
+        path = path / np.linalg.norm(path, axis=-1, keepdims=True)
+        return dict(
+            status=f"{stats.get('unified_return_status')} (return_status {stats.get('return_status')})",
+            iterations=int(stats.get("iter_count", -1)),
+            energy=float(rv.energy(prob, path)),
+            setup_s=setup,
+            solve_s=solve_s,
+        )
+
+    return (lambda: solve(*g)), row
 
 
 def _lbfgs(prob, init, max_iter):
@@ -372,18 +388,28 @@ def main():
             prob = example(steps=N)
             init = start_of(prob)
             row = dict(problem=name, steps=N, start_energy=float(rv.energy(prob, init)))
-            sol = rv.solve(prob, init=init)
-            times = [rv.solve(prob, init=init).solve_time for _ in range(args.repeats)]
+            first = rv.solve(prob, init=init)  # compiles (or loads) the solver's program
+            ipopt, ipopt_row = _ipopt(prob, init, constrained)
+            fatrop, fatrop_row = _fatrop(prob, init, constrained)
+            runs = _interleaved(
+                {
+                    "rvplan": (lambda: rv.solve(prob, init=init), lambda sol, wall: sol.solve_time),
+                    "ipopt": (ipopt, _wall),
+                    "fatrop": (fatrop, _wall),
+                },
+                args.repeats,
+            )
+            sol, solve_s = runs["rvplan"]
             row["rvplan"] = dict(
                 status=sol.status,
                 iterations=sol.iterations,
                 energy=float(sol.energy),
-                compile_s=sol.compile_time,
-                solve_s=float(np.median(times)),
-                ms_per_iteration=1e3 * float(np.median(times)) / max(sol.iterations, 1),
+                compile_s=first.compile_time,
+                solve_s=solve_s,
+                ms_per_iteration=1e3 * solve_s / max(sol.iterations, 1),
             )
-            row["ipopt"] = _ipopt(prob, init, args.repeats, constrained)
-            row["fatrop"] = _fatrop(prob, init, args.repeats, constrained)
+            row["ipopt"] = ipopt_row(*runs["ipopt"])
+            row["fatrop"] = fatrop_row(*runs["fatrop"])
             if with_lbfgs:
                 row["lbfgs"] = _lbfgs(prob, init, args.lbfgs_max_iter)
             rows.append(row)
