@@ -55,7 +55,11 @@ def gram_window_derivatives(F1, F2, X, D, TX, dot):
     0.049 ms and gradient + Hessian 0.144 -> 0.139 ms inside a kernel (the paper's example at
     N = 128), but the whole Newton solve inside one kernel 1.07-1.09× (paper) and 1.10×
     (passing) the time, and warm solves 1.05-1.10× (three processes): in the solver's program
-    XLA fused it otherwise (277 kernels against 274).
+    XLA fused it otherwise (277 kernels against 274). Nor every entry a scalar of its own (the
+    contraction as elementwise products and sums over Python lists, the zeros left out, the
+    Hessian stacked at the end; issue 19's stop 47): one agent's 127 windows alone 43 -> 39 µs
+    inside a kernel in a slow hour, but warm solves of the paper's example and the passing one
+    at N = 128 1.18× and 1.16× as long (whole setting, one core, alternating in one process).
     """
     m = D.shape[1]
     zero = jnp.zeros((m,), F1.dtype)
