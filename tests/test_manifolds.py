@@ -1,5 +1,7 @@
 """Property tests of every manifold: axioms, curvature identities, autodiff, batching."""
 
+import decimal
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -347,13 +349,30 @@ def test_the_antipodes_fallback_direction_is_the_projected_smallest_axis(n):
     np.testing.assert_allclose(np.sum(got * X, -1), 0.0, atol=1e-15)
 
 
+def _ratios_to_50_digits(theta):
+    """θ / sin θ, r' = −(1 − cos θ r) / sin²θ and r'' = (r + 3 cos θ r') / sin²θ at the float θ
+    (|θ| ≤ 0.3), in 50-digit decimal arithmetic (sin and cos from their Taylor series): the
+    exact forms without their float64 cancellation."""
+    with decimal.localcontext() as ctx:
+        ctx.prec = 50
+        t = decimal.Decimal(float(theta))  # exact
+        sin, cos, term_s, term_c = decimal.Decimal(0), decimal.Decimal(0), t, decimal.Decimal(1)
+        for k in range(25):  # t^50 / 50! < 1e-90
+            sin, cos = sin + term_s, cos + term_c
+            term_s = -term_s * t * t / ((2 * k + 2) * (2 * k + 3))
+            term_c = -term_c * t * t / ((2 * k + 1) * (2 * k + 2))
+        r = t / sin
+        d = -(1 - cos * r) / (sin * sin)
+        return float(r), float(d), float((r + 3 * cos * d) / (sin * sin))
+
+
 def test_sphere_window_ratios_series_agree_with_the_exact_forms():
     # θ / sin θ and its c-derivatives r', r'' (the windows' Hessian) from their series where
     # sin²θ < SHORT: the 4-term series to rounding at θ < 0.005 (its truncation ~1e-18 there),
-    # the exact forms r' = −(1 − c r) / s, r'' = (r + 3 c r') / s where their cancellation is
-    # small (θ ≥ 0.1: r's rounding δ ≈ 2e-16 grows to ~3δ / s in r' and ~9δ / s² in r'', 1e-11
-    # at θ = 0.125, s = 0.0155; the series are within 6e-16 of mpmath's there), and both forms
-    # on either side of the switch.
+    # the exact forms r' = −(1 − c r) / s, r'' = (r + 3 c r') / s evaluated to 50 digits
+    # (``_ratios_to_50_digits``) for 0.1 ≤ θ < the switch, and both float64 forms on either
+    # side of the switch (θ ≥ 0.19, where their cancellation is small: r's rounding δ grows to
+    # ~3δ / s in r' and ~9δ / s² in r'', 1.1e-11 at θ = 0.1, 2e-12 at the switch).
     from rvplan.manifolds import sphere as sph
 
     def at(theta):
@@ -364,10 +383,16 @@ def test_sphere_window_ratios_series_agree_with_the_exact_forms():
     four = sph.Sphere._theta_over_sin(*at(small), series=False)  # the 4-term series there
     for a, b in zip(series, four):
         np.testing.assert_allclose(a, b, rtol=2e-15)
-    wide = jnp.asarray(np.linspace(0.1, np.arcsin(np.sqrt(sph.SHORT)) * (1 - 1e-9), 50))
-    exact = sph.Sphere._theta_over_sin(*at(wide), series=False)
-    for a, b, tol in zip(sph._short_ratios(*at(wide)), exact, (1e-15, 1e-13, 3e-11)):
+    switch = np.arcsin(np.sqrt(sph.SHORT)) * (1 - 1e-9)
+    wide = np.linspace(0.1, switch, 50)
+    reference = np.array([_ratios_to_50_digits(t) for t in wide]).T
+    for a, b, tol in zip(sph._short_ratios(*at(jnp.asarray(wide))), reference, (1e-15, 1e-15, 2e-14)):
         np.testing.assert_allclose(a, b, rtol=tol)
+    near_switch = jnp.asarray(np.linspace(0.19, switch, 20))
+    exact = sph.Sphere._theta_over_sin(*at(near_switch), series=False)
+    for a, b, tol in zip(sph._short_ratios(*at(near_switch)), exact, (1e-15, 1e-13, 1e-11)):
+        np.testing.assert_allclose(a, b, rtol=tol)
+    wide = jnp.asarray(wide)
     # the elementwise choice and the windows' array-wide branch give the same ratios
     both = jnp.concatenate([small, wide, jnp.asarray([0.3, 1.0, 2.5])])
     chosen = sph.Sphere._theta_over_sin(*at(both))
