@@ -20,7 +20,7 @@ solve (the paper's example at N = 128: 10 Hessians, 13 factorisations, 10 trials
 iterations; 14 and 11 before issue 19's stop 44, whose stopping turn solves and tries nothing) and
 they account for the whole. (Since stop 45 a trial's J_h is ``window_values``, whose ratios the
 Hessian of a taken trial reuses: J_h by ``log`` and the Hessian's own ratios are no longer run;
-since stop 47 its nodes' clearances and pair distances too, ``tangent.node_gaps``.)
+since stop 47 its nodes' clearances and pair distances too, ``energy.node_gaps``.)
 
 Problems (N = 128 unless ``--steps``): the paper's S² example (``sphere_example``) and two agents
 passing beside a polar cap (``passing_example``: κ = 0.1, σ = 0.5, τ = 1e-3), the issue's two.

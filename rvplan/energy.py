@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .manifolds import Product
 from .neighbors import pair_potential
-from .potentials import obstacles_value
+from .potentials import obstacle_groups, obstacles_value
 from .problem import check_path, flag_axis, node_times, pick
 
 
@@ -180,18 +181,57 @@ def energy_of_path(prob, path, v_end, nb=None, collisions=True):
     return J + potential_sum(prob, path, nb, collisions)
 
 
+def _trapezoid_nodes(prob, path):
+    """A path's nodes (N + 1, n, *ps) with the fixed start X_0 from ``prob.start``, their
+    trapezoid weights and their times (``node_times``)."""
+    nodes = jnp.concatenate([prob.start[None], jnp.moveaxis(path, 1, 0)[1:]])
+    return nodes, trapezoid_weights(prob, path.dtype), node_times(prob, path.dtype)
+
+
 def potential_sum(prob, path, nb=None, collisions=True):
     """The trapezoid sum Σ_k w_k V(x_{·,k}, t_k) of J_h over a path's nodes (V at the fixed
     start X_0 from ``prob.start``), one vmapped expression; ``nb`` and ``collisions`` as
     ``energy_of_path``'s."""
-    nodes = jnp.concatenate([prob.start[None], jnp.moveaxis(path, 1, 0)[1:]])  # (N + 1, n, *ps)
-    w = trapezoid_weights(prob, path.dtype)
-    times = node_times(prob, path.dtype)
+    nodes, w, times = _trapezoid_nodes(prob, path)
     if nb is None:
         V = jax.vmap(lambda X, t: node_potential(prob, X, collisions=collisions, t=t))(nodes, times)
     else:
         V = jax.vmap(lambda X, q, v, t: node_potential(prob, X, (q, v), collisions, t))(nodes, nb.nbr, nb.valid, times)
     return jnp.sum(w * V)
+
+
+def node_gaps(prob, X, t=None):
+    """One node's clearances (an (o, n) array for each of ``obstacle_groups``) and its pairs'
+    squared distances (P,) (the pairs i < j; None without pairs): its V is a function of
+    them (``gaps_value``), and the Newton Hessian reuses them (``tangent._potential_derivatives``)."""
+    M = prob.manifold
+    clear = tuple(
+        jax.vmap(lambda ob: jax.vmap(lambda x: ob.at(M, t).clearance(M, x))(X))(group)
+        for group in obstacle_groups(prob.obstacles)
+    )
+    col, n = prob.collision, X.shape[0]
+    if col is None or n < 2:
+        return clear, None
+    i, j = np.triu_indices(n, 1)
+    return clear, jax.vmap(lambda a, b: col.sqdist(M, a, b))(X[i], X[j])
+
+
+def gaps_value(prob, gaps):
+    """V (no user V) at one node from its ``node_gaps``: ``node_potential``'s to rounding."""
+    clear, sq = gaps
+    groups = obstacle_groups(prob.obstacles)
+    V = sum(jnp.sum(jax.vmap(lambda ob, c: ob.of_clearance(c))(g, c)) for g, c in zip(groups, clear))
+    if sq is not None:
+        V = V + jnp.sum(prob.collision.of_gap(prob.collision.gap_of_sqdist(sq)))
+    return V
+
+
+def potential_sum_and_gaps(prob, path):
+    """``potential_sum`` (all pairs, no user V) through every node's ``node_gaps``, and those
+    (node axis first): the Newton trials' J_h hands them to the Hessian at the same nodes."""
+    nodes, w, times = _trapezoid_nodes(prob, path)
+    gaps = jax.vmap(lambda X, t: node_gaps(prob, X, t))(nodes, times)
+    return jnp.sum(w * jax.vmap(lambda q: gaps_value(prob, q))(gaps)), gaps
 
 
 def energy(prob, path, end_velocity=None):

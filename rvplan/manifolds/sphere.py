@@ -126,12 +126,12 @@ class Sphere(Manifold):
         _, s2, c, _, far, _, r = self._angle_parts(x, y)
         return jnp.where(far, jnp.asarray(jnp.pi**2, s2.dtype), r * r * s2)
 
-    def _angle_parts(self, x, y):
+    def _angle_parts(self, x, y, theta2=None):
         """P_x y (written with y − x: accurate for y near x), sin²θ = |P_x y|², cos θ, and
-        ``_ratio``'s masks, safe sin²θ and θ / sin θ."""
+        ``_ratio``'s masks, safe sin²θ and θ / sin θ (``theta2``: ``_ratio``'s)."""
         w, s2 = projected(x, y)
         c = _dot(x, y)
-        return (w, s2, c, *self._ratio(s2, c))
+        return (w, s2, c, *self._ratio(s2, c, theta2))
 
     @staticmethod
     def _ratio(s2, c, theta2=None):
@@ -285,8 +285,7 @@ class Sphere(Manifold):
         # φ'' = 2 (1 − c θ/sin θ) / sin²θ, both smooth in sin²θ (series near θ = 0). With θ²
         # given (``sqdist``) θ/sin θ is √θ² / sin θ: no arctangent (XLA:CPU's float64 atan2
         # runs an element at a time, 17.6 ns).
-        s2, c = projected(x, y)[1], _dot(x, y)
-        near, _, safe, r = self._ratio(s2, c, sqdist)  # at the antipode: finite values
+        _, s2, c, near, _, safe, r = self._angle_parts(x, y, sqdist)  # at the antipode: finite values
         dtype = s2.dtype
         p1 = -2.0 * r
         p2 = jnp.where(near, nx.poly(s2, _PHI2), 2.0 * (1.0 - c * r) / safe)

@@ -36,11 +36,11 @@ from ..energy import (
     has_potential,
     node_potential,
     potential_sum,
-    trapezoid_weights,
+    potential_sum_and_gaps,
 )
 from ..manifolds._numerics import put
 from ..potentials import obstacle_groups
-from ..problem import flag_array, flag_axis, interior_times, node_times, pick
+from ..problem import flag_array, flag_axis, interior_times, pick
 from ..sets import Mixed
 
 
@@ -54,7 +54,7 @@ class Iterate(NamedTuple):
 class Scalars(NamedTuple):
     """What ``window_values`` hands a linearisation at the same iterate: the windows' scalars
     (``Manifold.window_scalars``', (n, N − 1) each) and the interior nodes' clearances and
-    pair distances (``node_gaps``', node axis first; None without obstacles and pairs or
+    pair distances (``energy.node_gaps``', node axis first; None without obstacles and pairs or
     with a user V)."""
 
     windows: object
@@ -265,39 +265,13 @@ def _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars=None):
     return jax.vmap(windows, in_axes=(2, 2, 2, 0))(xs, D, T, scalars)
 
 
-def node_gaps(prob, X, t=None):
-    """One node's clearances (an (o, n) array for each of ``obstacle_groups``) and its pairs'
-    squared distances (P,) (the pairs i < j; None without pairs): its V is a function of
-    them (``gaps_value``), and ``_potential_derivatives`` reuses them."""
-    M = prob.manifold
-    clear = tuple(
-        jax.vmap(lambda ob: jax.vmap(lambda x: ob.at(M, t).clearance(M, x))(X))(group)
-        for group in obstacle_groups(prob.obstacles)
-    )
-    col, n = prob.collision, X.shape[0]
-    if col is None or n < 2:
-        return clear, None
-    i, j = np.triu_indices(n, 1)
-    return clear, jax.vmap(lambda a, b: col.sqdist(M, a, b))(X[i], X[j])
-
-
-def gaps_value(prob, gaps):
-    """V (no user V) at one node from its ``node_gaps``: ``node_potential``'s to rounding."""
-    clear, sq = gaps
-    groups = obstacle_groups(prob.obstacles)
-    V = sum(jnp.sum(jax.vmap(lambda ob, c: ob.of_clearance(c))(g, c)) for g, c in zip(groups, clear))
-    if sq is not None:
-        V = V + jnp.sum(prob.collision.of_gap(prob.collision.gap_of_sqdist(sq)))
-    return V
-
-
 def _potential_derivatives(prob, X, B, t=None, gaps=None):
     """h V at one node (time t): gradient (n, m) and Hessian (n, m, n, m) in the agents' tangent
     coordinates, V = Σ obstacles G(s(x_i)) + Σ_{i<j} G(s(x_i, x_j)) composed by the chain rule
     from the clearances' and gaps' derivatives (``clearance_derivatives``, the collision's
     ``gap_derivatives``; written out for the built-in shapes and spaces) and the barriers'
     scalar derivatives (no user potential: that is differentiated by autodiff). ``gaps``: the
-    node's ``node_gaps`` where the caller has them (J_h's at the same nodes), or None: on the
+    node's ``energy.node_gaps`` where the caller has them (J_h's at the same nodes), or None: on the
     sphere they spare the caps' and the pairs' arctangents."""
     M, h = prob.manifold, prob.h
     n, m = B.shape[0], M.dim
@@ -499,7 +473,7 @@ def window_values(prob, it: Iterate):
     where the manifold has no closed-form windows. The same J_h to rounding: a Newton trial
     scored by it passes the windows' transcendental work (on the sphere θ / sin θ and its
     derivatives, two of each window's logs) and, without a user V, the nodes' clearances and
-    pair distances (``node_gaps``: on the sphere the caps' and pairs' arctangents) to its
+    pair distances (``energy.node_gaps``: on the sphere the caps' and pairs' arctangents) to its
     linearisation, where it is taken."""
     M, N, h = prob.manifold, prob.steps, prob.h
     if not M.closed_form_windows:
@@ -512,11 +486,9 @@ def window_values(prob, it: Iterate):
     J = jnp.sum(F) + jnp.sum(starts)
     J = J + end_kinetic(prob, nodes[N - 1], nodes[N], it.v_end)
     gaps = None
-    if has_potential(prob) and prob.potential is None:  # potential_sum's, through the gaps
-        at = jnp.concatenate([prob.start[None], nodes[1:]])
-        every = jax.vmap(lambda X, t: node_gaps(prob, X, t))(at, node_times(prob, it.path.dtype))
-        J = J + jnp.sum(trapezoid_weights(prob, it.path.dtype) * jax.vmap(lambda q: gaps_value(prob, q))(every))
-        gaps = jax.tree.map(lambda a: a[1:N], every)
+    if has_potential(prob) and prob.potential is None:
+        V, every = potential_sum_and_gaps(prob, it.path)
+        J, gaps = J + V, jax.tree.map(lambda a: a[1:N], every)
     elif has_potential(prob):
         J = J + potential_sum(prob, it.path)
     return J, Scalars(scalars, gaps)
