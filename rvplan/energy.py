@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._programs import program
 from .manifolds import Product
 from .neighbors import pair_potential
 from .potentials import obstacle_groups, obstacles_value
@@ -257,7 +258,15 @@ def energy(prob, path, end_velocity=None):
         given = jnp.asarray(end_velocity)
         if given.shape != prob.start.shape:
             raise ValueError(f"end_velocity: expected shape {prob.start.shape}, got {given.shape}")
-    return energy_of_path(prob, path, end_velocity_of(prob, given if free is not False else None))
+    return _energy_program(prob, path, end_velocity_of(prob, given if free is not False else None))
+
+
+@program(once=True)
+def _energy_program(prob, path, end_velocity):
+    """``energy_of_path`` as one compiled program (cached per problem structure): run op by op
+    it took 6.7 s on its first call and 126 ms on every later one (the paper's example at N =
+    64: hundreds of small operations, each dispatched, the first time each compiled)."""
+    return energy_of_path(prob, path, end_velocity)
 
 
 def end_velocity_of(prob, free):

@@ -56,6 +56,22 @@ MAX_MAPPINGS = 40_000
 #: time goes: it is compile time).
 _BUILD_LOG = os.environ.get("RVPLAN_TEST_BUILD_LOG")
 _BUILDS = []
+#: and, per test, JAX's own tracing and XLA compiles (every program: rvplan's, the tests' own
+#: jax.jit ones, and each op run eagerly the first time), counted and timed
+_JAX_EVENTS = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace",
+    "/jax/core/compile/backend_compile_duration": "compile",
+}
+_JAX_TALLY = {}
+if _BUILD_LOG:
+
+    def _tally(event, seconds, **_):
+        kind = _JAX_EVENTS.get(event)
+        if kind is not None:
+            n, total = _JAX_TALLY.get(kind, (0, 0.0))
+            _JAX_TALLY[kind] = (n + 1, total + seconds)
+
+    jax.monitoring.register_event_duration_secs_listener(_tally)
 
 
 @pytest.fixture(autouse=True)
@@ -63,9 +79,11 @@ def _bounded_compiled_code(request):
     from rvplan import _programs
 
     before = len(_programs.build_log())
+    _JAX_TALLY.clear()
     yield
     if _BUILD_LOG:
         _BUILDS.extend(dict(e, test=request.node.nodeid) for e in _programs.build_log()[before:])
+        _BUILDS.append({"name": "jax events", "test": request.node.nodeid, **{k: list(v) for k, v in _JAX_TALLY.items()}})
 
     if _programs.memory_mappings() > MAX_MAPPINGS:
         _programs.clear()

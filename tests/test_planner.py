@@ -12,7 +12,7 @@ from rvplan.energy import agent_start, agent_window, energy_of_path
 from rvplan.examples import sphere_example
 from rvplan.solvers import tangent as tg
 from rvplan.solvers.linalg import banded_to_dense
-from rvplan.starts import feasible_start
+from rvplan.starts import feasible_start, geodesic_start
 
 
 def path_error(sol, exact):
@@ -128,12 +128,18 @@ def two_agents_on_sphere(case, N=10, **options):
     )
 
 
-def perturbed_start(prob, seed=0, size=0.05):
-    it = feasible_start(prob)
+@jax.jit
+def _perturbed(prob, it, noise):
     fr = tg.frame(prob, it)
+    return tg.retract(prob, it, fr, tg.used_mask(prob, fr, noise.dtype).reshape(noise.shape) * noise)
+
+
+def perturbed_start(prob, seed=0, size=0.05, start=feasible_start):
+    """``start``'s path (the feasible start's by default) moved by Gaussian noise of scale
+    ``size`` in its free coordinates (one program: op by op its few dozen operations were
+    each compiled, a third of a test's time)."""
     shape = (prob.steps + 1, prob.n_agents, prob.manifold.dim)
-    used = tg.used_mask(prob, fr, jnp.float64).reshape(shape)
-    return tg.retract(prob, it, fr, size * used * jax.random.normal(jax.random.PRNGKey(seed), shape))
+    return _perturbed(prob, start(prob), size * jax.random.normal(jax.random.PRNGKey(seed), shape))
 
 
 @pytest.mark.parametrize("case", [1, pytest.param(3, marks=pytest.mark.study)])
@@ -181,29 +187,34 @@ def test_window_values_are_J_h_and_their_scalars_the_hessians():
     three = ring_example(n_agents=3, steps=6).replace(
         obstacles=[cap], collision=rv.Collision(sigma=0.01, radius=0.05, cutoff=1.0)
     )
-    both = jax.jit(lambda p, i: (tg.window_values(p, i), tg.energy_at(p, i)))
+
+    def checks(p, i, bands):  # one program per problem: J_h both ways, the bands with and without the scalars
+        values, scalars = tg.window_values(p, i)
+        if not bands:
+            return values, tg.energy_at(p, i), scalars, None, None
+        fr = tg.frame(p, i)
+        plain = tg.gradient_and_hessian(p, i, fr)
+        return values, tg.energy_at(p, i), scalars, tg.gradient_and_hessian(p, i, fr, scalars=scalars), plain
+
+    checks = jax.jit(checks, static_argnums=2)
+    # the bands: the end node fixed, on S (the windows' two forms), three agents, SE(2)
+    banded = (sphere[0], sphere[2], three, plane)
     for k, prob in enumerate([*sphere, timed, plane, three]):
-        it = perturbed_start(prob, seed=k, size=0.02)
+        # (the geodesic start where it is clear: the feasible start's search compiles a program
+        # for each problem; SE(2)'s geodesics cross its disks)
+        it = perturbed_start(prob, seed=k, size=0.02, start=feasible_start if prob is plane else geodesic_start)
         paths = [it.path]
         if isinstance(prob.manifold, rv.Sphere):  # node 3 of agent 0 at the antipode of node 2
             paths.append(it.path.at[0, 3].set(-it.path[0, 2]))
         for path in paths:
-            (J, _), J_h = both(prob, it._replace(path=path))
+            J, J_h, scalars, with_scalars, plain = checks(prob, it._replace(path=path), any(prob is p for p in banded))
             assert np.isfinite(float(J_h))
             np.testing.assert_allclose(float(J), float(J_h), rtol=1e-13, err_msg=f"problem {k}")
-    assert tg.window_values(timed, perturbed_start(timed))[1].nodes is None  # a user V: autodiff
-    # the end node fixed, on S (the windows' two forms), three agents, SE(2)
-    for prob in (sphere[0], sphere[2], three, plane):
-        it = perturbed_start(prob, seed=5, size=0.02)
-        fr = tg.frame(prob, it)
-        values = jax.jit(lambda p, i: tg.window_values(p, i))
-        _, scalars = values(prob, it)
-        assert scalars.nodes is not None
-        with_scalars = jax.jit(lambda p, i, f, s: tg.gradient_and_hessian(p, i, f, scalars=s))(prob, it, fr, scalars)
-        plain = jax.jit(tg.gradient_and_hessian)(prob, it, fr)
-        scale = float(jnp.max(jnp.abs(plain[1][0])))
-        for a, b in zip(jax.tree.leaves(with_scalars), jax.tree.leaves(plain)):
-            np.testing.assert_allclose(a, b, atol=1e-13 * scale)
+            assert (scalars.nodes is None) == (prob is timed)  # a user V: autodiff, no node scalars
+            if plain is not None:  # the same gradient and bands with and without the scalars
+                scale = float(jnp.max(jnp.abs(plain[1][0])))
+                for a, b in zip(jax.tree.leaves(with_scalars), jax.tree.leaves(plain)):
+                    np.testing.assert_allclose(a, b, atol=1e-13 * scale, err_msg=f"problem {k}")
 
 
 def _window_by_autodiff(M, h, kappa, X, B, free):
@@ -225,6 +236,27 @@ def test_closed_form_windows_and_start_agree_with_autodiff(manifold):
     # Node spacings in the series branch of θ/sin θ (1e-3), near its threshold, typical, and
     # wide (2.5 rad on the sphere); node 0 fixed (window 1) or free.
     M, rng = manifold, np.random.default_rng(7)
+    h, kappa = 0.05, 0.7
+
+    @jax.jit
+    def both(X, B, free, v0):  # the closed forms and autodiff's, in one program for every spacing
+        D, T = jax.vmap(M.retraction_derivatives)(X, B)
+        D, T = D * free[:, None, None], T * free[:, None, None, None]
+
+        def start(z):  # the start term a₀ (x₀ = X[0] fixed with a velocity v₀, x₁ = X[1] moving)
+            x1 = M.retraction(X[1], jnp.tensordot(z, B[1], axes=1))
+            return agent_start(M, h, X[0], v0, x1) + kappa / (2 * h) * M.sqdist(X[0], x1)
+
+        return (
+            M.window_derivatives(h, kappa, X, D, T),
+            # the retraction's own second derivatives written out (T None, masked by free)
+            M.window_derivatives(h, kappa, X, D, None, free),
+            _window_by_autodiff(M, h, kappa, X, B, free),
+            # (and the end window of a fixed end: the same form with a κ term)
+            M.start_derivatives(h, X[0], v0, X[1], D[1], T[1], kappa),
+            tg.grad_and_hessian(start, jnp.zeros(M.dim)),
+        )
+
     for spacing in (1e-3, 1.2e-2, 0.3, 2.5):
         for fixed_start in (False, True):
             x1 = M.random_point(jax.random.PRNGKey(int(rng.integers(1 << 30))))
@@ -235,32 +267,17 @@ def test_closed_form_windows_and_start_agree_with_autodiff(manifold):
             X = jnp.stack(X)
             B = jax.vmap(M.tangent_basis)(X)
             free = jnp.array([0.0 if fixed_start else 1.0, 1.0, 1.0])
-            D, T = jax.vmap(M.retraction_derivatives)(X, B)
-            D, T = D * free[:, None, None], T * free[:, None, None, None]
-            h, kappa = 0.05, 0.7
-            g, H = jax.jit(M.window_derivatives, static_argnums=(0, 1))(h, kappa, X, D, T)
-            g_ad, H_ad = jax.jit(_window_by_autodiff, static_argnums=(0, 1, 2))(M, h, kappa, X, B, free)
+            v0 = 0.8 * M.random_tangent(jax.random.PRNGKey(int(rng.integers(1 << 30))), X[0])
+            (g, H), (g_t, H_t), (g_ad, H_ad), (g_s, H_s), (g_s_ad, H_s_ad) = both(X, B, free, v0)
             scale = float(jnp.max(jnp.abs(H_ad)))
             np.testing.assert_allclose(g, g_ad, atol=1e-10 * scale, err_msg=f"{spacing}")
             np.testing.assert_allclose(H, H_ad, atol=1e-10 * scale, err_msg=f"{spacing}")
             np.testing.assert_allclose(H, jnp.moveaxis(H, (0, 1), (2, 3)), atol=1e-12 * scale)
-            # the retraction's own second derivatives written out (T None, masked by free)
-            g, H = jax.jit(M.window_derivatives, static_argnums=(0, 1))(h, kappa, X, D, None, free)
-            np.testing.assert_allclose(g, g_ad, atol=1e-10 * scale, err_msg=f"T None, {spacing}")
-            np.testing.assert_allclose(H, H_ad, atol=1e-10 * scale, err_msg=f"T None, {spacing}")
-            # the start term a₀ (x₀ = X[0] fixed with a velocity v₀, x₁ = X[1] moving)
-            v0 = 0.8 * M.random_tangent(jax.random.PRNGKey(int(rng.integers(1 << 30))), X[0])
-            # (and the end window of a fixed end: the same form with a κ term)
-            g, H = jax.jit(M.start_derivatives, static_argnums=(0, 6))(h, X[0], v0, X[1], D[1], T[1], kappa)
-
-            def f(z):
-                x1 = M.retraction(X[1], jnp.tensordot(z, B[1], axes=1))
-                return agent_start(M, h, X[0], v0, x1) + kappa / (2 * h) * M.sqdist(X[0], x1)
-
-            g_ad, H_ad = jax.jit(lambda: tg.grad_and_hessian(f, jnp.zeros(M.dim)))()
-            scale = float(jnp.max(jnp.abs(H_ad)))
-            np.testing.assert_allclose(g, g_ad, atol=1e-10 * scale, err_msg=f"start, {spacing}")
-            np.testing.assert_allclose(H, H_ad, atol=1e-10 * scale, err_msg=f"start, {spacing}")
+            np.testing.assert_allclose(g_t, g_ad, atol=1e-10 * scale, err_msg=f"T None, {spacing}")
+            np.testing.assert_allclose(H_t, H_ad, atol=1e-10 * scale, err_msg=f"T None, {spacing}")
+            scale = float(jnp.max(jnp.abs(H_s_ad)))
+            np.testing.assert_allclose(g_s, g_s_ad, atol=1e-10 * scale, err_msg=f"start, {spacing}")
+            np.testing.assert_allclose(H_s, H_s_ad, atol=1e-10 * scale, err_msg=f"start, {spacing}")
 
 
 @pytest.mark.study  # moved out of the quick tier (its 8-minute aim)
@@ -339,14 +356,17 @@ def test_closed_form_node_potentials_agree_with_autodiff():
     X_se2 = jnp.array([[-0.7, 0.6, 0.3], [0.2, 0.9, -1.0], [0.5, 0.75, 2.0]])  # a pair 0.34 apart
     X_s2 = jnp.array([[0.5, 0.0, 0.866], [0.55, 0.35, 0.76]])
     X_s2 = X_s2 / jnp.linalg.norm(X_s2, axis=-1, keepdims=True)
+
+    @jax.jit
+    def both(prob, X):  # V, its closed-form and its autodiff derivatives, in one program
+        B = jax.vmap(prob.manifold.tangent_basis)(X)
+        z = jnp.zeros((X.shape[0], prob.manifold.dim), X.dtype)
+        autodiff = tg.grad_and_hessian(lambda z: tg._node_potential_z(prob, z, X, B), z)
+        return tg._node_potential_z(prob, z, X, B), tg._potential_derivatives(prob, X, B), autodiff
+
     for prob, X in ((se2, X_se2), (sphere, X_s2)):
-        M = prob.manifold
-        B = jax.vmap(M.tangent_basis)(X)
-        z = jnp.zeros((X.shape[0], M.dim))
-        assert 0 < float(tg._node_potential_z(prob, z, X, B)) < np.inf  # feasible, barriers active
-        g, H = jax.jit(lambda X, B, p=prob: tg._potential_derivatives(p, X, B))(X, B)
-        autodiff = lambda X, B, p=prob: tg.grad_and_hessian(lambda z: tg._node_potential_z(p, z, X, B), z)  # noqa: E731
-        g_ad, H_ad = jax.jit(autodiff)(X, B)
+        V, (g, H), (g_ad, H_ad) = both(prob, X)
+        assert 0 < float(V) < np.inf  # feasible, barriers active
         assert float(jnp.max(jnp.abs(H_ad))) > 0 and np.all(np.isfinite(np.asarray(H_ad)))
         scale = float(jnp.max(jnp.abs(H_ad)))
         np.testing.assert_allclose(g, g_ad, atol=1e-11 * scale)
