@@ -83,7 +83,8 @@ def _bounded_compiled_code(request):
     yield
     if _BUILD_LOG:
         _BUILDS.extend(dict(e, test=request.node.nodeid) for e in _programs.build_log()[before:])
-        _BUILDS.append({"name": "jax events", "test": request.node.nodeid, **{k: list(v) for k, v in _JAX_TALLY.items()}})
+        tally = {k: list(v) for k, v in _JAX_TALLY.items()}  # kind: [count, seconds]
+        _BUILDS.append({"name": "jax events", "test": request.node.nodeid, **tally})
 
     if _programs.memory_mappings() > MAX_MAPPINGS:
         _programs.clear()
