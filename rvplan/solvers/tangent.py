@@ -160,6 +160,13 @@ def window_data(prob, it: Iterate, fr: Frame):
     (the start in window 1, a fixed end in window N − 1) gets a zero mask on its
     coordinates and a free end on S gets projected. ``free`` is (N − 1, 3) and ``on_set``
     (N − 1,) where all agents share a case, (N − 1, 3, n) and (N − 1, n) where they do not.
+
+    Tried and not kept (issue 19, stop 48): the arrays agent-major, (n, N − 1, 3, …), as the
+    windows' vmap reads them. Compiled alone the windows' program then lost a dozen layout
+    copies (and, with ``gram_window_derivatives``' sums over its three pairs written term by term,
+    ran 433 -> 239 µs a call, mostly thunk dispatch), but inside the solver's whole-loop kernel
+    gradient + Hessian took 0.987 of the time and the whole solve 0.998 / 1.006 (paper's /
+    passing, N = 128): there the copies cost next to nothing.
     """
     N, n = prob.steps, prob.n_agents
     nodes = jnp.moveaxis(it.path, 1, 0)
