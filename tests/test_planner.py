@@ -615,7 +615,7 @@ def test_the_start_search_tests_segments_in_order_of_energy_and_finds_the_lowest
     pass too close between nodes) and the first clear one by index is not the lowest clear."""
     prob = sphere_example(steps=16)
     it, ok, (paths, v_ends, J) = starts._candidates(prob, always=True)
-    nodes = np.asarray(jax.vmap(lambda x, v: energy_of_path(prob, x, v))(paths, v_ends))
+    nodes = np.asarray(jax.jit(jax.vmap(lambda x, v: energy_of_path(prob, x, v)))(paths, v_ends))
     J = np.asarray(J)
     assert not bool(ok)
     unclear = np.flatnonzero(np.isfinite(nodes) & ~np.isfinite(J))

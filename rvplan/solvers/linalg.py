@@ -361,8 +361,10 @@ def banded_matvec(diag, sub1, sub2, x):
     return out
 
 
+@jax.jit
 def banded_to_dense(diag, sub1, sub2):
-    """The dense matrix (for tests and small problems only)."""
+    """The dense matrix (for tests and small problems only; one program: op by op its index
+    updates compiled a kernel each)."""
     K, b, _ = diag.shape
     H = jnp.zeros((K, b, K, b), diag.dtype)
     k = jnp.arange(K)
