@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._programs import program
 from .problem import check_path
 from .solve import solve
 from .verify import residual
@@ -83,8 +84,14 @@ def refined(prob, path, factor: int):
     """A path (n, N + 1, *ps) (or a product's tuple) with every geodesic segment cut into
     ``factor`` equal pieces: (n, factor·N + 1, *ps), packed. Its nodes lie on the segments
     of ``path``, so it is clear wherever ``path`` is proven clear."""
+    return _refined(prob, check_path(prob, path), factor)
+
+
+@program(static_argnames=("factor",), once=True)
+def _refined(prob, path, factor):
+    """``refined`` of a checked path, as one program (op by op its vmapped exp and log were
+    dispatched, and the first time compiled, an operation at a time)."""
     M = prob.manifold
-    path = check_path(prob, path)
     s = jnp.arange(factor, dtype=path.dtype) / factor
     along = jax.vmap(jax.vmap(lambda x, y: jax.vmap(lambda t: M.exp(x, t * M.log(x, y)))(s)))
     pieces = along(path[:, :-1], path[:, 1:])  # (n, N, factor, *ps)
