@@ -116,6 +116,34 @@ def test_solutions_match_a_dense_newton_on_the_reference_energy(make):
     np.testing.assert_allclose(np.asarray(sol.path), path, atol=1e-7)
 
 
+def test_energy_is_one_program_and_new_path_values_build_nothing():
+    # rv.energy runs as one compiled program of rvplan's cache (op by op it took seconds on its
+    # first call and ~0.1 s on every later one): its first call at a structure builds (or loads)
+    # that program, new values of the same shapes build nothing and compile nothing outside
+    # it; J_h equals energy_of_path's.
+    from rvplan import _programs
+    from rvplan.energy import energy_of_path
+
+    prob = sphere_example(steps=11)  # a structure of this test's own
+    it = feasible_start(prob)
+    path = it.path.at[:, 1:-1].multiply(1.0 + 1e-6)
+    path, v = path / jnp.linalg.norm(path, axis=-1, keepdims=True), 0.9 * it.v_end
+    before = len(_programs.build_log())
+    rv.energy(prob, it.path, it.v_end)
+    assert [e["name"] for e in _programs.build_log()[before:]] == ["rvplan.energy._energy_program"]
+    compiles = []
+    listener = lambda event, seconds, **_: compiles.append(event)  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        before = len(_programs.build_log())
+        J = float(rv.energy(prob, path, v))
+        assert len(_programs.build_log()) == before
+        assert "/jax/core/compile/backend_compile_duration" not in compiles
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert J == pytest.approx(float(jax.jit(energy_of_path)(prob, path, v)), rel=1e-14)
+
+
 def test_pairs_are_counted_once():
     """V at a node with three agents and nothing else: Σ_{i<j} σ/d_ij², by hand."""
     X = jnp.stack([sphere_point(1.0, 0.0), sphere_point(1.2, 0.5), sphere_point(0.8, 1.3)])
