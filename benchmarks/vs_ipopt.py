@@ -27,7 +27,15 @@ Times are medians over ``--repeats`` warm runs after a first one (compile/setup 
 apart), the solvers' runs interleaved round by round (rvplan, IPOPT, FATROP, again): each median
 samples the same minutes of the host, whose speed moves in stretches of seconds (a solver's 31
 repeats run back to back fell in one stretch or the other: the medians of two runs minutes apart
-moved by up to 1.6×). Final J_h of every solver is evaluated by ``rv.energy`` on its path (IPOPT's nodes
+moved by up to 1.6×). rvplan's speed-up is its call in the round's order (after FATROP's, as
+IPOPT's and FATROP's come after other solvers' work); beside it, in the same rounds, rvplan called
+again at once ("again": the warm call right after itself) and from its own solution after IPOPT's
+call (no iteration: the per-call cost, ``fixed_s``), whose difference from the solve divided by the
+iterations is ``marginal_ms_per_iteration``, the cost of a Newton iteration without the call's own.
+A call after other work pays for refilling the caches: +0.4-0.65 ms after a sweep of >= 16 MiB
+(L3) or a sleep of >= 1 ms, at N = 32 as at N = 512 and from the solution too, of which
++0.15-0.25 ms for a trivial jitted program of the same inputs and outputs (issue 19's stop 49).
+Final J_h of every solver is evaluated by ``rv.energy`` on its path (IPOPT's nodes
 projected onto the sphere), and the table prints each baseline's |ΔJ|/J against rvplan's and
 rvplan's speed-up against the faster of IPOPT and FATROP. Writes benchmarks/results/vs_ipopt.json
 and .png and prints a table.
@@ -391,22 +399,33 @@ def main():
             first = rv.solve(prob, init=init)  # compiles (or loads) the solver's program
             ipopt, ipopt_row = _ipopt(prob, init, constrained)
             fatrop, fatrop_row = _fatrop(prob, init, constrained)
+            solved = first.path  # the start of rvplan's per-call cost (no iteration: FIXED_COST)
+            seconds = lambda sol, wall: sol.solve_time  # noqa: E731
             runs = _interleaved(
                 {
-                    "rvplan": (lambda: rv.solve(prob, init=init), lambda sol, wall: sol.solve_time),
+                    "rvplan": (lambda: rv.solve(prob, init=init), seconds),
+                    "rvplan again": (lambda: rv.solve(prob, init=init), seconds),
                     "ipopt": (ipopt, _wall),
+                    "rvplan from its solution": (lambda: rv.solve(prob, init=solved), seconds),
                     "fatrop": (fatrop, _wall),
                 },
                 args.repeats,
             )
             sol, solve_s = runs["rvplan"]
+            k = max(sol.iterations, 1)
+            fixed, fixed_s = runs["rvplan from its solution"]
             row["rvplan"] = dict(
                 status=sol.status,
                 iterations=sol.iterations,
                 energy=float(sol.energy),
                 compile_s=first.compile_time,
                 solve_s=solve_s,
-                ms_per_iteration=1e3 * solve_s / max(sol.iterations, 1),
+                ms_per_iteration=1e3 * solve_s / k,
+                again_s=runs["rvplan again"][1],
+                again_ms_per_iteration=1e3 * runs["rvplan again"][1] / k,
+                fixed_s=fixed_s,
+                fixed_iterations=fixed.iterations,
+                marginal_ms_per_iteration=1e3 * (solve_s - fixed_s) / k,
             )
             row["ipopt"] = ipopt_row(*runs["ipopt"])
             row["fatrop"] = fatrop_row(*runs["fatrop"])
@@ -419,8 +438,10 @@ def main():
                 return abs(r["energy"] - rp["energy"]) / abs(rp["energy"])
 
             line = (
-                f"{name:8s} N={N:4d} | rvplan {rp['iterations']:3d} it {rp['solve_s'] * 1e3:8.1f} ms "
-                f"({rp['ms_per_iteration']:.2f} ms/it) J={rp['energy']:.10f} (compile {rp['compile_s']:.1f} s) | "
+                f"{name:8s} N={N:4d} | rvplan {rp['iterations']:3d} it {rp['solve_s'] * 1e3:8.2f} ms "
+                f"({rp['ms_per_iteration']:.3f} ms/it; again {rp['again_ms_per_iteration']:.3f}; per call "
+                f"{rp['fixed_s'] * 1e3:.2f} ms + {rp['marginal_ms_per_iteration']:.3f} ms/it) "
+                f"J={rp['energy']:.10f} (compile {rp['compile_s']:.1f} s) | "
                 f"IPOPT {ip['iterations']:4d} it {ip['solve_s'] * 1e3:8.1f} ms (|dJ|/J {rel(ip):.0e}, "
                 f"{ip['status']}) | "
                 f"FATROP {fa['iterations']:4d} it {fa['solve_s'] * 1e3:8.1f} ms (|dJ|/J {rel(fa):.0e}, {fa['status']})"
