@@ -10,6 +10,7 @@ import rvplan as rv
 from rvplan import starts
 from rvplan.energy import agent_start, agent_window, energy_of_path
 from rvplan.examples import sphere_example
+from rvplan.manifolds.base import LOWER
 from rvplan.solvers import tangent as tg
 from rvplan.solvers.linalg import banded_to_dense
 from rvplan.starts import feasible_start, geodesic_start
@@ -252,6 +253,9 @@ def test_closed_form_windows_and_start_agree_with_autodiff(manifold):
             # the retraction's own second derivatives written out (T None, masked by free)
             M.window_derivatives(h, kappa, X, D, None, free),
             _window_by_autodiff(M, h, kappa, X, B, free),
+            # the blocks below the diagonal only, as the Newton system reads them (``LOWER``)
+            M.window_derivatives(h, kappa, X, D, T, lower=True)[1],
+            M.window_derivatives(h, kappa, X, D, None, free, lower=True)[1],
             # (and the end window of a fixed end: the same form with a κ term)
             M.start_derivatives(h, X[0], v0, X[1], D[1], T[1], kappa),
             tg.grad_and_hessian(start, jnp.zeros(M.dim)),
@@ -268,8 +272,11 @@ def test_closed_form_windows_and_start_agree_with_autodiff(manifold):
             B = jax.vmap(M.tangent_basis)(X)
             free = jnp.array([0.0 if fixed_start else 1.0, 1.0, 1.0])
             v0 = 0.8 * M.random_tangent(jax.random.PRNGKey(int(rng.integers(1 << 30))), X[0])
-            (g, H), (g_t, H_t), (g_ad, H_ad), (g_s, H_s), (g_s_ad, H_s_ad) = both(X, B, free, v0)
+            (g, H), (g_t, H_t), (g_ad, H_ad), L, L_t, (g_s, H_s), (g_s_ad, H_s_ad) = both(X, B, free, v0)
             scale = float(jnp.max(jnp.abs(H_ad)))
+            lower_ad = jnp.stack([H_ad[i, :, j, :] for i, j in LOWER])
+            np.testing.assert_allclose(L, lower_ad, atol=1e-10 * scale, err_msg=f"lower, {spacing}")
+            np.testing.assert_allclose(L_t, lower_ad, atol=1e-10 * scale, err_msg=f"lower, T None, {spacing}")
             np.testing.assert_allclose(g, g_ad, atol=1e-10 * scale, err_msg=f"{spacing}")
             np.testing.assert_allclose(H, H_ad, atol=1e-10 * scale, err_msg=f"{spacing}")
             np.testing.assert_allclose(H, jnp.moveaxis(H, (0, 1), (2, 3)), atol=1e-12 * scale)
@@ -326,9 +333,10 @@ def test_closed_form_windows_of_free_and_fixed_ends_agree_with_autodiff():
         fr = tg.frame(prob, it)
         data = tg.window_data(prob, it, fr)
         closed = jax.jit(lambda *a, p=prob: tg._windows_closed_form(p, *a))(*data, fr)
-        auto = jax.jit(lambda *a, p=prob: tg._windows_autodiff(p, *a))(*data, fr)
-        scale = float(jnp.max(jnp.abs(auto[1])))
-        for a, b in zip(closed, auto):
+        g_ad, H_ad = jax.jit(lambda *a, p=prob: tg._windows_autodiff(p, *a))(*data, fr)
+        lower_ad = jnp.stack([H_ad[:, :, i, :, j, :] for i, j in LOWER], axis=2)  # as the closed form's
+        scale = float(jnp.max(jnp.abs(H_ad)))
+        for a, b in zip(closed, (g_ad, lower_ad)):
             np.testing.assert_allclose(a, b, atol=1e-12 * scale, err_msg=f"problem {k}")
 
 

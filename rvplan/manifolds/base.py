@@ -36,9 +36,11 @@ def pair_blocks(gx, gy, cxx, cxy, cyy):
 #: The three inner products of a window's nodes x₀, x₁, x₂ that J_h's window on the sphere
 #: depends on, as pairs of nodes: ⟨x₁, x₀⟩, ⟨x₁, x₂⟩, ⟨x₀, x₂⟩.
 GRAM_PAIRS = ((1, 0), (1, 2), (0, 2))
+#: the Hessian's blocks (i, j), j <= i, of a window in the order ``window_derivatives(lower=True)`` stacks them
+LOWER = ((0, 0), (1, 1), (2, 2), (1, 0), (2, 1), (2, 0))
 
 
-def gram_window_derivatives(F1, F2, X, D, TX, dot):
+def gram_window_derivatives(F1, F2, X, D, TX, dot, lower=False):
     """Gradient (3, m) and Hessian (3, m, 3, m) at z = 0 of F(p₀, p₁, p₂), p_k = ⟨x_a(z_a),
     x_b(z_b)⟩ for the pairs (a, b) of ``GRAM_PAIRS``, by the chain rule.
 
@@ -80,6 +82,8 @@ def gram_window_derivatives(F1, F2, X, D, TX, dot):
         blocks[b, b] = blocks[b, b] + F1[k] * TX(b, a)
         lo, hi = max(a, b), min(a, b)
         blocks[lo, hi] = blocks[lo, hi] + F1[k] * dot(D[lo][:, None], D[hi][None])
+    if lower:  # the blocks (i, j), j <= i, of ``LOWER`` only: (6, m, m)
+        return grad, jnp.stack([blocks[ij] for ij in LOWER])
     rows = [[blocks[i, j] if j <= i else blocks[j, i].T for j in range(3)] for i in range(3)]
     return grad, jnp.stack([jnp.stack(row, axis=1) for row in rows])
 

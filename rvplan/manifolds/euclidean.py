@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _numerics as nx
-from .base import Manifold, pair_blocks
+from .base import LOWER, Manifold, pair_blocks
 
 
 def _rows(b, u):
@@ -81,7 +81,7 @@ class _Flat(Manifold):
         a = b + (X[..., 2, :] - X[..., 1, :])
         return nx.sum_last(w * a * a) / (2.0 * h**3) + (kappa / (2.0 * h)) * nx.sum_last(w * b * b), None
 
-    def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None):
+    def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None, lower=False):
         # The window is a quadratic form in the nodes: |a|²_w / (2h³) + κ |b|²_w / (2h) with
         # a = (x₀ − x₁) + (x₂ − x₁), b = x₀ − x₁; its ambient gradient at node i is
         # w (α_i a / h³ + κ β_i b / h), α = (1, −2, 1), β = (1, −1, 0), its Hessian
@@ -94,13 +94,19 @@ class _Flat(Manifold):
         ambient = w * (alpha[:, None] * a / h**3 + (kappa / h) * beta[:, None] * b)  # (3, d)
         grad = nx.sum_last(D * ambient[:, None, :])
         C = alpha[:, None] * alpha[None] / h**3 + (kappa / h) * beta[:, None] * beta[None]
+        # T None: the retraction's own, zero (straight lines); else a node on a curved end set
+        curved = None if T is None else nx.sum_last(T * ambient[:, None, None, :])  # (i, m, m)
+        if lower:  # the blocks of ``LOWER`` only: (6, m, m)
+            blocks = []
+            for i, j in LOWER:
+                block = C[i, j] * nx.sum_last(D[i][:, None, :] * (w * D[j])[None])
+                blocks.append(block + curved[i] if curved is not None and i == j else block)
+            return grad, jnp.stack(blocks)
         DwD = nx.sum_last(D[:, :, None, None, :] * (w * D)[None, None])  # (i, m, j, m)
         H = C[:, None, :, None] * DwD
-        if T is None:  # the retraction's own: zero (straight lines)
-            return grad, H
-        curved = nx.sum_last(T * ambient[:, None, None, :])  # (i, m, m): a node on a curved end set
-        eye = jnp.eye(3, dtype=X.dtype)
-        return grad, H + eye[:, None, :, None] * curved[:, :, None, :]
+        if curved is not None:
+            H = H + jnp.eye(3, dtype=X.dtype)[:, None, :, None] * curved[:, :, None, :]
+        return grad, H
 
     def tangent_basis(self, x):
         dtype = jnp.asarray(x).dtype

@@ -183,7 +183,7 @@ class Sphere(Manifold):
         F = jax.vmap(value)(flat, w0, s0, w2, s2, c0, c2, ratios[0], ratios[3])
         return F.reshape(lead), tuple(r.reshape(lead) for r in ratios)
 
-    def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None):
+    def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None, lower=False):
         # On the sphere log_{x₁} x_j = r(c_j) (x_j − c_j x₁), c_j = ⟨x₁, x_j⟩, r = θ/sin θ, and
         # θ² = φ(c) with φ' = −2r: the window is a function of its nodes' inner products,
         #   F = A (φ(c₀) + φ(c₂) + 2 r₀ r₂ q) + K φ(c₀),  q = e − c₀c₂, e = ⟨x₀, x₂⟩,
@@ -225,7 +225,7 @@ class Sphere(Manifold):
             TX = lambda a, b: -(free[a] * gram[a, b]) * eye  # noqa: E731
         else:
             TX = lambda a, b: _dot(T[a], X[b])  # noqa: E731
-        _, H = gram_window_derivatives(F1, F2, X, D, TX, _dot)
+        _, H = gram_window_derivatives(F1, F2, X, D, TX, _dot, lower)
         # The gradient from the vectors: a = log_{x₁} x₀ + log_{x₁} x₂ = r₀ w₀ + r₂ w₂ first
         # (accurate: O(θ²) to eps θ), then ⟨a, ∂a/∂z⟩ / h³ with ∂L_j/∂z = r' ∇c_j w_j + r ∂x_j
         # − r c_j ∂x₁ (+ multiples of x₁, ⟂ a): the rounding of a enters the nodes through the

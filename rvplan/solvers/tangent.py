@@ -39,6 +39,7 @@ from ..energy import (
     potential_sum_and_gaps,
 )
 from ..manifolds._numerics import put
+from ..manifolds.base import LOWER
 from ..potentials import obstacle_groups
 from ..problem import flag_array, flag_axis, interior_times, pick
 from ..sets import Mixed
@@ -254,7 +255,7 @@ def _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars=None):
     D = D * lift(free, D)
     on_end = prob.agents_in(3, 4)
     if on_end is False:
-        windows = jax.vmap(lambda X, D_, f, S: M.window_derivatives(prob.h, prob.kappa, X, D_, None, f, S))
+        windows = jax.vmap(lambda X, D_, f, S: M.window_derivatives(prob.h, prob.kappa, X, D_, None, f, S, lower=True))
         return jax.vmap(windows, in_axes=(2, 2, 2 if free.ndim == 3 else None, 0))(xs, D, free, scalars)
     T = T * lift(free, T)
     m = M.dim
@@ -268,7 +269,7 @@ def _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars=None):
     D = D.at[N - 2, 2].set(pick(on_end, D_end, D[N - 2, 2]))
     T = T.at[N - 2, 2].set(pick(on_end, T_end, T[N - 2, 2]))
     del on_set  # the end node's window is the last one (``window_data``)
-    windows = jax.vmap(lambda X, D_, T_, S: M.window_derivatives(prob.h, prob.kappa, X, D_, T_, scalars=S))
+    windows = jax.vmap(lambda X, D_, T_, S: M.window_derivatives(prob.h, prob.kappa, X, D_, T_, scalars=S, lower=True))
     return jax.vmap(windows, in_axes=(2, 2, 2, 0))(xs, D, T, scalars)
 
 
@@ -388,14 +389,16 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True, scalars
     scalars = Scalars(None, None) if scalars is None else scalars
 
     # (n, N − 1, 3, m) and (n, N − 1, 3, m, 3, m)
-    if closed_form and prob.manifold.closed_form_windows:
+    if closed_form and prob.manifold.closed_form_windows:  # the blocks of ``LOWER``: (n, N − 1, 6, m, m)
         g_a, H_a = _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars.windows)
+        block = lambda i, j: H_a[:, :, LOWER.index((i, j))]  # noqa: E731
     else:
         g_a, H_a = _windows_autodiff(prob, xs, bs, free, on_set, fr)
+        block = lambda i, j: H_a[:, :, i, :, j, :]  # noqa: E731
     eye_n = jnp.eye(n, dtype=dtype)
 
     def blockdiag(i, j):  # window blocks (i, j) of all agents: (N − 1, b, b)
-        return jnp.einsum("awpq,ac->wapcq", H_a[:, :, i, :, j, :], eye_n).reshape(N - 1, b, b)
+        return jnp.einsum("awpq,ac->wapcq", block(i, j), eye_n).reshape(N - 1, b, b)
 
     g_w = jnp.moveaxis(g_a, 0, 2).reshape(N - 1, 3, b)
     H_w = {(i, j): blockdiag(i, j) for (i, j) in ((0, 0), (1, 1), (2, 2), (1, 0), (2, 1), (2, 0))}
