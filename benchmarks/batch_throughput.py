@@ -23,7 +23,7 @@ that sets ``jax_num_cpu_devices`` before JAX starts (what a user sets, README
 medians over ``--repeats`` runs after a warm-up, the compile apart; IPOPT's is the warm
 solve alone (its result is not certified).
 
-    python benchmarks/batch_throughput.py [--family passing] [--batch 1 16 64 256] [--cpu-devices 1 2]
+    python benchmarks/batch_throughput.py [--family passing] [--batch 1 16 64 256] [--cpu-devices 1 2] [--out NAME]
 
 Runs unchanged on a GPU machine (the IPOPT baseline is skipped where CasADi is missing).
 """
@@ -162,9 +162,10 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--replot", action="store_true", help="redraw the family's PNG from its JSON only")
+    parser.add_argument("--out", help="results/<out>.json and .png (default batch_throughput_<family>_<backend>)")
     args = parser.parse_args()
     if args.replot:
-        path = HERE / "results" / f"batch_throughput_{args.family}_cpu"
+        path = HERE / "results" / (args.out or f"batch_throughput_{args.family}_cpu")
         data = json.loads(path.with_suffix(".json").read_text())
         args.steps = data["meta"]["steps"]
         plot(data["rows"], data["ipopt"], args, path.with_suffix(".png"))
@@ -214,7 +215,7 @@ def main():
     )  # fmt: skip
     out = HERE / "results"
     out.mkdir(exist_ok=True)
-    name = f"batch_throughput_{args.family}_{jax.default_backend()}"
+    name = args.out or f"batch_throughput_{args.family}_{jax.default_backend()}"
     (out / f"{name}.json").write_text(json.dumps(dict(meta=meta, rows=rows, ipopt=baseline), indent=2))
     plot(rows, baseline, args, out / f"{name}.png")
     print(f"wrote {out / name}.json and .png")
@@ -236,6 +237,9 @@ def plot(rows, baseline, args, path):
         ax.axhline(baseline["throughput"], color="k", ls="--", label="CasADi + IPOPT, one by one (warm)")
         ax.axhline(20 * baseline["throughput"], color="0.5", ls=":", label="20× IPOPT (issue 19's target)")
     ax.set_xlabel("batch size")
+    from _plotting import label_ticks  # noqa: PLC0415  (benchmarks/, beside this script)
+
+    label_ticks(ax, sorted({r["batch"] for r in rows}))
     ax.set_ylabel("problems solved per second")
     title = "passing a cap, rotated copies, latitude start" if args.family == "passing" else "S² example, (τ, σ) varied"
     ax.set_title(f"{title}, N = {args.steps}", fontsize=10)
