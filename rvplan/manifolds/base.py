@@ -49,8 +49,11 @@ def gram_window_derivatives(F1, F2, X, D, TX, dot, lower=False):
     node a's second derivatives with node b; ``dot`` the ambient inner product over the
     trailing point axes. The nodes stay on a sphere of the inner product (⟨x, x⟩ constant),
     so ⟨D_a, x_a⟩ = 0 and ∇_{z_a} p_k is taken as ⟨D_a, x_b − x_a⟩ (no cancellation for close
-    nodes). The blocks below the diagonal are composed and those above are their transposes:
-    the banded Hessian reads only the lower ones (the solvers' programs compute no others).
+    nodes). The blocks below the diagonal are composed and those above are their transposes;
+    ``lower``: the Hessian as the (6, m, m) stack of the blocks of ``LOWER`` only, which is all
+    the banded Hessian reads (issue 19's stop 49: the three blocks above were written into the
+    windows' stack, XLA:CPU's largest fusion of the Hessian, and never read; warm solves 0.95-0.98
+    of the time at N = 64-1,024).
 
     Tried and not kept: the contraction written for the two nodes of each pair only (here a
     third of the terms of ``G`` are zeros, multiplied through): the windows alone 0.069 ->
@@ -216,15 +219,16 @@ class Manifold(abc.ABC):
         Only where ``closed_form_windows``."""
         raise NotImplementedError(f"{type(self).__name__} differentiates J_h's windows by autodiff")
 
-    def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None):
+    def window_derivatives(self, h, kappa, X, D, T, free=None, scalars=None, lower=False):
         """Gradient (3, m) and Hessian (3, m, 3, m) at z = 0 of one agent's window of J_h,
         h ½‖(log_{x₁} x₂ + log_{x₁} x₀)/h²‖² + κ/(2h) d(x₀, x₁)², in coordinates z (3, m) of
         its nodes x_i(z_i), given by the nodes X (3, *ps) and their first and second
         derivatives D (3, m, *ps), T (3, m, m, *ps) at z = 0 (``retraction_derivatives``; a
         fixed node has zeros). ``T`` None: the retraction's own, masked like D by ``free``
         (3,) of 0s and 1s, written without forming them. ``scalars``: ``window_scalars``' at
-        X, or None (computed here). Only where ``closed_form_windows``: the sphere and flat
-        spaces."""
+        X, or None (computed here). ``lower``: the Hessian as its blocks (i, j) of ``LOWER``
+        only, (6, m, m) (what the Newton system reads). Only where ``closed_form_windows``:
+        the sphere and flat spaces."""
         raise NotImplementedError(f"{type(self).__name__} differentiates J_h's windows by autodiff")
 
     def start_derivatives(self, h, x0, v0, x1, D, T, kappa=0.0):

@@ -242,10 +242,10 @@ def _windows_autodiff(prob, xs, bs, free, on_set, fr):
 
 
 def _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars=None):
-    """Every agent's window gradients (n, N − 1, 3, m) and Hessians (n, N − 1, 3, m, 3, m)
-    from the manifold's closed form (``Manifold.window_derivatives``): the nodes' derivatives
-    from the retraction (zero for a fixed node) and, for an end node free on S, from autodiff
-    of its projection (one point per agent). Without such an end node every node's second
+    """Every agent's window gradients (n, N − 1, 3, m) and Hessians, the blocks of ``LOWER``
+    (n, N − 1, 6, m, m), from the manifold's closed form (``Manifold.window_derivatives``): the
+    nodes' derivatives from the retraction (zero for a fixed node) and, for an end node free on
+    S, from autodiff of its projection (one point per agent). Without such an end node every node's second
     derivatives are the retraction's own, which the manifold writes without forming them
     (on Sⁿ T = −I x, an (m, m, n + 1) array per node: the paper's example's Hessian at N = 128
     11 % faster). ``scalars``: ``window_values``' (n, N − 1) per window, or None."""
@@ -388,7 +388,7 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True, scalars
     xs, bs, free, on_set = window_data(prob, it, fr)
     scalars = Scalars(None, None) if scalars is None else scalars
 
-    # (n, N − 1, 3, m) and (n, N − 1, 3, m, 3, m)
+    # (n, N − 1, 3, m) and (n, N − 1, 3, m, 3, m), or its blocks below the diagonal
     if closed_form and prob.manifold.closed_form_windows:  # the blocks of ``LOWER``: (n, N − 1, 6, m, m)
         g_a, H_a = _windows_closed_form(prob, xs, bs, free, on_set, fr, scalars.windows)
         block = lambda i, j: H_a[:, :, LOWER.index((i, j))]  # noqa: E731
