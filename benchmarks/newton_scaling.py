@@ -7,7 +7,7 @@
 Prints two tables and writes benchmarks/results/newton_scaling.json and .png. Solve times are
 medians over repeats after a warm-up run (the warm-up also pays the compile, reported apart).
 
-    python benchmarks/newton_scaling.py [--steps 32 64 ... 4096] [--agents 2 4 8 16] [--repeats 5]
+    python benchmarks/newton_scaling.py [--steps 32 64 ... 4096] [--agents 2 4 8 16] [--repeats 5] [--out NAME]
 
 XLA:CPU's small loops as the command line asks for them (``RVPLAN_SMALL_LOOPS``, ``rvplan._programs``;
 the setting is recorded in the JSON's meta).
@@ -59,11 +59,12 @@ def main():
     parser.add_argument("--agents", type=int, nargs="+", default=[2, 4, 8, 16])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--replot", action="store_true", help="redraw the PNG from the JSON only")
+    parser.add_argument("--out", default="newton_scaling", help="results/<out>.json and .png")
     args = parser.parse_args()
     out = pathlib.Path(__file__).parent / "results"
     if args.replot:
-        data = json.loads((out / "newton_scaling.json").read_text())
-        plot(data["steps"], data["agents"], out)
+        data = json.loads((out / f"{args.out}.json").read_text())
+        plot(data["steps"], data["agents"], out, args.out)
         return
     by_n, by_agents = [], []
     for N in args.steps:
@@ -90,11 +91,11 @@ def main():
         backend=jax.default_backend(),
         small_loop_bytes=small_loop_bytes(),
     )
-    (out / "newton_scaling.json").write_text(json.dumps(dict(meta=meta, steps=by_n, agents=by_agents), indent=2))
-    plot(by_n, by_agents, out)
+    (out / f"{args.out}.json").write_text(json.dumps(dict(meta=meta, steps=by_n, agents=by_agents), indent=2))
+    plot(by_n, by_agents, out, args.out)
 
 
-def plot(by_n, by_agents, out):
+def plot(by_n, by_agents, out, stem="newton_scaling"):
     import matplotlib
     from _plotting import label_ticks
 
@@ -127,8 +128,8 @@ def plot(by_n, by_agents, out):
     label_ticks(axes[2], ns)
     axes[0].legend()
     axes[2].legend()
-    fig.savefig(out / "newton_scaling.png", dpi=110)
-    print(f"wrote {out / 'newton_scaling.json'} and .png")
+    fig.savefig(out / f"{stem}.png", dpi=110)
+    print(f"wrote {out / stem}.json and .png")
 
 
 if __name__ == "__main__":
