@@ -49,6 +49,7 @@ from . import neighbors as nbm
 from ._programs import program, stacked
 from .manifolds import Sphere
 from .manifolds._numerics import safe_norm, sum_last
+from .manifolds.sphere import antipodal, projected
 from .potentials import (
     any_moving,
     group_segment_bounds,
@@ -251,9 +252,26 @@ def pair_rate(M, col, xi, yi, xj, yj):
     return motion_rate(M, segment_motion(M, col, xi, yi), segment_motion(M, col, xj, yj))
 
 
-def _motions(M, col, path):
-    """``segment_motion`` of every agent's every segment (a pytree of (n, N, …) arrays)."""
-    return jax.vmap(jax.vmap(lambda x, y: segment_motion(M, col, x, y)))(path[:, :-1], path[:, 1:])
+def _motions(M, col, path, ratios=None):
+    """``segment_motion`` of every agent's every segment (a pytree of (n, N, …) arrays).
+
+    ``ratios`` (spheres): θ / sin θ of every segment, (n, N), where the caller has them (a
+    Newton trial's J_h computed them for its windows, ``tangent.window_values``): the logs at
+    both ends are then r P_x y and r P_y x, without the arc tangent of ``Sphere.log`` and the
+    sine and cosine of ``_end_log`` (equal to rounding; where a segment is antipodal, the
+    logs' convention, ``segment_motion``'s way for the whole path)."""
+
+    def logs():
+        return jax.vmap(jax.vmap(lambda x, y: segment_motion(M, col, x, y)))(path[:, :-1], path[:, 1:])
+
+    if ratios is None or not isinstance(M, Sphere):
+        return logs()
+    x, y = path[:, :-1], path[:, 1:]
+    each = jax.vmap(jax.vmap(projected))  # (single points)
+    (v, s2), (w, _) = each(x, y), each(y, x)
+    far = jnp.any(antipodal(s2, sum_last(x * y)))
+    r = ratios[..., None].astype(v.dtype)
+    return jax.lax.cond(far, logs, lambda: (r * v, r * w))
 
 
 def over_points(M, f, *xs):
@@ -271,21 +289,22 @@ def _take(tree, *index):
     return jax.tree.map(lambda a: a[index], tree)
 
 
-def all_pair_bounds(prob, path):
+def all_pair_bounds(prob, path, ratios=None):
     """Lower bounds of ``pair_gap`` along every segment of every pair i < j: (pairs, N), the
-    pairs in ``np.triu_indices`` order (``pair_segment_bound`` with ``motion_rate``)."""
+    pairs in ``np.triu_indices`` order (``pair_segment_bound`` with ``motion_rate``;
+    ``ratios``: ``_motions``')."""
     M, col = prob.manifold, prob.collision
     i, j = np.triu_indices(prob.n_agents, 1)
-    motions = _motions(M, col, path)
+    motions = _motions(M, col, path, ratios)
     gap = lambda a, b: pair_gap(M, col, a, b)  # noqa: E731
     d0, d1 = over_points(M, gap, path[i, :-1], path[j, :-1]), over_points(M, gap, path[i, 1:], path[j, 1:])
     return pair_segment_bound(d0, d1, motion_rate(M, _take(motions, i), _take(motions, j)), 0.0)
 
 
-def segments_settled(prob, path, obstacles: bool = True):
+def segments_settled(prob, path, obstacles: bool = True, ratios=None):
     """Traceable: every segment proven clear of obstacles and of every other agent by the
     Lipschitz bounds from its two ends (no sampling), or None where an obstacle has no
-    such bound (``obstacles`` False: of the other agents only)."""
+    such bound (``obstacles`` False: of the other agents only; ``ratios``: ``_motions``')."""
     settled = jnp.asarray(True)
     if prob.obstacles and obstacles:
         obstacles = obstacles_settled(prob, path)
@@ -293,7 +312,7 @@ def segments_settled(prob, path, obstacles: bool = True):
             return None
         settled = settled & obstacles
     if prob.collision is not None and prob.n_agents > 1:
-        settled = settled & jnp.all(all_pair_bounds(prob, path) > bound_margin(path))
+        settled = settled & jnp.all(all_pair_bounds(prob, path, ratios) > bound_margin(path))
     return settled
 
 
@@ -312,7 +331,7 @@ def _all_sampled(prob, path, samples, times=None, obstacles=True):
     return ok
 
 
-def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES):
+def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES, ratios=None):
     """Traceable: True only where ``path`` is proven clear of every obstacle and every other
     agent along every geodesic segment (a NaN is never clear): by the Lipschitz bounds from
     the segments' ends (``segments_settled``), else at ``samples`` points of each segment
@@ -320,17 +339,20 @@ def segments_clear(prob, path, samples: int = SEGMENT_SAMPLES):
     ``PIECES`` times finer. A path this test cannot prove clear (a gap below about 1/500 of
     the relative motion along a segment) counts as not clear: the solvers reject such a trial,
     they never accept one unproven (an ``Obstacle`` without ``lipschitz`` can only be
-    sampled). Every pair is tested (O(n²) memory; many agents use ``listed_segments_clear``)."""
+    sampled). Every pair is tested (O(n²) memory; many agents use ``listed_segments_clear``).
+    ``ratios``: θ / sin θ of every segment on a sphere, (n, N), for the whole-segment bounds
+    (``_motions``; a Newton trial's, from its J_h), or None."""
     if not prob.obstacles and prob.collision is None:
         return jnp.all(jnp.isfinite(path))
     if not (prob.obstacles and obstacles_exact(prob)):
-        return _unless_settled(_all_sampled, segments_settled(prob, path), samples, prob, path)
+        return _unless_settled(_all_sampled, segments_settled(prob, path, ratios=ratios), samples, prob, path)
     # the obstacles' exact minima decide them; only the pairs are sampled where unsettled
     clear = obstacles_clear(prob, path, samples)
     if prob.collision is None or prob.n_agents < 2:
         return clear
     pairs = lambda prob, path, samples, times: _all_sampled(prob, path, samples, times, obstacles=False)  # noqa: E731
-    return clear & _unless_settled(pairs, segments_settled(prob, path, obstacles=False), samples, prob, path)
+    settled = segments_settled(prob, path, obstacles=False, ratios=ratios)
+    return clear & _unless_settled(pairs, settled, samples, prob, path)
 
 
 # -- listed pairs (many agents) -----------------------------------------------------------

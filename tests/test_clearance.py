@@ -348,6 +348,46 @@ def points_and_directions(rng, K, dim):
     return x, u / np.linalg.norm(u, axis=-1, keepdims=True)
 
 
+def test_a_trials_segment_motions_from_its_windows_ratios_are_the_logs():
+    # A Newton trial's segment test takes θ / sin θ of its segments from its J_h's windows
+    # (tangent.segment_ratios of window_values' scalars) instead of an arc tangent per log:
+    # the motions must be the logs (to rounding, relative to the segment's length), on short
+    # segments (the windows' series branch), long ones, and with an antipodal segment (the
+    # logs' convention: the whole path takes the logs' way); the verdicts the same.
+    cl = sys.modules["rvplan.clearance"]
+    tg = sys.modules["rvplan.solvers.tangent"]
+    prob = sphere_example(steps=16)
+    M, col = prob.manifold, prob.collision
+    short = np.asarray(geodesic_start(prob).path)
+    rng = np.random.default_rng(5)
+    wide = short + 0.6 * rng.normal(size=short.shape)
+    wide[:, 0], wide[:, -1] = short[:, 0], short[:, -1]
+    wide /= np.linalg.norm(wide, axis=-1, keepdims=True)
+    antipode = wide.copy()
+    antipode[1, 6] = -antipode[1, 5]
+
+    @jax.jit
+    def both(path):
+        it = tg.Iterate(path, jnp.zeros_like(path[:, -1]))
+        _, scalars = tg.window_values(prob, it)
+        ratios = tg.segment_ratios(prob, scalars)
+        verdicts = (segments_clear(prob, path, ratios=ratios), segments_clear(prob, path))
+        return cl._motions(M, col, path, ratios), cl._motions(M, col, path), verdicts
+
+    lengths = {}
+    for name, path in (("short", short), ("wide", wide), ("antipodal", antipode)):
+        path = jnp.asarray(path)
+        (v, w), (v_log, w_log), (with_ratios, with_logs) = both(path)
+        theta = np.asarray(jax.vmap(jax.vmap(M.dist))(path[:, :-1], path[:, 1:]))
+        lengths[name] = theta.max()
+        tol = 1e-13 * theta + 1e-15
+        for a, b in ((v, v_log), (w, w_log)):
+            np.testing.assert_array_less(np.max(np.abs(np.asarray(a) - np.asarray(b)), axis=-1), tol, err_msg=name)
+        assert bool(with_ratios) == bool(with_logs), name
+    # the windows' series branch (every sin²θ < SHORT), the full one, an antipode
+    assert lengths["short"] < 0.2 and lengths["wide"] > 0.5 and lengths["antipodal"] > np.pi - 1e-9
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_sphere_segment_motions_in_closed_form_are_the_logs(dim):
     # segment_motion's end log and the listed test's pieces' motions come from the segment's

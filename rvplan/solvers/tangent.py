@@ -38,6 +38,7 @@ from ..energy import (
     potential_sum,
     potential_sum_and_gaps,
 )
+from ..manifolds import Sphere
 from ..manifolds._numerics import put
 from ..manifolds.base import LOWER
 from ..potentials import obstacle_groups
@@ -504,11 +505,24 @@ def window_values(prob, it: Iterate):
     return J, Scalars(scalars, gaps)
 
 
-def clear_where_feasible(prob, path, J):
+def clear_where_feasible(prob, path, J, scalars=None):
     """``clearance.segments_clear`` of a path whose J_h at the nodes is J, run only where J is
     finite (a node inside a barrier already settles it, and a refuted segment test runs all
-    its refinement rounds); False otherwise."""
-    return jax.lax.cond(jnp.isfinite(J), lambda: segments_clear(prob, path), lambda: jnp.asarray(False))
+    its refinement rounds); False otherwise. ``scalars``: ``window_values``' at ``path`` (on a
+    sphere its windows' θ / sin θ are the segments' own: the test's logs then take no arc
+    tangent), or None."""
+    ratios = segment_ratios(prob, scalars)
+    return jax.lax.cond(jnp.isfinite(J), lambda: segments_clear(prob, path, ratios=ratios), lambda: jnp.asarray(False))
+
+
+def segment_ratios(prob, scalars):
+    """θ / sin θ of every agent's segments x_k → x_{k+1}, k = 0 … N − 1, (n, N), from the
+    sphere windows' scalars (``Sphere.window_scalars``' r, r', r'' of sides 0 and 2: side 0 of
+    window c is segment c − 1, side 2 of the last window segment N − 1), or None."""
+    if scalars is None or scalars.windows is None or not isinstance(prob.manifold, Sphere):
+        return None
+    r0, r2 = scalars.windows[0], scalars.windows[3]
+    return jnp.concatenate([r0, r2[:, -1:]], axis=1)
 
 
 def trial_energy(prob, it: Iterate):
