@@ -244,7 +244,9 @@ def _tried(prob, s: State, p, ok, pred, start, newton_try, lam, batched):
     rho_nodes, negligible_nodes = driver.model_ratio(s.energy, J_nodes, pred)
     takeable = ~start & ok & jnp.isfinite(J_nodes) & ((rho_nodes > 1e-4) | negligible_nodes)
     yes = jnp.asarray(True)
-    clear = jax.lax.cond(takeable, lambda: tg.clear_where_feasible(prob, trial.path, J_nodes, scalars), lambda: yes)
+    # (the windows' θ / sin θ for the segments' logs: vmapped, the test's cond would run both ways)
+    ratios_from = None if batched else scalars
+    clear = jax.lax.cond(takeable, lambda: tg.clear_where_feasible(prob, trial.path, J_nodes, ratios_from), lambda: yes)
     J_t = jnp.where(clear, J_nodes, jnp.inf)
     between = ok & jnp.isfinite(J_nodes) & ~clear
     rho, negligible = driver.model_ratio(s.energy, J_t, pred)

@@ -510,7 +510,7 @@ def clear_where_feasible(prob, path, J, scalars=None):
     finite (a node inside a barrier already settles it, and a refuted segment test runs all
     its refinement rounds); False otherwise. ``scalars``: ``window_values``' at ``path`` (on a
     sphere its windows' θ / sin θ are the segments' own: the test's logs then take no arc
-    tangent), or None."""
+    tangent; not under ``vmap``, where ``_motions``' cond computes both ways), or None."""
     ratios = segment_ratios(prob, scalars)
     return jax.lax.cond(jnp.isfinite(J), lambda: segments_clear(prob, path, ratios=ratios), lambda: jnp.asarray(False))
 
