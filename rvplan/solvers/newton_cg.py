@@ -61,6 +61,7 @@ from .. import neighbors as nbm
 from ..clearance import listed_segments_clear, obstacles_clear
 from ..energy import agent_end_terms, agent_start_terms, agent_window_terms, end_acceleration, energy_of_path
 from ..manifolds._numerics import put
+from ..manifolds.base import LOWER
 from ..potentials import obstacle_groups
 from ..problem import flag_axis, interior_times
 from . import driver
@@ -209,7 +210,7 @@ def agent_bands(prob, it: tg.Iterate, fr: tg.Frame, pair_diag=None):
 
     axes = (*tg.window_axes(prob), 0, 0)
     H_a = jax.vmap(agent, in_axes=axes)(xs, bs, free, on_set, prob.end_set, fr.end)  # (n, N − 1, 3, m, 3, m)
-    H_w = {ij: H_a[:, :, ij[0], :, ij[1], :] for ij in ((0, 0), (1, 1), (2, 2), (1, 0), (2, 1), (2, 0))}
+    H_w = {ij: H_a[:, :, ij[0], :, ij[1], :] for ij in LOWER}
     nodes = jnp.moveaxis(it.path, 1, 0)
 
     # potentials at the interior nodes 1 … N − 1: obstacles, and the own blocks of pair terms

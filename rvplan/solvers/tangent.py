@@ -402,7 +402,7 @@ def gradient_and_hessian(prob, it: Iterate, fr: Frame, closed_form=True, scalars
         return jnp.einsum("awpq,ac->wapcq", block(i, j), eye_n).reshape(N - 1, b, b)
 
     g_w = jnp.moveaxis(g_a, 0, 2).reshape(N - 1, 3, b)
-    H_w = {(i, j): blockdiag(i, j) for (i, j) in ((0, 0), (1, 1), (2, 2), (1, 0), (2, 1), (2, 0))}
+    H_w = {ij: blockdiag(*ij) for ij in LOWER}
     nodes = jnp.moveaxis(it.path, 1, 0)
     times = interior_times(prob, dtype)
     if has_potential(prob) and closed_form and prob.potential is None:
